@@ -1,0 +1,115 @@
+"""Three-layer swarm controller of the paper, as pure numpy functions over the whole swarm.
+
+Layers and modules:
+
+- :mod:`controller.teleop`: tele-operated task layer, X_s, J_s, J_s^+, e_h (Eqs. 3-8);
+- :mod:`controller.potentials`: autonomous task layer, barrier and dispersion
+  potentials and fields combined per Remark 1 (Eqs. 9-16);
+- :mod:`controller.allocation`: virtual control, preliminary input tau', heading
+  filter, sliding-mode yaw moment and saturation (Eqs. 17-31);
+- :mod:`controller.swarm`: the controller's state and :func:`control_step`;
+- :mod:`controller.params`: hull model and validated parameters with the defaults.
+
+Units are SI, frames NED (x north, y east, psi from north towards east). Arrays:
+positions p (n, 2), poses eta (n, 3) = (x, y, psi), body velocities nu (n, 3) = (u, v, r).
+"""
+
+from .allocation import (
+    allocated_body_force,
+    earth_velocity,
+    force_angle,
+    heading_filter_acceleration,
+    heading_filter_step,
+    preliminary_input,
+    saturate,
+    sliding_surface,
+    switching_term,
+    velocity_error,
+    virtual_control,
+    wrap_angle,
+    yaw_moment,
+)
+from .params import (
+    ControllerParams,
+    ControllerParamsError,
+    HullModel,
+    HullModelError,
+    InsideSafeRadius,
+    VirtualControl,
+    YawSwitching,
+)
+from .potentials import (
+    AuxiliaryField,
+    NeighbourSearch,
+    barrier_gradient_factor,
+    barrier_potential,
+    combined_auxiliary_field,
+    combined_potential,
+    dispersion_field,
+    dispersion_potential,
+    obstacle_field,
+    obstacle_pairs_within,
+    obstacle_potential,
+    usv_field,
+    usv_pairs_within,
+    usv_potential,
+)
+from .swarm import ControlOutput, FilterState, TaskCommand, control_step, initial_filter_state
+from .teleop import (
+    SwarmCollapsedError,
+    apply_task_jacobian_pinv,
+    apply_task_jacobian_transpose,
+    swarm_task_state,
+    task_error,
+    task_jacobian,
+    task_jacobian_pinv,
+)
+
+__all__ = [
+    "AuxiliaryField",
+    "ControlOutput",
+    "ControllerParams",
+    "ControllerParamsError",
+    "FilterState",
+    "HullModel",
+    "HullModelError",
+    "InsideSafeRadius",
+    "NeighbourSearch",
+    "SwarmCollapsedError",
+    "TaskCommand",
+    "VirtualControl",
+    "YawSwitching",
+    "allocated_body_force",
+    "apply_task_jacobian_pinv",
+    "apply_task_jacobian_transpose",
+    "barrier_gradient_factor",
+    "barrier_potential",
+    "combined_auxiliary_field",
+    "combined_potential",
+    "control_step",
+    "dispersion_field",
+    "dispersion_potential",
+    "earth_velocity",
+    "force_angle",
+    "heading_filter_acceleration",
+    "heading_filter_step",
+    "initial_filter_state",
+    "obstacle_field",
+    "obstacle_pairs_within",
+    "obstacle_potential",
+    "preliminary_input",
+    "saturate",
+    "sliding_surface",
+    "swarm_task_state",
+    "switching_term",
+    "task_error",
+    "task_jacobian",
+    "task_jacobian_pinv",
+    "usv_field",
+    "usv_pairs_within",
+    "usv_potential",
+    "velocity_error",
+    "virtual_control",
+    "wrap_angle",
+    "yaw_moment",
+]

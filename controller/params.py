@@ -1,0 +1,253 @@
+"""Hull model and controller parameters, validated once at construction.
+
+The hull constants are never copied into the controller: the caller builds a
+:class:`HullModel` from the plant's own hull parameters. The controller's gains,
+distances and options live in :class:`ControllerParams`, whose field defaults are
+the single place where the defaults (the paper's values and the options picked for
+the open points) are chosen.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "ControllerParams",
+    "ControllerParamsError",
+    "HullModel",
+    "HullModelError",
+    "InsideSafeRadius",
+    "VirtualControl",
+    "YawSwitching",
+]
+
+
+class HullModelError(ValueError):
+    """A hull coefficient array is missing, mis-shaped, non-finite or not positive."""
+
+
+class ControllerParamsError(ValueError):
+    """A controller parameter is out of range; the message names the field and value."""
+
+
+class VirtualControl(enum.StrEnum):
+    """Which virtual velocity eta_dot^a drives the swarm (Eq. 19)."""
+
+    PRINTED = "printed"
+    """Eq. 19 as printed: -k4 (J_s^T e_h - phi); trails a moving target by about n v / k4."""
+    FEEDFORWARD = "feedforward"
+    """Eq. 19 plus J_s^+ dX_h/dt, which cancels the -e_h^T dX_h/dt term of Eq. 18."""
+
+
+class YawSwitching(enum.StrEnum):
+    """Switching term of the sliding-mode yaw law (Eq. 28)."""
+
+    SIGN = "sign"
+    """sgn(S) as printed; chatters at the step rate."""
+    BOUNDARY_LAYER = "boundary_layer"
+    """sat(S / boundary_layer_width): linear inside the layer, sgn(S) outside."""
+
+
+class InsideSafeRadius(enum.StrEnum):
+    """What the barriers of Eqs. 9 and 12 do once a distance drops to the safe radius r."""
+
+    VANISH = "vanish"
+    """As printed: min(0, .) is 0 for d <= r, so the repulsion disappears inside r."""
+    CLAMP = "clamp"
+    """For d < r + clamp_margin_m the barrier gradient is the one at r + clamp_margin_m
+    (same direction), so a step that crosses r keeps the largest repulsion."""
+
+
+def _positive_array(name: str, value: Any) -> np.ndarray:
+    arr = np.array(value, dtype=float)
+    if arr.ndim != 1 or arr.size == 0:
+        raise HullModelError(f"HullModel.{name} must be a non-empty 1-D array, got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)) or not np.all(arr > 0.0):
+        raise HullModelError(f"HullModel.{name} must be positive and finite, got {arr.tolist()}")
+    arr.flags.writeable = False
+    return arr
+
+
+@dataclasses.dataclass(frozen=True)
+class HullModel:
+    """Diagonal inertia and linear damping of each USV (Eq. 1), one entry per USV.
+
+    Attributes
+    ----------
+    m11, m22 : ndarray, shape (n,)
+        Surge and sway mass including added mass [kg].
+    m33 : ndarray, shape (n,)
+        Yaw moment of inertia including added inertia [kg m^2].
+    du, dv : ndarray, shape (n,)
+        Linear surge and sway damping [kg/s].
+    dr : ndarray, shape (n,)
+        Linear yaw damping [kg m^2/s].
+    """
+
+    m11: np.ndarray
+    m22: np.ndarray
+    m33: np.ndarray
+    du: np.ndarray
+    dv: np.ndarray
+    dr: np.ndarray
+
+    def __post_init__(self) -> None:
+        shape = None
+        for field in dataclasses.fields(self):
+            arr = _positive_array(field.name, getattr(self, field.name))
+            if shape is None:
+                shape = arr.shape
+            elif arr.shape != shape:
+                raise HullModelError(
+                    f"HullModel.{field.name} has shape {arr.shape}, expected {shape} like m11"
+                )
+            object.__setattr__(self, field.name, arr)
+
+    @property
+    def n(self) -> int:
+        """Number of USVs described."""
+        return self.m11.shape[0]
+
+    @classmethod
+    def uniform(
+        cls, n: int, *, m11: float, m22: float, m33: float, du: float, dv: float, dr: float
+    ) -> HullModel:
+        """Hull model of n identical USVs."""
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise HullModelError(f"HullModel.uniform: n must be a positive integer, got {n!r}")
+        return cls(
+            **{k: np.full(n, v, dtype=float) for k, v in dict(m11=m11, m22=m22, m33=m33, du=du, dv=dv, dr=dr).items()}
+        )
+
+
+_POSITIVE_FIELDS = (
+    "k1", "k2", "k3", "k4", "k6", "lam", "zeta", "omega",
+    "obstacle_avoid_radius_m", "obstacle_safe_radius_m", "usv_avoid_radius_m", "usv_safe_radius_m",
+    "tau_u_max_n", "tau_r_max_nm", "boundary_layer_width", "clamp_margin_m",
+)  # fmt: skip
+_OPTION_FIELDS = {
+    "virtual_control": VirtualControl,
+    "yaw_switching": YawSwitching,
+    "inside_safe_radius": InsideSafeRadius,
+}
+
+
+def _is_real(value: Any) -> bool:
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
+
+
+@dataclasses.dataclass(frozen=True)
+class ControllerParams:
+    """Gains, distances, actuator limits and options of the swarm controller.
+
+    Defaults are the paper's simulation values; the options default to the choices made
+    for the points the paper leaves open (see the option enums). This class is the only
+    place those defaults are set.
+
+    Attributes
+    ----------
+    k1, k2, k3 : float
+        Weights of the obstacle, inner-USV and dispersion fields (Remark 1).
+    k4 : float
+        Virtual-control gain (Eq. 19) [1/s per unit of the task error].
+    k5 : float or None
+        Velocity-error gain (Eq. 21) [1/s]; None means 1/(4 k4), the value that
+        completes the square in Eq. 22. Read it through :attr:`k5_value`.
+    k6 : float
+        Switching gain of the yaw law (Eq. 28) [rad/s^2].
+    lam : float
+        Slope of the sliding surface (Eq. 26) [1/s].
+    zeta, omega : float
+        Heading filter gains (Eq. 31) [1/s, 1/s^2].
+    obstacle_avoid_radius_m, obstacle_safe_radius_m : float
+        Default R_o and r_o (Eq. 9) [m], for obstacles whose radii are not given.
+    usv_avoid_radius_m, usv_safe_radius_m : float
+        R_r and r_r (Eq. 12) [m].
+    tau_u_max_n, tau_r_max_nm : float
+        Saturation of surge force [N] and yaw moment [N m].
+    virtual_control, yaw_switching, inside_safe_radius : enum or its string value
+        Options for the open points; strings are converted to the enum.
+    boundary_layer_width : float
+        Width of the boundary layer on S [rad/s]; used by YawSwitching.BOUNDARY_LAYER.
+    clamp_margin_m : float
+        Distance above r at which the CLAMP barrier gradient is frozen [m]; must stay
+        below R - r of both barriers.
+    """
+
+    k1: float = 20.0
+    k2: float = 5.0
+    k3: float = 0.1
+    k4: float = 0.5
+    k5: float | None = None
+    k6: float = 2.0
+    lam: float = 0.2
+    zeta: float = 10.0
+    omega: float = 20.0
+    obstacle_avoid_radius_m: float = 50.0
+    obstacle_safe_radius_m: float = 25.0
+    usv_avoid_radius_m: float = 20.0
+    usv_safe_radius_m: float = 10.0
+    tau_u_max_n: float = 1.0e6
+    tau_r_max_nm: float = 1.0e9
+    # Open points, to be tuned by the lead: change the defaults here and nowhere else.
+    virtual_control: VirtualControl = VirtualControl.FEEDFORWARD
+    yaw_switching: YawSwitching = YawSwitching.SIGN
+    boundary_layer_width: float = 0.1
+    inside_safe_radius: InsideSafeRadius = InsideSafeRadius.CLAMP
+    clamp_margin_m: float = 0.5
+
+    def __post_init__(self) -> None:
+        for name in _POSITIVE_FIELDS:
+            value = getattr(self, name)
+            if not _is_real(value) or not math.isfinite(value) or value <= 0:
+                raise ControllerParamsError(f"ControllerParams.{name} must be a positive finite number, got {value!r}")
+            object.__setattr__(self, name, float(value))
+        if self.k5 is not None:
+            if not _is_real(self.k5) or not math.isfinite(self.k5) or self.k5 <= 0:
+                raise ControllerParamsError(
+                    f"ControllerParams.k5 must be None or a positive finite number, got {self.k5!r}"
+                )
+            object.__setattr__(self, "k5", float(self.k5))
+        for name, kind in _OPTION_FIELDS.items():
+            value = getattr(self, name)
+            try:
+                object.__setattr__(self, name, kind(value))
+            except ValueError:
+                allowed = ", ".join(repr(m.value) for m in kind)
+                raise ControllerParamsError(
+                    f"ControllerParams.{name} must be one of {allowed}, got {value!r}"
+                ) from None
+        for safe, avoid in (
+            ("obstacle_safe_radius_m", "obstacle_avoid_radius_m"),
+            ("usv_safe_radius_m", "usv_avoid_radius_m"),
+        ):
+            r, big_r = getattr(self, safe), getattr(self, avoid)
+            if r >= big_r:
+                raise ControllerParamsError(
+                    f"ControllerParams.{safe} = {r!r} must be smaller than {avoid} = {big_r!r}"
+                )
+            if r + self.clamp_margin_m >= big_r:
+                raise ControllerParamsError(
+                    f"ControllerParams.clamp_margin_m = {self.clamp_margin_m!r} must be smaller than "
+                    f"{avoid} - {safe} = {big_r - r!r}"
+                )
+
+    @property
+    def k5_value(self) -> float:
+        """k5 in use: the given value, or 1/(4 k4) when k5 is None."""
+        return 1.0 / (4.0 * self.k4) if self.k5 is None else self.k5
+
+    @classmethod
+    def from_mapping(cls, values: Mapping[str, Any]) -> ControllerParams:
+        """Build from a mapping (e.g. a scenario's table), refusing unknown keys by name."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ControllerParamsError(f"unknown ControllerParams field(s): {', '.join(unknown)}")
+        return cls(**values)

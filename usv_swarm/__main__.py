@@ -1,0 +1,3 @@
+from usv_swarm.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,102 @@
+"""The `usv-swarm` command line."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+#: Exit codes: bad input (scenario, arguments) and a failure while running.
+EXIT_BAD_INPUT = 2
+EXIT_RUN_FAILED = 3
+
+
+def _cmd_build_fmu(args) -> int:
+    from fmu_build import build_fmu
+
+    path = build_fmu(args.model, Path(args.out) if args.out else None)
+    print(path)
+    return 0
+
+
+def _cmd_run(args) -> int:
+    from usv_swarm.scenario import load_scenario
+
+    scenario = load_scenario(args.scenario)
+    out = Path(args.out) if args.out else Path("results") / scenario.run.name
+    if args.mode == "inprocess":
+        from usv_swarm.inprocess import run_inprocess
+
+        metrics = run_inprocess(scenario, out, progress=not args.quiet)
+    else:
+        from usv_swarm.distributed import run_distributed
+
+        metrics = run_distributed(scenario, out, mode=args.mode, args=args)
+    if not args.no_plots:
+        from usv_swarm.plots import plot_results
+
+        plot_results(out)
+    _print_summary(out, metrics)
+    return 0 if metrics.get("complete", True) else EXIT_RUN_FAILED
+
+
+def _print_summary(out: Path, metrics: dict):
+    keys = ("complete", "steps", "wall_time_s", "min_separation_m", "separation_violations",
+            "min_obstacle_clearance_m", "clearance_violations", "tracking_error_rms_after_20s_m")
+    print(f"results in {out}/")
+    print(json.dumps({k: metrics[k] for k in keys if k in metrics}, indent=2))
+
+
+def _cmd_plot(args) -> int:
+    from usv_swarm.plots import plot_results
+
+    for path in plot_results(args.results):
+        print(path)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="usv-swarm", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("build-fmu", help="compile a hull FMU from fmu_build/")
+    p.add_argument("--model", default="usv3dof")
+    p.add_argument("--out", help="output folder (default: build/fmu in the project)")
+    p.set_defaults(func=_cmd_build_fmu)
+
+    p = sub.add_parser("run", help="run a scenario and write its results folder")
+    p.add_argument("scenario", help="scenario TOML file")
+    p.add_argument("--mode", choices=("inprocess", "lockstep", "realtime"), default="lockstep",
+                   help="inprocess: one process; lockstep/realtime: nodes as processes over Zenoh")
+    p.add_argument("--out", help="results folder (default: results/<scenario name>)")
+    p.add_argument("--no-plots", action="store_true", help="skip drawing plots/*.png")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_run)
+
+    p = sub.add_parser("plot", help="redraw the plots of a results folder")
+    p.add_argument("results")
+    p.set_defaults(func=_cmd_plot)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    from plants import PlantError
+    from usv_swarm.scenario import ScenarioError
+
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except ScenarioError as exc:
+        print(f"usv-swarm: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except PlantError as exc:
+        print(f"usv-swarm: plant failed: {exc}", file=sys.stderr)
+        return EXIT_RUN_FAILED
+    except KeyboardInterrupt:
+        print("usv-swarm: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

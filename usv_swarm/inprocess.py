@@ -1,0 +1,61 @@
+"""Plants, controller and scenario stepped in one process at the scenario's communication step."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from plants import FmuPlant, Plant
+from usv_swarm.loop import SwarmController
+from usv_swarm.results import ResultsWriter
+from usv_swarm.scenario import Scenario, scenario_to_dict
+
+
+def make_plant(scenario: Scenario, usv_ids=None) -> FmuPlant:
+    """The FMU plant hosting `usv_ids` (default: every USV of the scenario)."""
+    ids = scenario.usv_ids if usv_ids is None else tuple(usv_ids)
+    return FmuPlant(scenario.hull.fmu_path(), ids, interface=scenario.hull.interface,
+                    parameter_values=scenario.hull.parameters)
+
+
+def run_inprocess(scenario: Scenario, out_dir: str | Path, *, progress: bool = True,
+                  plant: Plant | None = None) -> dict:
+    """Run `scenario` in this process, write its results folder, return the metrics document.
+
+    Step k: read the plant state at t_k, compute tau from it, record, then hold
+    tau over [t_k, t_k+1). The final state t_N is recorded with the control it would get.
+    """
+    from tqdm import tqdm
+
+    dt = scenario.run.step_s
+    n_steps = scenario.run.n_steps
+    own_plant = plant is None
+    plant = make_plant(scenario) if own_plant else plant
+    try:
+        plant.setup(scenario.initial_states(), start_time_s=0.0)
+        controller = SwarmController(scenario.controller, plant.hull_parameters(), dt)
+        obstacle_ids = [ob.id for ob in scenario.obstacles]
+        started = time.perf_counter()
+        with ResultsWriter(out_dir, scenario_to_dict(scenario),
+                           scenario.controller.usv_safe_radius_m) as writer:
+            bar = tqdm(total=n_steps, unit="step", disable=not progress, desc=scenario.run.name,
+                       mininterval=0.5)
+            for k in range(n_steps + 1):
+                t = k * dt
+                states = plant.state()
+                X_h, X_h_dot = scenario.command(t)
+                obs_pos, _, obs_safe, obs_avoid = scenario.obstacle_arrays(t)
+                out = controller.step(states, X_h, X_h_dot, obs_pos, obs_safe, obs_avoid)
+                tau = np.column_stack([out.tau_u, out.tau_r])
+                writer.record(t, plant.vehicle_ids, states, tau, out.psi_err, obstacle_ids, obs_pos,
+                              obs_safe, obs_avoid, out.e_h, X_h[:2], out.saturated_u, out.saturated_r)
+                if k < n_steps:
+                    plant.step(tau, dt)
+                    bar.update()
+            bar.close()
+            return writer.finish(mode="inprocess", loop_wall_time_s=time.perf_counter() - started)
+    finally:
+        if own_plant:
+            plant.close()

@@ -1,0 +1,40 @@
+"""The swarm controller as a stateful object: the pure `controller.control_step` plus its filter state.
+
+The same object runs in the in-process loop and in the controller node, so both
+compute bit-identical tau from the same inputs.
+"""
+
+from __future__ import annotations
+
+from typing import Mapping
+
+import numpy as np
+
+from controller import (ControlOutput, ControllerParams, HullModel, TaskCommand, control_step,
+                        initial_filter_state)
+
+
+class SwarmController:
+    """Holds the Eq. 31 filter state between steps; everything else is recomputed each step."""
+
+    def __init__(self, params: ControllerParams, hull_parameters: Mapping[str, np.ndarray], dt_s: float):
+        self.params = params
+        self.hull = HullModel(**{role: np.asarray(v, dtype=float) for role, v in hull_parameters.items()})
+        self.dt_s = float(dt_s)
+        self._filter = None
+
+    def reset(self):
+        self._filter = None
+
+    def step(self, states: np.ndarray, X_h: np.ndarray, X_h_dot: np.ndarray,
+             obstacle_positions: np.ndarray, obstacle_safe_radius_m: np.ndarray,
+             obstacle_avoid_radius_m: np.ndarray) -> ControlOutput:
+        """tau for the states (n, 6) in STATE_FIELDS order; advances the filter by one step."""
+        eta, nu = states[:, :3], states[:, 3:]
+        if self._filter is None:
+            self._filter = initial_filter_state(eta)
+        out, self._filter = control_step(
+            eta, nu, TaskCommand(X_h=np.asarray(X_h, float), X_h_dot=np.asarray(X_h_dot, float)),
+            obstacle_positions, obstacle_safe_radius_m, obstacle_avoid_radius_m,
+            self.hull, self.params, self._filter, self.dt_s)
+        return out

@@ -1,0 +1,197 @@
+"""The results folder of a run, written as the run goes.
+
+One recorder serves the in-process run and the recorder node, so both write the
+same files. Rows are streamed to disk (memory stays flat over a run's length) and
+flushed about once a second; `metrics.json` is written first with
+``"complete": false`` and rewritten at the end, so a run that dies leaves what it
+recorded, marked incomplete.
+
+Files (SI units, NED, rad):
+
+- ``trajectory.csv``: ``t, usv, x, y, psi, u, v, r, tau_u, tau_r, psi_err``, one row
+  per recorded step per USV; tau is the control computed from that state and held
+  over the following step;
+- ``obstacles.csv``: ``t, obstacle, x, y, radius_safe_m, radius_avoid_m``;
+- ``task_errors.csv``: ``t, e1, e2, e3`` (Eq. 6) plus the target ``target_x, target_y``;
+- ``metrics.json``, ``scenario.toml``; ``plots/`` is drawn from these files.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import tomli_w
+from scipy.spatial import cKDTree
+
+TRAJECTORY_COLUMNS = ("t", "usv", "x", "y", "psi", "u", "v", "r", "tau_u", "tau_r", "psi_err")
+OBSTACLE_COLUMNS = ("t", "obstacle", "x", "y", "radius_safe_m", "radius_avoid_m")
+TASK_ERROR_COLUMNS = ("t", "e1", "e2", "e3", "target_x", "target_y")
+#: Centre-tracking statistics are also given after this time, once the swarm has gathered.
+SETTLED_AFTER_S = 20.0
+_FLUSH_PERIOD_S = 1.0
+
+
+def _fmt(values) -> str:
+    # repr gives the shortest text that reads back to the same double: files compare bit for bit.
+    return ",".join(repr(float(v)) for v in values)
+
+
+@dataclass
+class RunMetrics:
+    """Invariants and tracking quality, accumulated step by step."""
+
+    usv_safe_radius_m: float
+    steps: int = 0
+    min_separation_m: float = math.inf
+    separation_violations: int = 0
+    min_obstacle_distance_m: float = math.inf
+    min_obstacle_clearance_m: float = math.inf
+    clearance_violations: int = 0
+    saturated_u: int = 0
+    saturated_r: int = 0
+    usv_steps: int = 0
+    _sq_err: float = 0.0
+    _sq_err_settled: float = 0.0
+    _n_settled: int = 0
+    max_tracking_error_m: float = 0.0
+    max_tracking_error_settled_m: float = 0.0
+    final_e_h: list = field(default_factory=list)
+    extra: dict = field(default_factory=dict)
+
+    def add(self, t: float, positions: np.ndarray, obstacle_positions: np.ndarray,
+            obstacle_safe_radius_m: np.ndarray, e_h: np.ndarray, target: np.ndarray,
+            saturated_u: np.ndarray, saturated_r: np.ndarray):
+        self.steps += 1
+        n = len(positions)
+        if n >= 2:
+            nearest, _ = cKDTree(positions).query(positions, k=2)
+            sep = float(nearest[:, 1].min())
+            self.min_separation_m = min(self.min_separation_m, sep)
+            self.separation_violations += sep < self.usv_safe_radius_m
+        if len(obstacle_positions):
+            d = np.linalg.norm(positions[:, None, :] - obstacle_positions[None, :, :], axis=2)
+            self.min_obstacle_distance_m = min(self.min_obstacle_distance_m, float(d.min()))
+            clearance = float((d - obstacle_safe_radius_m[None, :]).min())
+            self.min_obstacle_clearance_m = min(self.min_obstacle_clearance_m, clearance)
+            self.clearance_violations += clearance < 0.0
+        err = float(np.hypot(*(positions.mean(axis=0) - target)))
+        self._sq_err += err * err
+        self.max_tracking_error_m = max(self.max_tracking_error_m, err)
+        if t >= SETTLED_AFTER_S:
+            self._sq_err_settled += err * err
+            self._n_settled += 1
+            self.max_tracking_error_settled_m = max(self.max_tracking_error_settled_m, err)
+        self.saturated_u += int(np.count_nonzero(saturated_u))
+        self.saturated_r += int(np.count_nonzero(saturated_r))
+        self.usv_steps += n
+        self.final_e_h = [float(v) for v in e_h]
+
+    def as_dict(self) -> dict:
+        def finite(v):
+            return None if not math.isfinite(v) else v
+
+        return {
+            "steps": self.steps,
+            "min_separation_m": finite(self.min_separation_m),
+            "separation_violations": self.separation_violations,
+            "min_obstacle_distance_m": finite(self.min_obstacle_distance_m),
+            "min_obstacle_clearance_m": finite(self.min_obstacle_clearance_m),
+            "clearance_violations": self.clearance_violations,
+            "tracking_error_rms_m": math.sqrt(self._sq_err / self.steps) if self.steps else None,
+            "tracking_error_max_m": self.max_tracking_error_m,
+            f"tracking_error_rms_after_{SETTLED_AFTER_S:g}s_m":
+                math.sqrt(self._sq_err_settled / self._n_settled) if self._n_settled else None,
+            f"tracking_error_max_after_{SETTLED_AFTER_S:g}s_m": self.max_tracking_error_settled_m,
+            "final_e_h": self.final_e_h,
+            "saturated_tau_u_fraction": self.saturated_u / self.usv_steps if self.usv_steps else 0.0,
+            "saturated_tau_r_fraction": self.saturated_r / self.usv_steps if self.usv_steps else 0.0,
+            **self.extra,
+        }
+
+
+class ResultsWriter:
+    """Streams one run's results into `out_dir`; use as a context manager.
+
+    Call `record` once per step, in step order, then `finish`. Leaving the
+    context without `finish` (an exception, a lost node) closes the files and
+    marks the run incomplete with the reason.
+    """
+
+    def __init__(self, out_dir: str | Path, scenario_document: dict, usv_safe_radius_m: float):
+        self.out_dir = Path(out_dir)
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        (self.out_dir / "scenario.toml").write_text(tomli_w.dumps(scenario_document), encoding="utf-8")
+        self.metrics = RunMetrics(usv_safe_radius_m=usv_safe_radius_m)
+        self._started = time.perf_counter()
+        self._last_flush = self._started
+        self._finished = False
+        self._files = {}
+        for name, cols in (("trajectory.csv", TRAJECTORY_COLUMNS), ("obstacles.csv", OBSTACLE_COLUMNS),
+                           ("task_errors.csv", TASK_ERROR_COLUMNS)):
+            f = open(self.out_dir / name, "w", encoding="utf-8", buffering=1 << 20)
+            f.write(",".join(cols) + "\n")
+            self._files[name] = f
+        self._write_metrics(complete=False, reason="running")
+
+    def record(self, t: float, usv_ids, states: np.ndarray, tau: np.ndarray, psi_err: np.ndarray,
+               obstacle_ids, obstacle_positions: np.ndarray, obstacle_safe_radius_m: np.ndarray,
+               obstacle_avoid_radius_m: np.ndarray, e_h: np.ndarray, target: np.ndarray,
+               saturated_u: np.ndarray, saturated_r: np.ndarray):
+        """Append one step: states (n, 6), tau (n, 2), psi_err (n,), obstacles (m, 2), e_h (3,)."""
+        traj = self._files["trajectory.csv"]
+        for i, uid in enumerate(usv_ids):
+            traj.write(f"{t!r},{int(uid)},{_fmt(states[i])},{_fmt(tau[i])},{float(psi_err[i])!r}\n")
+        obs = self._files["obstacles.csv"]
+        for j, oid in enumerate(obstacle_ids):
+            obs.write(f"{t!r},{int(oid)},{_fmt(obstacle_positions[j])},"
+                      f"{float(obstacle_safe_radius_m[j])!r},{float(obstacle_avoid_radius_m[j])!r}\n")
+        self._files["task_errors.csv"].write(f"{t!r},{_fmt(e_h)},{_fmt(target)}\n")
+        self.metrics.add(t, states[:, :2], obstacle_positions, obstacle_safe_radius_m, e_h, target,
+                         saturated_u, saturated_r)
+        now = time.perf_counter()
+        if now - self._last_flush > _FLUSH_PERIOD_S:
+            self.flush()
+            self._last_flush = now
+
+    def flush(self):
+        for f in self._files.values():
+            f.flush()
+        self._write_metrics(complete=False, reason="running")
+
+    def _write_metrics(self, complete: bool, reason: str | None):
+        doc = {"complete": complete, **({"incomplete_reason": reason} if not complete else {}),
+               "wall_time_s": time.perf_counter() - self._started, **self.metrics.as_dict()}
+        tmp = self.out_dir / "metrics.json.tmp"
+        tmp.write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
+        os.replace(tmp, self.out_dir / "metrics.json")
+        return doc
+
+    def finish(self, **extra) -> dict:
+        """Close the files, write the final metrics with `extra` entries as complete, return them."""
+        self.metrics.extra.update(extra)
+        return self._close(complete=True, reason=None)
+
+    def abort(self, reason: str):
+        """Close the files and mark the run incomplete, keeping everything recorded so far."""
+        self._close(complete=False, reason=reason)
+
+    def _close(self, complete: bool, reason: str | None) -> dict | None:
+        if self._finished:
+            return None
+        self._finished = True
+        for f in self._files.values():
+            f.close()
+        return self._write_metrics(complete=complete, reason=reason)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, exc, tb):
+        if not self._finished:
+            self.abort(f"{exc_type.__name__}: {exc}" if exc_type else "closed before the run finished")

@@ -1,0 +1,170 @@
+"""The wire protocol shared by every node: key expressions and the binary encoding.
+
+Every payload is one message: a fixed 40-byte little-endian header followed by
+``count`` records of the message type's numpy structured dtype (little-endian,
+packed). Records of several vehicles travel in one message, so a node sends one
+payload per step however many vehicles it hosts. See docs/protocol.md.
+
+Header (struct ``<2sBBIqqdq``):
+
+====== ======= ===========================================================
+bytes  type    field
+====== ======= ===========================================================
+0-1    2s      magic ``b"UV"``
+2      u8      protocol version (`PROTOCOL_VERSION`)
+3      u8      message type (`MsgType`)
+4-7    u32     record count
+8-15   i64     run epoch [ns since the Unix epoch], identifies the run
+16-23  i64     step number k (the state at t = k dt, or the tau held over step k)
+24-31  f64     simulation time t_k [s]
+32-39  i64     sender's wall clock at sending [ns since the Unix epoch]
+====== ======= ===========================================================
+"""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass
+from enum import IntEnum
+
+import numpy as np
+
+PROTOCOL_VERSION = 1
+MAGIC = b"UV"
+_HEADER = struct.Struct("<2sBBIqqdq")
+HEADER_SIZE = _HEADER.size
+
+
+class MsgType(IntEnum):
+    """The message types; each has one record layout in `RECORD_DTYPES`."""
+
+    STATE = 1
+    TAU = 2
+    COMMAND = 3
+    OBSTACLES = 4
+
+
+#: Vehicle state, NED: x north, y east [m], psi from north towards east [rad],
+#: body-frame surge u and sway v [m/s], yaw rate r [rad/s].
+STATE_DTYPE = np.dtype([("usv", "<u4"), ("x", "<f8"), ("y", "<f8"), ("psi", "<f8"),
+                        ("u", "<f8"), ("v", "<f8"), ("r", "<f8"), ("flags", "<u4")])
+#: Control for one vehicle: body-frame surge force [N], yaw moment [N.m], and the
+#: heading error psi - psi^a [rad] that produced it (for logging and plots).
+TAU_DTYPE = np.dtype([("usv", "<u4"), ("tau_u", "<f8"), ("tau_r", "<f8"), ("psi_err", "<f8"),
+                      ("flags", "<u4")])
+#: The operator's task X_h = (centre north, centre east [m], distance variance [m^2]) and its rate.
+COMMAND_DTYPE = np.dtype([("x", "<f8"), ("y", "<f8"), ("sigma", "<f8"),
+                          ("x_dot", "<f8"), ("y_dot", "<f8"), ("sigma_dot", "<f8")])
+#: An obstacle: NED position [m], NED velocity [m/s], safe radius r_o and avoidance radius R_o [m].
+OBSTACLE_DTYPE = np.dtype([("obstacle", "<u4"), ("x", "<f8"), ("y", "<f8"), ("vx", "<f8"),
+                           ("vy", "<f8"), ("radius_safe_m", "<f8"), ("radius_avoid_m", "<f8")])
+
+RECORD_DTYPES = {
+    MsgType.STATE: STATE_DTYPE,
+    MsgType.TAU: TAU_DTYPE,
+    MsgType.COMMAND: COMMAND_DTYPE,
+    MsgType.OBSTACLES: OBSTACLE_DTYPE,
+}
+
+
+class StateFlag:
+    """Bits of STATE.flags."""
+
+    #: The plant is applying zero thrust because its tau is missing or stale.
+    ZERO_THRUST = 1 << 0
+    #: The plant has stopped (fault or end of run); this is its last state.
+    STOPPED = 1 << 1
+
+
+class TauFlag:
+    """Bits of TAU.flags."""
+
+    #: tau_u was clipped at its saturation limit.
+    SATURATED_U = 1 << 0
+    #: tau_r was clipped at its saturation limit.
+    SATURATED_R = 1 << 1
+    #: The controller commands a safe stop (zero thrust); it is shutting down or lost its inputs.
+    SAFE_STOP = 1 << 2
+
+
+class WireError(ValueError):
+    """A payload that is not a valid message of this protocol version."""
+
+
+class WireVersionError(WireError):
+    """A well-formed message of another protocol version."""
+
+
+@dataclass(frozen=True)
+class Message:
+    """One decoded message: header fields and a structured array of records."""
+
+    type: MsgType
+    epoch_ns: int
+    step: int
+    t_s: float
+    wall_ns: int
+    records: np.ndarray
+
+
+def encode(msg_type: MsgType, records: np.ndarray, *, epoch_ns: int, step: int, t_s: float,
+           wall_ns: int) -> bytes:
+    """Serialise records of `msg_type` with a header; the records' dtype must be the type's."""
+    dtype = RECORD_DTYPES[msg_type]
+    if records.dtype != dtype:
+        records = records.astype(dtype)
+    return _HEADER.pack(MAGIC, PROTOCOL_VERSION, int(msg_type), len(records), epoch_ns, step,
+                        t_s, wall_ns) + records.tobytes()
+
+
+def decode(payload: bytes | bytearray | memoryview) -> Message:
+    """Parse one payload; raise `WireError` (or `WireVersionError`) when it is not a valid message."""
+    payload = bytes(payload)
+    if len(payload) < HEADER_SIZE:
+        raise WireError(f"payload of {len(payload)} bytes is shorter than the {HEADER_SIZE}-byte header")
+    magic, version, type_code, count, epoch_ns, step, t_s, wall_ns = _HEADER.unpack_from(payload)
+    if magic != MAGIC:
+        raise WireError(f"bad magic {magic!r}, expected {MAGIC!r}")
+    if version != PROTOCOL_VERSION:
+        raise WireVersionError(f"protocol version {version}, this node speaks {PROTOCOL_VERSION}")
+    try:
+        msg_type = MsgType(type_code)
+    except ValueError:
+        raise WireError(f"unknown message type {type_code}") from None
+    dtype = RECORD_DTYPES[msg_type]
+    expected = HEADER_SIZE + count * dtype.itemsize
+    if len(payload) != expected:
+        raise WireError(f"{msg_type.name} with {count} records needs {expected} bytes, got {len(payload)}")
+    records = np.frombuffer(payload, dtype=dtype, count=count, offset=HEADER_SIZE)
+    return Message(msg_type, epoch_ns, step, t_s, wall_ns, records)
+
+
+class Keys:
+    """Zenoh key expressions of one swarm; `swarm` must be a single key chunk (no '/', '*', '$')."""
+
+    def __init__(self, swarm: str):
+        if not swarm or any(ch in swarm for ch in "/*$?#"):
+            raise ValueError(f"swarm name {swarm!r} must be one non-empty key chunk without / * $ ? #")
+        self.swarm = swarm
+        root = f"usv/{swarm}"
+        #: Batched STATE from plant node <node>; subscribe to `state_all` for every plant node.
+        self.state_all = f"{root}/state/*"
+        #: Batched TAU for the whole swarm, from the controller.
+        self.tau = f"{root}/tau"
+        #: The operator's COMMAND (X_h and its rate).
+        self.command = f"{root}/command"
+        #: OBSTACLES as the operator sees them.
+        self.obstacles = f"{root}/obstacles"
+        #: Liveliness tokens: usv/<swarm>/alive/<role>/<name>.
+        self.alive_all = f"{root}/alive/**"
+        #: Human-readable events (JSON): faults, safe stops, end of run.
+        self.events_all = f"{root}/event/*"
+
+    def state(self, node: str) -> str:
+        return f"usv/{self.swarm}/state/{node}"
+
+    def alive(self, role: str, name: str) -> str:
+        return f"usv/{self.swarm}/alive/{role}/{name}"
+
+    def event(self, node: str) -> str:
+        return f"usv/{self.swarm}/event/{node}"
