@@ -67,7 +67,9 @@ class InsideSafeRadius(enum.StrEnum):
 def _positive_array(name: str, value: Any) -> np.ndarray:
     arr = np.array(value, dtype=float)
     if arr.ndim != 1 or arr.size == 0:
-        raise HullModelError(f"HullModel.{name} must be a non-empty 1-D array, got shape {arr.shape}")
+        raise HullModelError(
+            f"HullModel.{name} must be a non-empty 1-D array, got shape {arr.shape}"
+        )
     if not np.all(np.isfinite(arr)) or not np.all(arr > 0.0):
         raise HullModelError(f"HullModel.{name} must be positive and finite, got {arr.tolist()}")
     arr.flags.writeable = False
@@ -121,9 +123,8 @@ class HullModel:
         """Hull model of n identical USVs."""
         if isinstance(n, bool) or not isinstance(n, int) or n < 1:
             raise HullModelError(f"HullModel.uniform: n must be a positive integer, got {n!r}")
-        return cls(
-            **{k: np.full(n, v, dtype=float) for k, v in dict(m11=m11, m22=m22, m33=m33, du=du, dv=dv, dr=dr).items()}
-        )
+        values = dict(m11=m11, m22=m22, m33=m33, du=du, dv=dv, dr=dr)
+        return cls(**{k: np.full(n, v, dtype=float) for k, v in values.items()})
 
 
 _POSITIVE_FIELDS = (
@@ -139,7 +140,8 @@ _OPTION_FIELDS = {
 
 
 def _is_real(value: Any) -> bool:
-    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
+    real = isinstance(value, (int, float, np.integer, np.floating))
+    return real and not isinstance(value, (bool, np.bool_))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -206,7 +208,9 @@ class ControllerParams:
         for name in _POSITIVE_FIELDS:
             value = getattr(self, name)
             if not _is_real(value) or not math.isfinite(value) or value <= 0:
-                raise ControllerParamsError(f"ControllerParams.{name} must be a positive finite number, got {value!r}")
+                raise ControllerParamsError(
+                    f"ControllerParams.{name} must be a positive finite number, got {value!r}"
+                )
             object.__setattr__(self, name, float(value))
         if self.k5 is not None:
             if not _is_real(self.k5) or not math.isfinite(self.k5) or self.k5 <= 0:

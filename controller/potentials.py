@@ -24,9 +24,10 @@ below d_c = r + margin by its tangent line, f(d_c) + f'(d_c)(d - d_c): a C^1 pot
 whose gradient is the printed one frozen at d_c, so the potential stays the exact
 integral of the field the controller applies.
 
-Pair search: inner-USV pairs within R_r through ``cKDTree.query_pairs`` (n log n), or
-a dense n^2 scan for small swarms where measured faster; USV-obstacle pairs by a dense
-n x m scan for few obstacles, otherwise through two trees.
+Pair search: inner-USV pairs within R_r through ``cKDTree.query_pairs`` (n log n; it
+beat a dense n^2 scan at every size measured, from n = 4 up). USV-obstacle pairs by a
+dense n x m scan when that is small, otherwise through a tree over the obstacles
+queried with a tree over the USVs.
 """
 
 from __future__ import annotations
@@ -56,14 +57,15 @@ __all__ = [
     "usv_potential",
 ]
 
-# Crossover sizes measured with bench/bench_controller.py --pairs on this project's
-# reference machine; below them the dense scan beats building a tree.
-_DENSE_MAX_USVS = 40
-_DENSE_MAX_OBSTACLES = 64
+# Dense USV-obstacle scan while it is faster than building two trees, measured with
+# `python bench/bench_controller.py --pairs`: at n x m = 1000 x 5 dense took 71 us, the
+# trees 99 us; at 100 x 64, 89 us against 42 us.
+_DENSE_MAX_OBSTACLES = 8
+_DENSE_MAX_PAIRS = 2000
 
 
 class NeighbourSearch(enum.Enum):
-    """How pairs within a radius are found; AUTO picks by size."""
+    """How USV-obstacle pairs within a radius are found; AUTO picks by size."""
 
     AUTO = enum.auto()
     DENSE = enum.auto()
@@ -92,12 +94,10 @@ def barrier_potential(
     ndarray
         Dimensionless potential, broadcast shape of the inputs.
     """
-    d, r, R = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in (d, r, R)))
+    d = np.asarray(d, dtype=float)
     if inside is InsideSafeRadius.CLAMP:
-        dc = r + clamp_margin_m
-        fc = _printed_barrier(dc, r, R)
-        slope = _printed_factor(dc, r, R) * dc
-        return np.where(d < dc, fc + slope * (d - dc), _printed_barrier(d, r, R))
+        de = np.maximum(d, np.asarray(r) + clamp_margin_m)
+        return _printed_barrier(de, r, R) + _printed_factor(de, r, R) * de * (d - de)
     return _printed_barrier(d, r, R)
 
 
@@ -111,12 +111,11 @@ def barrier_gradient_factor(
     c(d_c) d_c / d, i.e. the gradient at d_c along the same direction (0 at d = 0,
     where the direction is undefined). Parameters as :func:`barrier_potential`.
     """
-    d, r, R = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in (d, r, R)))
+    d = np.asarray(d, dtype=float)
     if inside is InsideSafeRadius.CLAMP:
-        dc = r + clamp_margin_m
-        clamped = d < dc
-        scale = np.divide(dc, d, out=np.zeros_like(d), where=clamped & (d > 0.0))
-        return np.where(clamped, _printed_factor(dc, r, R) * scale, _printed_factor(d, r, R))
+        de = np.maximum(d, np.asarray(r) + clamp_margin_m)
+        scale = np.divide(de, d, out=np.zeros_like(de), where=d > 0.0)
+        return _printed_factor(de, r, R) * scale
     return _printed_factor(d, r, R)
 
 
@@ -134,22 +133,8 @@ def _printed_factor(d, r, R):
     return np.where(active, 4.0 * (R2 - r2) * (s - R2) / (den * den * den), 0.0)
 
 
-def _dense_usv_pairs(p: np.ndarray, radius_m: float) -> np.ndarray:
-    i, j = np.triu_indices(p.shape[0], 1)
-    diff = p[i] - p[j]
-    keep = np.einsum("ij,ij->i", diff, diff) <= radius_m * radius_m
-    return np.stack((i[keep], j[keep]), axis=1)
-
-
-def usv_pairs_within(
-    p: np.ndarray, radius_m: float, search: NeighbourSearch = NeighbourSearch.AUTO
-) -> np.ndarray:
+def usv_pairs_within(p: np.ndarray, radius_m: float) -> np.ndarray:
     """Unordered USV pairs (i < j) at distance <= radius_m, shape (k, 2), any order."""
-    use_dense = search is NeighbourSearch.DENSE or (
-        search is NeighbourSearch.AUTO and p.shape[0] <= _DENSE_MAX_USVS
-    )
-    if use_dense:
-        return _dense_usv_pairs(p, radius_m)
     return cKDTree(p).query_pairs(radius_m, output_type="ndarray").astype(np.intp, copy=False)
 
 
@@ -165,7 +150,8 @@ def obstacle_pairs_within(
         empty = np.zeros(0, dtype=np.intp)
         return empty, empty
     use_dense = search is NeighbourSearch.DENSE or (
-        search is NeighbourSearch.AUTO and m <= _DENSE_MAX_OBSTACLES
+        search is NeighbourSearch.AUTO
+        and (m <= _DENSE_MAX_OBSTACLES or p.shape[0] * m <= _DENSE_MAX_PAIRS)
     )
     if use_dense:
         diff = p[:, None, :] - obstacles[None, :, :]
@@ -213,9 +199,9 @@ def _obstacle_terms(p, obstacles, r_o, R_o, inside, clamp_margin_m, search, want
     )
 
 
-def _usv_terms(p, r_r, R_r, inside, clamp_margin_m, search, want_potential):
+def _usv_terms(p, r_r, R_r, inside, clamp_margin_m, want_potential):
     n = p.shape[0]
-    pairs = usv_pairs_within(p, R_r, search)
+    pairs = usv_pairs_within(p, R_r)
     i, j = pairs[:, 0], pairs[:, 1]
     diff = p[i] - p[j]
     d = np.hypot(diff[:, 0], diff[:, 1])
@@ -281,10 +267,9 @@ def usv_potential(
     *,
     inside: InsideSafeRadius,
     clamp_margin_m: float,
-    search: NeighbourSearch = NeighbourSearch.AUTO,
 ) -> float:
     """Inner-USV potential Phi_r, each unordered pair counted once (Eq. 12)."""
-    return float(_usv_terms(p, r_r, R_r, inside, clamp_margin_m, search, True).potential_terms.sum())
+    return float(_usv_terms(p, r_r, R_r, inside, clamp_margin_m, True).potential_terms.sum())
 
 
 def usv_field(
@@ -294,16 +279,16 @@ def usv_field(
     *,
     inside: InsideSafeRadius,
     clamp_margin_m: float,
-    search: NeighbourSearch = NeighbourSearch.AUTO,
 ) -> np.ndarray:
     """Inner-USV field phi_r = -dPhi_r/dp, shape (n, 2) (Eqs. 13-14)."""
-    return _usv_terms(p, r_r, R_r, inside, clamp_margin_m, search, False).field
+    return _usv_terms(p, r_r, R_r, inside, clamp_margin_m, False).field
 
 
 def dispersion_potential(p: np.ndarray) -> float:
     """Dispersion potential Phi_d = -sum_{i<j} d_ij^2 = -n sum_i |p_i - pbar|^2 (Eq. 15)."""
-    dev = p - p.mean(axis=0)
-    return -p.shape[0] * float(np.einsum("ij,ij->", dev, dev))
+    n = p.shape[0]
+    dev = p - p.sum(axis=0) / n
+    return -n * float(np.einsum("ij,ij->", dev, dev))
 
 
 def dispersion_field(p: np.ndarray) -> np.ndarray:
@@ -311,7 +296,8 @@ def dispersion_field(p: np.ndarray) -> np.ndarray:
 
     This is -d(Phi_d / 2)/dp: the print drops the factor 2 of the exact gradient.
     """
-    return p.shape[0] * (p - p.mean(axis=0))
+    n = p.shape[0]
+    return n * (p - p.sum(axis=0) / n)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -342,16 +328,16 @@ def combined_auxiliary_field(
     r_o: np.ndarray,
     R_o: np.ndarray,
     params: ControllerParams,
-    search: NeighbourSearch = NeighbourSearch.AUTO,
+    obstacle_search: NeighbourSearch = NeighbourSearch.AUTO,
 ) -> AuxiliaryField:
     """Total auxiliary field phi = k1 phi_o + k2 phi_r + k3 phi_d (Remark 1).
 
     Obstacle radii are per obstacle (shape (m,)); the inner-USV radii, gains and the
     d <= r treatment come from ``params``.
     """
-    kw = dict(inside=params.inside_safe_radius, clamp_margin_m=params.clamp_margin_m, search=search)
-    obs = _obstacle_terms(p, obstacles, r_o, R_o, want_potential=False, **kw)
-    usv = _usv_terms(p, params.usv_safe_radius_m, params.usv_avoid_radius_m, want_potential=False, **kw)
+    inside, margin = params.inside_safe_radius, params.clamp_margin_m
+    obs = _obstacle_terms(p, obstacles, r_o, R_o, inside, margin, obstacle_search, False)
+    usv = _usv_terms(p, params.usv_safe_radius_m, params.usv_avoid_radius_m, inside, margin, False)
     phi = params.k1 * obs.field + params.k2 * usv.field + params.k3 * dispersion_field(p)
     return AuxiliaryField(
         phi=phi,
@@ -368,7 +354,7 @@ def combined_potential(
     r_o: np.ndarray,
     R_o: np.ndarray,
     params: ControllerParams,
-    search: NeighbourSearch = NeighbourSearch.AUTO,
+    obstacle_search: NeighbourSearch = NeighbourSearch.AUTO,
 ) -> float:
     """Combined potential Phi = k1 Phi_o + k2 Phi_r + k3 Phi_d / 2 (Remark 1, Eq. 17).
 
@@ -376,7 +362,7 @@ def combined_potential(
     combined_auxiliary_field(...).phi is exactly -dPhi/dp and V1 = |e_h|^2/2 + Phi is
     the Lyapunov function of the printed law.
     """
-    kw = dict(inside=params.inside_safe_radius, clamp_margin_m=params.clamp_margin_m, search=search)
-    phi_o = obstacle_potential(p, obstacles, r_o, R_o, **kw)
+    kw = dict(inside=params.inside_safe_radius, clamp_margin_m=params.clamp_margin_m)
+    phi_o = obstacle_potential(p, obstacles, r_o, R_o, search=obstacle_search, **kw)
     phi_r = usv_potential(p, params.usv_safe_radius_m, params.usv_avoid_radius_m, **kw)
     return params.k1 * phi_o + params.k2 * phi_r + params.k3 * 0.5 * dispersion_potential(p)

@@ -119,7 +119,16 @@ class ControlOutput:
     obstacle_pairs_inside_safe: int
 
 
-def _check_inputs(eta, nu, obstacle_positions, r_o, R_o, hull, params, filter_state, dt):
+def _check_inputs(eta, nu, command, obstacle_positions, r_o, R_o, hull, params, filter_state, dt):
+    # Ten positional parameters: a swapped argument must fail here, not deep in the law.
+    for name, value, kind in (
+        ("command", command, TaskCommand),
+        ("hull", hull, HullModel),
+        ("params", params, ControllerParams),
+        ("filter_state", filter_state, FilterState),
+    ):
+        if not isinstance(value, kind):
+            raise TypeError(f"{name} must be a {kind.__name__}, got {type(value).__name__}")
     n = eta.shape[0] if eta.ndim == 2 else -1
     if eta.shape != (n, 3) or n < 2:
         raise ValueError(f"eta must have shape (n, 3) with n >= 2, got {eta.shape}")
@@ -199,7 +208,7 @@ def control_step(
     obstacles = np.asarray(obstacle_positions, dtype=float).reshape(-1, 2)
     r_o = np.asarray(obstacle_safe_radius_m, dtype=float).reshape(-1)
     R_o = np.asarray(obstacle_avoid_radius_m, dtype=float).reshape(-1)
-    _check_inputs(eta, nu, obstacles, r_o, R_o, hull, params, filter_state, dt)
+    _check_inputs(eta, nu, command, obstacles, r_o, R_o, hull, params, filter_state, dt)
 
     p, psi, r = eta[:, :2], eta[:, 2], nu[:, 2]
     X_s = swarm_task_state(p)

@@ -43,7 +43,7 @@ def swarm_task_state(p: np.ndarray) -> np.ndarray:
         Centre [m, m] and sigma = (1/n^2) sum_i |p_i - pbar|^2 [m^2].
     """
     n = p.shape[0]
-    pbar = p.mean(axis=0)
+    pbar = p.sum(axis=0) / n
     dev = p - pbar
     sigma = np.einsum("ij,ij->", dev, dev) / n**2
     return np.array([pbar[0], pbar[1], sigma])
@@ -60,7 +60,7 @@ def task_jacobian(p: np.ndarray) -> np.ndarray:
     For reference and tests; the control law uses :func:`apply_task_jacobian_transpose`.
     """
     n = p.shape[0]
-    dev = p - p.mean(axis=0)
+    dev = p - p.sum(axis=0) / n
     J = np.zeros((3, n, 3))
     J[0, :, 0] = 1.0 / n
     J[1, :, 1] = 1.0 / n
@@ -70,10 +70,10 @@ def task_jacobian(p: np.ndarray) -> np.ndarray:
 
 def _sigma_or_raise(dev: np.ndarray) -> float:
     n = dev.shape[0]
-    sigma = np.einsum("ij,ij->", dev, dev) / n**2
+    sigma = float(np.einsum("ij,ij->", dev, dev)) / n**2
     if not sigma > 0.0:
         raise SwarmCollapsedError(
-            f"swarm spread sigma = {sigma!r} m^2: all USVs at one point, J_s^+ is undefined"
+            f"swarm spread sigma = {sigma:g} m^2: all USVs at one point, J_s^+ is undefined"
         )
     return sigma
 
@@ -87,14 +87,14 @@ def task_jacobian_pinv(p: np.ndarray) -> np.ndarray:
         If sigma = 0.
     """
     n = p.shape[0]
-    sigma = _sigma_or_raise(p - p.mean(axis=0))
+    sigma = _sigma_or_raise(p - p.sum(axis=0) / n)
     return task_jacobian(p).T * np.array([n, n, n**2 / (4.0 * sigma)])
 
 
 def apply_task_jacobian_transpose(p: np.ndarray, w: np.ndarray) -> np.ndarray:
     """J_s^T w for a 3-vector w, as per-USV rows (x, y, psi), shape (n, 3) (Eq. 8)."""
     n = p.shape[0]
-    dev = p - p.mean(axis=0)
+    dev = p - p.sum(axis=0) / n
     out = np.zeros((n, 3))
     out[:, :2] = w[:2] / n + (2.0 * w[2] / n**2) * dev
     return out
@@ -112,7 +112,7 @@ def apply_task_jacobian_pinv(p: np.ndarray, w: np.ndarray) -> np.ndarray:
         If sigma = 0.
     """
     n = p.shape[0]
-    dev = p - p.mean(axis=0)
+    dev = p - p.sum(axis=0) / n
     sigma = _sigma_or_raise(dev)
     out = np.zeros((n, 3))
     out[:, :2] = w[:2] + (w[2] / (2.0 * sigma)) * dev

@@ -130,14 +130,14 @@ class FmuPlant(Plant):
 
     def _resolve_value_references(self, variables) -> dict[str, int]:
         itf = self.interface
-        wanted = {itf.tau_u: "input", itf.tau_r: "input"}
+        wanted = [(itf.tau_u, "input"), (itf.tau_r, "input")]
         if itf.tau_v is not None:
-            wanted[itf.tau_v] = "input"
-        wanted.update({name: "output" for name in itf.state})
-        wanted.update({name: "parameter" for name in itf.initial_state})
-        wanted.update({name: "parameter" for name in itf.parameters.values()})
+            wanted.append((itf.tau_v, "input"))
+        wanted += [(name, "output") for name in itf.state]
+        wanted += [(name, "parameter") for name in itf.initial_state]
+        wanted += [(name, "parameter") for name in itf.parameters.values()]
         problems = []
-        for name, causality in wanted.items():
+        for name, causality in wanted:
             var = variables.get(name)
             if var is None:
                 problems.append(f"variable {name!r} is missing")
@@ -147,7 +147,7 @@ class FmuPlant(Plant):
                 problems.append(f"variable {name!r} is of type {var.type}, expected Real")
         if problems:
             raise PlantError(f"{self.fmu_path} does not match the hull interface: " + "; ".join(problems))
-        return {name: variables[name].valueReference for name in wanted}
+        return {name: variables[name].valueReference for name, _ in wanted}
 
     def _build_buffers(self):
         itf = self.interface
@@ -160,16 +160,21 @@ class FmuPlant(Plant):
         self._in_view = np.frombuffer(self._in_buf, dtype=np.float64).reshape(k, 2)
         self._out_view = np.frombuffer(self._out_buf, dtype=np.float64).reshape(k, 6)
         size = ctypes.sizeof(ctypes.c_double)
+        double_ptr = ctypes.POINTER(ctypes.c_double)
+
+        def at(buf, offset):
+            return ctypes.cast(ctypes.addressof(buf) + offset * size, double_ptr)
+
         self._calls = []
         for i, slave in enumerate(self._slaves):
             fns = slave._functions
             self._calls.append((
                 slave.component,
                 fns["fmi2SetReal"],
-                ctypes.byref(self._in_buf, 2 * i * size),
+                at(self._in_buf, 2 * i),
                 fns["fmi2DoStep"],
                 fns["fmi2GetReal"],
-                ctypes.byref(self._out_buf, 6 * i * size),
+                at(self._out_buf, 6 * i),
             ))
 
     def _check(self, index: int, function: str, status: int):

@@ -82,12 +82,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     from plants import PlantError
+    from usv_swarm.plots import ResultsFolderError
     from usv_swarm.scenario import ScenarioError
 
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except ScenarioError as exc:
+    except (ScenarioError, ResultsFolderError) as exc:
         print(f"usv-swarm: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except PlantError as exc:

@@ -9,7 +9,7 @@ import numpy as np
 
 from plants import FmuPlant, Plant
 from usv_swarm.loop import SwarmController
-from usv_swarm.results import ResultsWriter
+from usv_swarm.results import MetricsOnly, ResultsWriter
 from usv_swarm.scenario import Scenario, scenario_to_dict
 
 
@@ -20,9 +20,11 @@ def make_plant(scenario: Scenario, usv_ids=None) -> FmuPlant:
                     parameter_values=scenario.hull.parameters)
 
 
-def run_inprocess(scenario: Scenario, out_dir: str | Path, *, progress: bool = True,
+def run_inprocess(scenario: Scenario, out_dir: str | Path | None, *, progress: bool = True,
                   plant: Plant | None = None) -> dict:
     """Run `scenario` in this process, write its results folder, return the metrics document.
+
+    With `out_dir` None nothing is written: only the metrics are computed.
 
     Step k: read the plant state at t_k, compute tau from it, record, then hold
     tau over [t_k, t_k+1). The final state t_N is recorded with the control it would get.
@@ -38,8 +40,10 @@ def run_inprocess(scenario: Scenario, out_dir: str | Path, *, progress: bool = T
         controller = SwarmController(scenario.controller, plant.hull_parameters(), dt)
         obstacle_ids = [ob.id for ob in scenario.obstacles]
         started = time.perf_counter()
-        with ResultsWriter(out_dir, scenario_to_dict(scenario),
-                           scenario.controller.usv_safe_radius_m) as writer:
+        r_r = scenario.controller.usv_safe_radius_m
+        recorder = (MetricsOnly(r_r) if out_dir is None
+                    else ResultsWriter(out_dir, scenario_to_dict(scenario), r_r))
+        with recorder as writer:
             bar = tqdm(total=n_steps, unit="step", disable=not progress, desc=scenario.run.name,
                        mininterval=0.5)
             for k in range(n_steps + 1):

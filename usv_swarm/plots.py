@@ -11,6 +11,10 @@ from pathlib import Path
 import numpy as np
 
 
+class ResultsFolderError(ValueError):
+    """A folder that does not hold a run's results."""
+
+
 def _read_csv(path: Path) -> np.ndarray:
     data = np.genfromtxt(path, delimiter=",", names=True)
     return np.atleast_1d(data)
@@ -25,6 +29,10 @@ def plot_results(results_dir: str | Path) -> list[Path]:
     from matplotlib.patches import Circle
 
     results_dir = Path(results_dir)
+    missing = [name for name in ("scenario.toml", "trajectory.csv", "task_errors.csv", "obstacles.csv")
+               if not (results_dir / name).is_file()]
+    if missing:
+        raise ResultsFolderError(f"{results_dir}: not a results folder (missing {', '.join(missing)})")
     scenario = tomllib.loads((results_dir / "scenario.toml").read_text(encoding="utf-8"))
     traj = _read_csv(results_dir / "trajectory.csv")
     errs = _read_csv(results_dir / "task_errors.csv")

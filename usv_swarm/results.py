@@ -115,6 +115,30 @@ class RunMetrics:
         }
 
 
+class MetricsOnly:
+    """The `ResultsWriter` interface without files: for studies that run many scenarios."""
+
+    def __init__(self, usv_safe_radius_m: float):
+        self.metrics = RunMetrics(usv_safe_radius_m=usv_safe_radius_m)
+        self._started = time.perf_counter()
+
+    def record(self, t, usv_ids, states, tau, psi_err, obstacle_ids, obstacle_positions,
+               obstacle_safe_radius_m, obstacle_avoid_radius_m, e_h, target, saturated_u, saturated_r):
+        self.metrics.add(t, states[:, :2], obstacle_positions, obstacle_safe_radius_m, e_h, target,
+                         saturated_u, saturated_r)
+
+    def finish(self, **extra) -> dict:
+        self.metrics.extra.update(extra)
+        return {"complete": True, "wall_time_s": time.perf_counter() - self._started,
+                **self.metrics.as_dict()}
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return None
+
+
 class ResultsWriter:
     """Streams one run's results into `out_dir`; use as a context manager.
 

@@ -1,0 +1,104 @@
+"""Controller time per step for swarms of several sizes.
+
+    python bench/bench_controller.py            # control_step, 6 / 100 / 1000 USVs
+    python bench/bench_controller.py --pairs    # dense vs tree USV-obstacle search
+
+Swarms are drawn uniformly at the density of one USV per 420 m^2 (about three
+neighbours within R_r = 20 m each), with 5 obstacles, all at rest headings random;
+the hull is the paper's 13 m USV. The figure is the median over repeated calls of one
+step, measured after a warm-up (the filter's matrix exponential is cached by then).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+
+from controller import (
+    ControllerParams,
+    HullModel,
+    NeighbourSearch,
+    TaskCommand,
+    control_step,
+    initial_filter_state,
+    obstacle_pairs_within,
+    usv_pairs_within,
+)
+
+PAPER_HULL = dict(m11=120e3, m22=177.9e3, m33=636e5, du=215e2, dv=147e3, dr=802e4)
+AREA_PER_USV_M2 = 420.0
+
+
+def _swarm(n: int, m: int, rng: np.random.Generator):
+    side = np.sqrt(n * AREA_PER_USV_M2)
+    eta = np.column_stack((rng.uniform(0, side, (n, 2)), rng.uniform(-np.pi, np.pi, n)))
+    nu = np.column_stack((rng.normal(0, 2, n), rng.normal(0, 0.5, n), rng.normal(0, 0.05, n)))
+    obstacles = rng.uniform(0, side, (m, 2))
+    return eta, nu, obstacles, side
+
+
+def _median_us(fn, repeats: int) -> float:
+    fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return 1e6 * statistics.median(times)
+
+
+def bench_control_step(sizes: list[int], m: int, repeats: int, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    params = ControllerParams()
+    print(f"control_step, {m} obstacles, median of {repeats} calls")
+    print(f"{'n':>6} {'us/step':>10} {'us/USV':>8} {'pairs<R_r':>10}")
+    for n in sizes:
+        eta, nu, obstacles, side = _swarm(n, m, rng)
+        hull = HullModel.uniform(n, **PAPER_HULL)
+        command = TaskCommand(X_h=np.array([side / 2, side / 2, 80.0]), X_h_dot=np.array([3.0, 4.0, 0.0]))
+        r_o = np.full(m, params.obstacle_safe_radius_m)
+        R_o = np.full(m, params.obstacle_avoid_radius_m)
+        state = initial_filter_state(eta)
+
+        def step():
+            return control_step(eta, nu, command, obstacles, r_o, R_o, hull, params, state, 0.01)
+
+        us = _median_us(step, repeats)
+        pairs = len(usv_pairs_within(eta[:, :2], params.usv_avoid_radius_m))
+        print(f"{n:>6} {us:>10.1f} {us / n:>8.2f} {pairs:>10}")
+
+
+def bench_obstacle_search(repeats: int, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    print(f"USV-obstacle pair search, median of {repeats} calls [us]")
+    print(f"{'n':>6} {'m':>5} {'dense':>8} {'tree':>8} {'auto':>8}")
+    for n in (6, 100, 1000):
+        for m in (1, 5, 8, 20, 64, 200):
+            eta, _, obstacles, _ = _swarm(n, m, rng)
+            p, R = eta[:, :2], np.full(m, 50.0)
+            row = [
+                _median_us(lambda s=s: obstacle_pairs_within(p, obstacles, R, s), repeats)
+                for s in (NeighbourSearch.DENSE, NeighbourSearch.TREE, NeighbourSearch.AUTO)
+            ]
+            print(f"{n:>6} {m:>5} " + " ".join(f"{t:>8.1f}" for t in row))
+
+
+def main(sizes: list[int], obstacles: int, repeats: int, seed: int, pairs: bool) -> None:
+    if pairs:
+        bench_obstacle_search(repeats, seed)
+    else:
+        bench_control_step(sizes, obstacles, repeats, seed)
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sizes", type=int, nargs="+", default=[6, 100, 1000])
+    parser.add_argument("--obstacles", type=int, default=5)
+    parser.add_argument("--repeats", type=int, default=300)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--pairs", action="store_true", help="time the USV-obstacle pair search instead")
+    args = parser.parse_args()
+    main(args.sizes, args.obstacles, args.repeats, args.seed, args.pairs)

@@ -1,0 +1,429 @@
+"""One MAVLink 2 link to one vehicle, behaving as a well-mannered ground station.
+
+Threads and call order. `MavlinkLink.open` -> `start` (receiving thread) -> any of
+`wait_heartbeat`, `send`, `set_mode`, `arm`, ... -> `close`. A `HeartbeatPump`
+thread sends the 1 Hz HEARTBEATs of every link, so neither the setpoint stream nor
+a command waiting for its ACK can delay them. `send` may be called from any thread;
+each frame is sent and logged under the link's lock, which is held for one frame only.
+Commands (`command_long`, `set_mode`, `arm`) block until acknowledged and confirmed;
+`submit` runs them on the link's own worker thread instead.
+
+Every wait that can time out raises a named exception (`HeartbeatTimeout`,
+`CommandTimeout`, `NotConfirmed`); none returns None.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Callable, Iterable, Sequence
+
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from bridge.clock import Clock, PeriodicTimer, wall_clock_us
+from bridge.config import LinkConfig
+from bridge.params import RoverMode, VesselState
+from bridge.signing import SignatureGuard, SigningCounts
+from bridge.telemetry import mode_name, state_from_telemetry
+from bridge.tlog import TlogWriter
+
+logger = logging.getLogger(__name__)
+
+HEARTBEAT_PERIOD_S = 1.0
+#: How long the receiving thread waits for data before checking whether to stop [s].
+_RECEIVE_POLL_S = 0.1
+_RESULT_NAMES = {entry: value.name.removeprefix("MAV_RESULT_")
+                 for entry, value in mavlink2.enums["MAV_RESULT"].items()}
+_STATUSTEXT_LOG_LEVELS = {
+    mavlink2.MAV_SEVERITY_EMERGENCY: logging.CRITICAL, mavlink2.MAV_SEVERITY_ALERT: logging.CRITICAL,
+    mavlink2.MAV_SEVERITY_CRITICAL: logging.CRITICAL, mavlink2.MAV_SEVERITY_ERROR: logging.ERROR,
+    mavlink2.MAV_SEVERITY_WARNING: logging.WARNING, mavlink2.MAV_SEVERITY_NOTICE: logging.INFO,
+    mavlink2.MAV_SEVERITY_INFO: logging.INFO, mavlink2.MAV_SEVERITY_DEBUG: logging.DEBUG,
+}
+
+
+def command_name(command: int) -> str:
+    entry = mavlink2.enums["MAV_CMD"].get(command)
+    return entry.name if entry else f"command {command}"
+
+
+def result_name(result: int) -> str:
+    return _RESULT_NAMES.get(result, f"result {result}")
+
+
+class LinkError(RuntimeError):
+    """A link failed; the message names its URL."""
+
+
+class LinkOpenError(LinkError):
+    """The connection URL could not be opened."""
+
+
+class HeartbeatTimeout(LinkError, TimeoutError):
+    """No HEARTBEAT from the vehicle in time."""
+
+
+class CommandTimeout(LinkError, TimeoutError):
+    """No COMMAND_ACK after every attempt."""
+
+
+class CommandRefused(LinkError):
+    """The vehicle answered a command with a result other than ACCEPTED."""
+
+    def __init__(self, message: str, *, command: int, result: int):
+        super().__init__(message)
+        self.command = command
+        self.result = result
+        self.result_name = result_name(result)
+
+
+class NotConfirmed(LinkError, TimeoutError):
+    """The vehicle accepted a command, but its HEARTBEAT does not show the result."""
+
+
+@dataclass(frozen=True)
+class VehicleHeartbeat:
+    """The vehicle's latest HEARTBEAT; `count` numbers them from 1 as they arrive."""
+
+    custom_mode: int
+    base_mode: int
+    system_status: int
+    received_s: float
+    count: int
+
+    @property
+    def armed(self) -> bool:
+        return bool(self.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)
+
+
+@dataclass(frozen=True)
+class StatusText:
+    received_s: float
+    severity: int
+    text: str
+
+
+@dataclass(frozen=True)
+class Telemetry:
+    """The vehicle's state from its latest LOCAL_POSITION_NED and ATTITUDE; `received_s` of the older."""
+
+    state: VesselState
+    received_s: float
+
+
+def open_connection(link: LinkConfig):
+    """A pymavlink connection for `link.url` that speaks MAVLink 2 with the ardupilotmega dialect."""
+    url = link.connection
+    try:
+        conn = mavutil.mavlink_connection(url.mavutil_device, baud=url.baud, source_system=link.own_system,
+                                          source_component=link.own_component, retries=1)
+    except ModuleNotFoundError as exc:
+        raise LinkOpenError(f"cannot open {link.url}: {exc.name} is not installed "
+                            f"(serial links need pyserial)") from None
+    except (OSError, ValueError) as exc:
+        raise LinkOpenError(f"cannot open {link.url}: {exc}") from None
+    # mavutil starts in whichever protocol its process-wide dialect says and switches on
+    # the first frame it sees, replacing its MAVLink object (and any signing set on it);
+    # a MAVLink 2 object from the start, with the switch disabled, avoids both.
+    conn.mav = mavlink2.MAVLink(conn, srcSystem=link.own_system, srcComponent=link.own_component)
+    conn.mav.robust_parsing = True
+    conn.WIRE_PROTOCOL_VERSION = "2.0"
+    conn.first_byte = False
+    return conn
+
+
+class MavlinkLink:
+    """One vehicle's link: sends (and logs) frames, receives its HEARTBEAT, acks, telemetry and STATUSTEXT."""
+
+    def __init__(self, conn, config: LinkConfig, *, clock: Clock, tlog: TlogWriter | None = None,
+                 signing: SignatureGuard | None = None, on_statustext: Callable[[int, StatusText], None] | None = None,
+                 wall_clock: Callable[[], int] = wall_clock_us):
+        self.config = config
+        self.url = config.url
+        self.usv = config.usv
+        self._conn = conn
+        self._clock = clock
+        self._tlog = tlog
+        self._signing = signing
+        self._on_statustext = on_statustext
+        self._wall_clock = wall_clock
+        self._start_s = clock.now_s()
+        self._lock = threading.Lock()
+        self._heartbeat_changed = threading.Condition()
+        self._heartbeat: VehicleHeartbeat | None = None
+        self._acks: queue.Queue[tuple[mavlink2.MAVLink_command_ack_message, int]] = queue.Queue()
+        self._command_lock = threading.Lock()
+        self._local_position: tuple[mavlink2.MAVLink_local_position_ned_message, float] | None = None
+        self._attitude: tuple[mavlink2.MAVLink_attitude_message, float] | None = None
+        self.statustexts: list[StatusText] = []
+        self.bad_frames = 0
+        self.lost: str | None = None
+        self._closing = threading.Event()
+        self._receiver = threading.Thread(target=self._receive_loop, name=f"usv{self.usv}-receive", daemon=True)
+        self._commands = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"usv{self.usv}-commands")
+        if signing is not None:
+            signing.install(conn.mav)
+        if isinstance(conn, mavutil.mavtcp):
+            # mavtcp prints and retries on EOF or reset, forever in a receive loop; record it once instead.
+            conn.handle_eof = conn.handle_disconnect = self._on_connection_lost
+
+    @classmethod
+    def open(cls, config: LinkConfig, *, clock: Clock, tlog: TlogWriter | None = None,
+             signing_key: bytes | None = None,
+             on_statustext: Callable[[int, StatusText], None] | None = None,
+             wall_clock: Callable[[], int] = wall_clock_us) -> MavlinkLink:
+        """Open `config.url` and start receiving; raise `LinkOpenError` when the URL cannot be opened."""
+        link = cls(open_connection(config), config, clock=clock, tlog=tlog,
+                   signing=SignatureGuard(signing_key) if signing_key is not None else None,
+                   on_statustext=on_statustext, wall_clock=wall_clock)
+        link.start()
+        return link
+
+    # -- sending -----------------------------------------------------------------------------
+
+    def start(self) -> None:
+        self._receiver.start()
+
+    def time_boot_ms(self) -> int:
+        """Milliseconds since the link opened, the bridge's "time since boot" in setpoints."""
+        return int((self._clock.now_s() - self._start_s) * 1000) & 0xFFFFFFFF
+
+    def send(self, msg: mavlink2.MAVLink_message) -> None:
+        """Sign (if signing), send and log one message."""
+        with self._lock:
+            self._conn.mav.send(msg)
+            if self._tlog is not None:
+                self._tlog.write(self._wall_clock(), msg.get_msgbuf())
+
+    def send_heartbeat(self) -> None:
+        self.send(mavlink2.MAVLink_heartbeat_message(
+            type=mavlink2.MAV_TYPE_GCS, autopilot=mavlink2.MAV_AUTOPILOT_INVALID, base_mode=0,
+            custom_mode=0, system_status=mavlink2.MAV_STATE_ACTIVE, mavlink_version=3))
+        if self._tlog is not None:
+            self._tlog.flush()
+
+    # -- receiving ---------------------------------------------------------------------------
+
+    def _on_connection_lost(self) -> None:
+        if self.lost is None:
+            self.lost = f"{self.url}: connection closed by the vehicle"
+            logger.error("USV %d: %s", self.usv, self.lost)
+
+    def _receive_loop(self) -> None:
+        while not self._closing.is_set() and self.lost is None:
+            if not self._conn.select(_RECEIVE_POLL_S):
+                continue
+            while not self._closing.is_set():
+                try:
+                    with self._lock:
+                        msg = self._conn.recv_msg()
+                except OSError as exc:
+                    self._on_connection_lost()
+                    logger.error("USV %d: receiving on %s failed: %s", self.usv, self.url, exc)
+                    return
+                if msg is None:
+                    break
+                self._dispatch(msg)
+
+    def _dispatch(self, msg: mavlink2.MAVLink_message) -> None:
+        msg_type = msg.get_type()
+        if msg_type == "BAD_DATA":
+            self.bad_frames += 1
+            return
+        now_s = self._clock.now_s()
+        if self._tlog is not None:
+            self._tlog.write(self._wall_clock(), msg.get_msgbuf())
+        if msg.get_srcSystem() != self.config.target_system:
+            return
+        from_autopilot = msg.get_srcComponent() == self.config.target_component
+        if msg_type == "HEARTBEAT" and from_autopilot:
+            with self._heartbeat_changed:
+                count = self._heartbeat.count + 1 if self._heartbeat else 1
+                self._heartbeat = VehicleHeartbeat(msg.custom_mode, msg.base_mode, msg.system_status, now_s,
+                                                   count)
+                self._heartbeat_changed.notify_all()
+        elif msg_type == "COMMAND_ACK" and msg.target_system in (0, self.config.own_system):
+            self._acks.put((msg, self._heartbeat.count if self._heartbeat else 0))
+        elif msg_type == "STATUSTEXT":
+            status = StatusText(now_s, msg.severity, msg.text)
+            self.statustexts.append(status)
+            logger.log(_STATUSTEXT_LOG_LEVELS.get(msg.severity, logging.INFO), "USV %d says: %s",
+                       self.usv, msg.text)
+            if self._on_statustext is not None:
+                self._on_statustext(self.usv, status)
+        elif msg_type == "LOCAL_POSITION_NED" and from_autopilot:
+            self._local_position = (msg, now_s)
+        elif msg_type == "ATTITUDE" and from_autopilot:
+            self._attitude = (msg, now_s)
+
+    @property
+    def heartbeat(self) -> VehicleHeartbeat | None:
+        """The vehicle's latest HEARTBEAT, None before the first."""
+        return self._heartbeat
+
+    @property
+    def signing_counts(self) -> SigningCounts | None:
+        return self._signing.counts if self._signing is not None else None
+
+    def telemetry(self) -> Telemetry | None:
+        """The vehicle's state from its latest telemetry, None before both messages have arrived."""
+        local_position, attitude = self._local_position, self._attitude
+        if local_position is None or attitude is None:
+            return None
+        return Telemetry(state_from_telemetry(local_position[0], attitude[0]),
+                         min(local_position[1], attitude[1]))
+
+    def _await_heartbeat(self, predicate: Callable[[VehicleHeartbeat], bool], *, newer_than: int,
+                         timeout_s: float, error: Callable[[VehicleHeartbeat | None], Exception]
+                         ) -> VehicleHeartbeat:
+        def satisfied() -> bool:
+            heartbeat = self._heartbeat
+            return heartbeat is not None and heartbeat.count > newer_than and predicate(heartbeat)
+
+        with self._heartbeat_changed:
+            if not self._heartbeat_changed.wait_for(satisfied, timeout=timeout_s):
+                raise error(self._heartbeat)
+            return self._heartbeat
+
+    def wait_heartbeat(self, timeout_s: float) -> VehicleHeartbeat:
+        """The vehicle's first HEARTBEAT; `HeartbeatTimeout` naming the URL if none comes in `timeout_s`."""
+        return self._await_heartbeat(
+            lambda heartbeat: True, newer_than=0, timeout_s=timeout_s,
+            error=lambda _: HeartbeatTimeout(
+                f"{self.url}: no HEARTBEAT from system {self.config.target_system} component "
+                f"{self.config.target_component} within {timeout_s:g} s (USV {self.usv})"))
+
+    # -- commands ----------------------------------------------------------------------------
+
+    def submit(self, fn: Callable, *args, **kwargs) -> Future:
+        """Run `fn(*args, **kwargs)` on this link's command thread, one command after the other."""
+        return self._commands.submit(fn, *args, **kwargs)
+
+    def command_long(self, command: int, params: Sequence[float], *, ack_timeout_s: float,
+                     attempts: int) -> int:
+        """Send COMMAND_LONG until its COMMAND_ACK, `confirmation` counting the attempts from 0.
+
+        Returns how many vehicle HEARTBEATs had arrived when the ACCEPTED ack did, so a
+        caller can look for the result in the ones after. Raises `CommandRefused` (any
+        result but ACCEPTED or IN_PROGRESS, by name) or `CommandTimeout`.
+        """
+        name = command_name(command)
+        padded = tuple(params) + (0.0,) * (7 - len(params))
+        with self._command_lock:
+            self._drain_acks()
+            for confirmation in range(attempts):
+                self.send(mavlink2.MAVLink_command_long_message(
+                    self.config.target_system, self.config.target_component, command, confirmation, *padded))
+                try:
+                    ack, heartbeats_at_ack = self._await_ack(command, ack_timeout_s)
+                except queue.Empty:
+                    logger.info("USV %d: no ack for %s (attempt %d of %d)", self.usv, name, confirmation + 1,
+                                attempts)
+                    continue
+                if ack.result != mavlink2.MAV_RESULT_ACCEPTED:
+                    raise CommandRefused(f"{self.url}: vehicle {self.config.target_system} refused {name}: "
+                                         f"{result_name(ack.result)}", command=command, result=ack.result)
+                return heartbeats_at_ack
+        raise CommandTimeout(f"{self.url}: no COMMAND_ACK for {name} from vehicle {self.config.target_system} "
+                             f"after {attempts} attempts {ack_timeout_s:g} s apart")
+
+    def _drain_acks(self) -> None:
+        while True:
+            try:
+                self._acks.get_nowait()
+            except queue.Empty:
+                return
+
+    def _await_ack(self, command: int, timeout_s: float) -> tuple[mavlink2.MAVLink_command_ack_message, int]:
+        """The next final ack of `command`; IN_PROGRESS restarts the wait. Raises queue.Empty on timeout.
+
+        A round trip is waited for in real time, whatever clock drives the periodic sends.
+        """
+        deadline_s = time.monotonic() + timeout_s
+        while True:
+            ack, heartbeats = self._acks.get(timeout=max(0.0, deadline_s - time.monotonic()))
+            if ack.command != command:
+                continue
+            if ack.result == mavlink2.MAV_RESULT_IN_PROGRESS:
+                deadline_s = time.monotonic() + timeout_s
+                continue
+            return ack, heartbeats
+
+    def set_mode(self, mode: RoverMode | int, *, ack_timeout_s: float, attempts: int,
+                 confirm_timeout_s: float) -> VehicleHeartbeat:
+        """Request Rover mode `mode` (MAV_CMD_DO_SET_MODE) and return the HEARTBEAT that shows it."""
+        heartbeats_at_ack = self.command_long(
+            mavlink2.MAV_CMD_DO_SET_MODE, (mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, int(mode)),
+            ack_timeout_s=ack_timeout_s, attempts=attempts)
+        return self._await_heartbeat(
+            lambda heartbeat: heartbeat.custom_mode == mode, newer_than=heartbeats_at_ack,
+            timeout_s=confirm_timeout_s,
+            error=lambda last: NotConfirmed(
+                f"{self.url}: vehicle {self.config.target_system} accepted {mode_name(mode)} but its HEARTBEAT "
+                f"shows {mode_name(last.custom_mode) if last else 'nothing'} after {confirm_timeout_s:g} s"))
+
+    def arm(self, *, ack_timeout_s: float, attempts: int, confirm_timeout_s: float) -> VehicleHeartbeat:
+        """Arm (MAV_CMD_COMPONENT_ARM_DISARM) and return the HEARTBEAT that shows it armed."""
+        heartbeats_at_ack = self.command_long(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,),
+                                              ack_timeout_s=ack_timeout_s, attempts=attempts)
+        return self._await_heartbeat(
+            lambda heartbeat: heartbeat.armed, newer_than=heartbeats_at_ack, timeout_s=confirm_timeout_s,
+            error=lambda _: NotConfirmed(
+                f"{self.url}: vehicle {self.config.target_system} accepted arming but its HEARTBEAT "
+                f"shows it disarmed after {confirm_timeout_s:g} s"))
+
+    def request_telemetry(self, rate_hz: float, *, ack_timeout_s: float, attempts: int) -> None:
+        """Ask for LOCAL_POSITION_NED and ATTITUDE at `rate_hz` (MAV_CMD_SET_MESSAGE_INTERVAL)."""
+        for message_id in (mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink2.MAVLINK_MSG_ID_ATTITUDE):
+            self.command_long(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, (message_id, 1e6 / rate_hz),
+                              ack_timeout_s=ack_timeout_s, attempts=attempts)
+
+    def close(self) -> None:
+        """Stop the threads and close the connection (the log is the caller's)."""
+        self._closing.set()
+        self._commands.shutdown(wait=True, cancel_futures=True)
+        if self._receiver.is_alive():
+            self._receiver.join()
+        self._conn.close()
+
+
+class HeartbeatPump:
+    """Sends a HEARTBEAT on every link at 1 Hz from its own thread.
+
+    `pump(now_s)` does one round and returns when the next is due; the thread only
+    calls it, so the schedule can be driven by hand with any clock.
+    """
+
+    def __init__(self, links: Iterable[MavlinkLink], clock: Clock, period_s: float = HEARTBEAT_PERIOD_S):
+        self._links = tuple(links)
+        self._clock = clock
+        self._timer = PeriodicTimer(period_s, clock.now_s())
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="heartbeats", daemon=True)
+
+    def pump(self, now_s: float) -> float:
+        if self._timer.poll(now_s):
+            for link in self._links:
+                if link.lost is None:
+                    link.send_heartbeat()
+        return self._timer.next_due_s
+
+    def _run(self) -> None:
+        while True:
+            next_due_s = self.pump(self._clock.now_s())
+            if self._stop.wait(max(0.0, next_due_s - self._clock.now_s())):
+                return
+
+    def start(self) -> HeartbeatPump:
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join()

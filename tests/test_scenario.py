@@ -1,0 +1,113 @@
+"""Scenario files: the paper's scenarios load; every kind of bad value is named, all at once."""
+
+import subprocess
+import sys
+
+import pytest
+
+from conftest import PROJECT_ROOT, SCENARIOS
+from usv_swarm.scenario import ScenarioError, load_scenario, scenario_to_dict
+
+MINIMAL = """
+[run]
+step_s = 0.01
+duration_s = 2.0
+
+[operator]
+sigma_m2 = 80.0
+target = [[0.0, 0.0, 0.0], [2.0, 10.0, 0.0]]
+
+[[usv]]
+id = 1
+x = 0.0
+y = 20.0
+
+[[usv]]
+id = 2
+x = 0.0
+y = -20.0
+
+[[obstacle]]
+id = 1
+x = 200.0
+y = 0.0
+"""
+
+
+def write(tmp_path, text, name="s.toml"):
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+@pytest.mark.parametrize("path", sorted(SCENARIOS.glob("*.toml")), ids=lambda p: p.name)
+def test_shipped_scenarios_load(path):
+    s = load_scenario(path)
+    assert len(s.usvs) >= 2 and s.run.n_steps > 0
+
+
+def test_minimal_scenario_defaults_and_track_interpolation(tmp_path):
+    s = load_scenario(write(tmp_path, MINIMAL))
+    assert s.run.n_steps == 200
+    assert s.controller.obstacle_safe_radius_m == s.obstacles[0].radius_safe_m
+    X_h, X_h_dot = s.command(1.0)
+    assert X_h.tolist() == [5.0, 0.0, 80.0]
+    assert X_h_dot.tolist() == [5.0, 0.0, 0.0]
+    assert s.command(3.0)[1].tolist() == [0.0, 0.0, 0.0]  # the target holds still after its last point
+
+
+def test_resolved_scenario_round_trips(tmp_path):
+    import tomli_w
+
+    s = load_scenario(write(tmp_path, MINIMAL))
+    again = load_scenario(write(tmp_path, tomli_w.dumps(scenario_to_dict(s)), "resolved.toml"))
+    assert scenario_to_dict(again) == scenario_to_dict(s)
+
+
+@pytest.mark.parametrize("edit, fragments", [
+    (lambda t: t.replace("sigma_m2 = 80.0", "sigma_m2 = -4.0"), ["operator.sigma_m2 = -4.0", "> 0"]),
+    (lambda t: t.replace("[2.0, 10.0, 0.0]", "[0.0, 10.0, 0.0]"),
+     ["operator.target[1][0] = 0.0", "must increase"]),
+    (lambda t: t.replace("step_s = 0.01", "step_s = 0.01\nstep_size = 0.1"), ["run.step_size", "unknown key"]),
+    (lambda t: t.replace("[operator]", "[controller]\nusv_safe_radius_m = 30.0\n\n[operator]"),
+     ["usv_safe_radius_m", "30"]),
+    (lambda t: t.replace("id = 2", "id = 1"), ["usv[1].id = 1", "duplicate"]),
+    (lambda t: t.replace("x = 200.0", "x = 5.0\nradius_safe_m = 30.0\nradius_avoid_m = 60.0"),
+     ["usv[0]", "inside its safe radius"]),
+    (lambda t: t.replace("duration_s = 2.0", "duration_s = nan"), ["run.duration_s = nan", "finite"]),
+    (lambda t: t.replace('y = 20.0', 'y = "north"'), ["usv[0].y = 'north'", "number"]),
+])
+def test_bad_values_are_named(tmp_path, edit, fragments):
+    path = write(tmp_path, edit(MINIMAL))
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(path)
+    text = str(info.value)
+    assert str(path) in text
+    for fragment in fragments:
+        assert fragment in text
+
+
+def test_every_problem_is_reported_at_once(tmp_path):
+    text = MINIMAL.replace("sigma_m2 = 80.0", "sigma_m2 = 0.0").replace("id = 2", "id = 1")
+    text = text.replace("duration_s = 2.0", "duration_s = 2.0\ncolour = 'red'")
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(write(tmp_path, text))
+    assert len(info.value.problems) == 3
+
+
+def test_cli_refuses_a_bad_scenario_before_running(tmp_path):
+    path = write(tmp_path, MINIMAL.replace("[2.0, 10.0, 0.0]", "[1.0e-3, 10.0, 0.0], [1.0e-3, 0.0, 0.0]"))
+    out = tmp_path / "out"
+    proc = subprocess.run([sys.executable, "-m", "usv_swarm", "run", str(path), "--mode", "inprocess",
+                           "--out", str(out)], capture_output=True, text=True, cwd=PROJECT_ROOT, timeout=120)
+    assert proc.returncode == 2
+    assert "operator.target[2][0] = 0.001" in proc.stderr and str(path) in proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert not out.exists()
+
+
+def test_missing_file_and_broken_toml(tmp_path):
+    with pytest.raises(ScenarioError, match="file not found"):
+        load_scenario(tmp_path / "nope.toml")
+    with pytest.raises(ScenarioError, match="not valid TOML"):
+        load_scenario(write(tmp_path, "[run\nstep_s = 1"))
