@@ -116,25 +116,31 @@ class Telemetry:
     received_s: float
 
 
+def connect(device: str, *, source_system: int, source_component: int, baud: int = 115200):
+    """A pymavlink connection to `device` (mavutil syntax) that speaks MAVLink 2 with the ardupilotmega dialect."""
+    conn = mavutil.mavlink_connection(device, baud=baud, source_system=source_system,
+                                      source_component=source_component, retries=1)
+    # mavutil starts in whichever protocol its process-wide dialect says and switches on
+    # the first frame it sees, replacing its MAVLink object (and any signing set on it);
+    # a MAVLink 2 object from the start, with the switch disabled, avoids both.
+    conn.mav = mavlink2.MAVLink(conn, srcSystem=source_system, srcComponent=source_component)
+    conn.mav.robust_parsing = True
+    conn.WIRE_PROTOCOL_VERSION = "2.0"
+    conn.first_byte = False
+    return conn
+
+
 def open_connection(link: LinkConfig):
-    """A pymavlink connection for `link.url` that speaks MAVLink 2 with the ardupilotmega dialect."""
+    """`connect` to `link.url`; `LinkOpenError` naming the URL when it cannot be opened."""
     url = link.connection
     try:
-        conn = mavutil.mavlink_connection(url.mavutil_device, baud=url.baud, source_system=link.own_system,
-                                          source_component=link.own_component, retries=1)
+        return connect(url.mavutil_device, baud=url.baud, source_system=link.own_system,
+                       source_component=link.own_component)
     except ModuleNotFoundError as exc:
         raise LinkOpenError(f"cannot open {link.url}: {exc.name} is not installed "
                             f"(serial links need pyserial)") from None
     except (OSError, ValueError) as exc:
         raise LinkOpenError(f"cannot open {link.url}: {exc}") from None
-    # mavutil starts in whichever protocol its process-wide dialect says and switches on
-    # the first frame it sees, replacing its MAVLink object (and any signing set on it);
-    # a MAVLink 2 object from the start, with the switch disabled, avoids both.
-    conn.mav = mavlink2.MAVLink(conn, srcSystem=link.own_system, srcComponent=link.own_component)
-    conn.mav.robust_parsing = True
-    conn.WIRE_PROTOCOL_VERSION = "2.0"
-    conn.first_byte = False
-    return conn
 
 
 class MavlinkLink:

@@ -38,6 +38,7 @@ __all__ = [
     "saturate",
     "sliding_surface",
     "switching_term",
+    "task_speed_limit_correction",
     "velocity_error",
     "virtual_control",
     "wrap_angle",
@@ -67,6 +68,21 @@ def virtual_control(p: np.ndarray, e_h: np.ndarray, phi: np.ndarray, k4: float) 
     out[:, :2] -= phi
     out *= -k4
     return out
+
+
+def task_speed_limit_correction(
+    p: np.ndarray, e_h: np.ndarray, phi_dispersion: np.ndarray, k4: float, limit_mps: float
+) -> np.ndarray:
+    """Change to eta_dot^a, shape (n, 2), capping each task velocity at limit_mps (Eq. 19 addition).
+
+    The task velocity of USV i is -k4 (J_s^T e_h - k3 phi_d)_i; where its norm exceeds the
+    limit it is scaled down to it, keeping its direction. Each USV's pull is scaled by a
+    factor in (0, 1], so the obstacle and inner-USV barriers keep their full strength.
+    """
+    task = -k4 * (apply_task_jacobian_transpose(p, e_h)[:, :2] - phi_dispersion)
+    speed = np.hypot(task[:, 0], task[:, 1])
+    scale = np.minimum(1.0, limit_mps / np.maximum(speed, np.finfo(float).tiny))
+    return task * (scale - 1.0)[:, None]
 
 
 def velocity_error(psi: np.ndarray, nu: np.ndarray, eta_dot_a: np.ndarray) -> np.ndarray:
@@ -120,7 +136,7 @@ def heading_filter_step(
     omega: float,
     dt: float,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Advance the Eq. 31 filter by dt with psi_ref held (exact zero-order hold) (Eq. 31).
+    """Heading filter advanced by dt with psi_ref held, exact zero-order hold (Eq. 31).
 
     In error coordinates e = wrap(psi^a - psi_ref) the filter is the autonomous linear
     system (e, psi^a')' = A (e, psi^a') while psi_ref is held, so one step is the 2 x 2
@@ -149,7 +165,7 @@ def sliding_surface(
 
 
 def switching_term(S: np.ndarray, mode: YawSwitching, boundary_layer_width: float) -> np.ndarray:
-    """Switching term of Eq. 28: sgn(S), or sat(S / boundary_layer_width) (Eq. 28)."""
+    """Switching term sgn(S), or sat(S / boundary_layer_width) in a boundary layer (Eq. 28)."""
     if mode is YawSwitching.BOUNDARY_LAYER:
         return np.clip(S / boundary_layer_width, -1.0, 1.0)
     return np.sign(S)

@@ -180,6 +180,12 @@ class ControllerParams:
     clamp_margin_m : float
         Distance above r at which the CLAMP barrier gradient is frozen [m]; must stay
         below R - r of both barriers.
+    task_speed_limit_mps : float or None
+        Cap on each USV's task velocity -k4 (J_s^T e_h - k3 phi_d), the part of Eq. 19
+        that pulls towards the operator's task [m/s]; the barrier terms are never capped,
+        so avoidance keeps its priority. None is the printed law (no cap). A project
+        addition: far from the task the printed pull grows with the cube of the spread and
+        drives USVs into each other faster than the barriers can stop them.
     """
 
     k1: float = 20.0
@@ -199,10 +205,11 @@ class ControllerParams:
     tau_r_max_nm: float = 1.0e9
     # Open points, to be tuned by the lead: change the defaults here and nowhere else.
     virtual_control: VirtualControl = VirtualControl.FEEDFORWARD
-    yaw_switching: YawSwitching = YawSwitching.SIGN
+    yaw_switching: YawSwitching = YawSwitching.BOUNDARY_LAYER
     boundary_layer_width: float = 0.1
     inside_safe_radius: InsideSafeRadius = InsideSafeRadius.CLAMP
     clamp_margin_m: float = 0.5
+    task_speed_limit_mps: float | None = 10.0
 
     def __post_init__(self) -> None:
         for name in _POSITIVE_FIELDS:
@@ -212,6 +219,13 @@ class ControllerParams:
                     f"ControllerParams.{name} must be a positive finite number, got {value!r}"
                 )
             object.__setattr__(self, name, float(value))
+        if self.task_speed_limit_mps is not None:
+            value = self.task_speed_limit_mps
+            if not _is_real(value) or not math.isfinite(value) or value <= 0:
+                raise ControllerParamsError(
+                    f"ControllerParams.task_speed_limit_mps must be None or a positive finite number, got {value!r}"
+                )
+            object.__setattr__(self, "task_speed_limit_mps", float(value))
         if self.k5 is not None:
             if not _is_real(self.k5) or not math.isfinite(self.k5) or self.k5 <= 0:
                 raise ControllerParamsError(

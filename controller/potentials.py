@@ -308,6 +308,8 @@ class AuxiliaryField:
     ----------
     phi : ndarray, shape (n, 2)
         k1 phi_o + k2 phi_r + k3 phi_d [m].
+    phi_dispersion : ndarray, shape (n, 2)
+        Its dispersion part k3 phi_d [m].
     min_usv_distance_m, min_obstacle_distance_m : float
         Smallest USV-USV and USV-obstacle-centre distance among the pairs within the
         avoidance radius; inf when no pair is that close.
@@ -316,6 +318,7 @@ class AuxiliaryField:
     """
 
     phi: np.ndarray
+    phi_dispersion: np.ndarray
     min_usv_distance_m: float
     min_obstacle_distance_m: float
     usv_pairs_inside_safe: int
@@ -338,9 +341,11 @@ def combined_auxiliary_field(
     inside, margin = params.inside_safe_radius, params.clamp_margin_m
     obs = _obstacle_terms(p, obstacles, r_o, R_o, inside, margin, obstacle_search, False)
     usv = _usv_terms(p, params.usv_safe_radius_m, params.usv_avoid_radius_m, inside, margin, False)
-    phi = params.k1 * obs.field + params.k2 * usv.field + params.k3 * dispersion_field(p)
+    phi_dispersion = params.k3 * dispersion_field(p)
+    phi = params.k1 * obs.field + params.k2 * usv.field + phi_dispersion
     return AuxiliaryField(
         phi=phi,
+        phi_dispersion=phi_dispersion,
         min_usv_distance_m=usv.min_distance_m,
         min_obstacle_distance_m=obs.min_distance_m,
         usv_pairs_inside_safe=usv.inside_safe,

@@ -23,6 +23,7 @@ from .allocation import (
     preliminary_input,
     sliding_surface,
     switching_term,
+    task_speed_limit_correction,
     velocity_error,
     virtual_control,
     wrap_angle,
@@ -216,6 +217,10 @@ def control_step(
     aux = combined_auxiliary_field(p, obstacles, r_o, R_o, params)
 
     eta_dot_a = virtual_control(p, e_h, aux.phi, params.k4)
+    if params.task_speed_limit_mps is not None:
+        eta_dot_a[:, :2] += task_speed_limit_correction(
+            p, e_h, aux.phi_dispersion, params.k4, params.task_speed_limit_mps
+        )
     if params.virtual_control is VirtualControl.FEEDFORWARD:
         eta_dot_a += apply_task_jacobian_pinv(p, command.X_h_dot)
     xi = velocity_error(psi, nu, eta_dot_a)

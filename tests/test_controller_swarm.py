@@ -13,6 +13,7 @@ from controller import (
     VirtualControl,
     allocated_body_force,
     apply_task_jacobian_pinv,
+    apply_task_jacobian_transpose,
     combined_auxiliary_field,
     control_step,
     force_angle,
@@ -23,6 +24,7 @@ from controller import (
     sliding_surface,
     swarm_task_state,
     switching_term,
+    task_speed_limit_correction,
     velocity_error,
     virtual_control,
     wrap_angle,
@@ -45,17 +47,20 @@ def make_case(n=7, m=2, seed=0):
     return eta, nu, command, obstacles, r_o, R_o, hull, state
 
 
+@pytest.mark.parametrize("limit", [None, 5.0])
 @pytest.mark.parametrize("virtual", list(VirtualControl))
-def test_control_step_composes_the_layer_functions(virtual):
+def test_control_step_composes_the_layer_functions(virtual, limit):
     eta, nu, command, obstacles, r_o, R_o, hull, state = make_case()
-    params = ControllerParams(virtual_control=virtual)
+    params = ControllerParams(virtual_control=virtual, task_speed_limit_mps=limit)
     out, nxt = control_step(eta, nu, command, obstacles, r_o, R_o, hull, params, state, DT)
 
     p, psi = eta[:, :2], eta[:, 2]
     X_s = swarm_task_state(p)
     e_h = X_s - command.X_h
-    phi = combined_auxiliary_field(p, obstacles, r_o, R_o, params).phi
-    eta_dot_a = virtual_control(p, e_h, phi, params.k4)
+    aux = combined_auxiliary_field(p, obstacles, r_o, R_o, params)
+    eta_dot_a = virtual_control(p, e_h, aux.phi, params.k4)
+    if limit is not None:
+        eta_dot_a[:, :2] += task_speed_limit_correction(p, e_h, aux.phi_dispersion, params.k4, limit)
     if virtual is VirtualControl.FEEDFORWARD:
         eta_dot_a = eta_dot_a + apply_task_jacobian_pinv(p, command.X_h_dot)
     tau_p = preliminary_input(psi, nu, velocity_error(psi, nu, eta_dot_a), hull, params.k5_value)
@@ -173,3 +178,33 @@ def test_task_command_checks_its_vectors():
     with pytest.raises(ValueError, match=r"TaskCommand\.X_h_dot must be 3 finite numbers"):
         TaskCommand(X_h=np.zeros(3), X_h_dot=np.array([np.nan, 0, 0]))
     np.testing.assert_array_equal(TaskCommand(X_h=[1, 2, 3]).X_h_dot, np.zeros(3))
+
+
+def test_task_speed_limit_caps_the_task_pull_and_keeps_the_barriers():
+    """Eq. 19 addition: each task velocity is scaled to at most the limit, same direction;
+    the barrier part k4 (k1 phi_o + k2 phi_r) of eta_dot^a is untouched."""
+    eta, nu, command, obstacles, r_o, R_o, hull, state = make_case(n=9, seed=4)
+    p = eta[:, :2] * 3.0  # spread out: the cubic sigma pull is far above the limit
+    params = ControllerParams()
+    aux = combined_auxiliary_field(p, obstacles, r_o, R_o, params)
+    e_h = swarm_task_state(p) - command.X_h
+    task = -params.k4 * (apply_task_jacobian_transpose(p, e_h)[:, :2] - aux.phi_dispersion)
+    limited = task + task_speed_limit_correction(p, e_h, aux.phi_dispersion, params.k4, 5.0)
+    speed = np.linalg.norm(task, axis=1)
+    assert speed.max() > 5.0
+    np.testing.assert_allclose(np.linalg.norm(limited, axis=1), np.minimum(speed, 5.0), rtol=1e-12)
+    cross = task[:, 0] * limited[:, 1] - task[:, 1] * limited[:, 0]
+    np.testing.assert_allclose(cross, 0.0, atol=1e-9)
+    assert np.all(np.einsum("ij,ij->i", task, limited) > 0)
+    full = virtual_control(p, e_h, aux.phi, params.k4)[:, :2]
+    barrier = full - task
+    np.testing.assert_allclose(full + (limited - task) - limited, barrier, atol=1e-9)
+
+
+def test_task_speed_limit_leaves_slow_pulls_alone():
+    eta, nu, command, obstacles, r_o, R_o, hull, state = make_case(seed=5)
+    p = eta[:, :2]
+    e_h = swarm_task_state(p) - command.X_h
+    aux = combined_auxiliary_field(p, obstacles, r_o, R_o, ControllerParams())
+    correction = task_speed_limit_correction(p, e_h, aux.phi_dispersion, 0.5, 1e6)
+    np.testing.assert_array_equal(correction, 0.0)

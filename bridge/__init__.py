@@ -1,0 +1,26 @@
+"""The MAVLink bridge: the swarm's tau as setpoints an autopilot accepts, telemetry back, tlog export.
+
+See docs/mavlink.md. The CLI entry points are in `bridge.node`: `add_bridge_arguments`
+and `run_from_args` (``usv-swarm node bridge``), `add_export_arguments` and
+`run_export_from_args` (``usv-swarm export-mavlink``).
+"""
+
+from bridge.config import BridgeConfig, BridgeConfigError, LinkConfig, parse_bridge_config
+from bridge.export import EXPORT_EPOCH_US, ExportError, export_tlogs
+from bridge.link import (CommandRefused, CommandTimeout, HeartbeatPump, HeartbeatTimeout, LinkError,
+                         LinkOpenError, MavlinkLink, NotConfirmed)
+from bridge.params import PAPER_HULL_13M, AutopilotParams, HullParams, RoverMode, VesselState
+from bridge.profiles import PROFILES, Profile, UnknownProfileError, get_profile
+from bridge.signing import SignatureGuard, SigningKeyError, load_signing_key
+from bridge.stream import Bridge, BridgeStartError, start_links
+
+__all__ = [
+    "BridgeConfig", "BridgeConfigError", "LinkConfig", "parse_bridge_config",
+    "EXPORT_EPOCH_US", "ExportError", "export_tlogs",
+    "CommandRefused", "CommandTimeout", "HeartbeatPump", "HeartbeatTimeout", "LinkError", "LinkOpenError",
+    "MavlinkLink", "NotConfirmed",
+    "PAPER_HULL_13M", "AutopilotParams", "HullParams", "RoverMode", "VesselState",
+    "PROFILES", "Profile", "UnknownProfileError", "get_profile",
+    "SignatureGuard", "SigningKeyError", "load_signing_key",
+    "Bridge", "BridgeStartError", "start_links",
+]

@@ -1,0 +1,222 @@
+"""The distributed co-simulation's nodes and their commands: `node`, `teleop` and `router`.
+
+Each node is one OS process with its own Zenoh session: ``usv-swarm node
+plant|controller|operator|recorder --scenario FILE ...``. `register_commands`
+adds the three subcommands to the `usv-swarm` parser. The protocol is described
+in docs/protocol.md, multi-host set-ups in docs/deployment.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import json
+import logging
+import os
+import queue
+import signal
+import sys
+import threading
+
+#: Where teleop looks for the swarm when given no endpoint: the controller `usv-swarm run` starts listens here.
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+#: Exit codes (as `usv_swarm.cli`): bad input or set-up, and a run that failed or was cut short.
+EXIT_BAD_INPUT = 2
+EXIT_RUN_FAILED = 3
+_PR_SET_PDEATHSIG = 1
+
+
+def register_commands(subparsers) -> None:
+    """Add ``node``, ``teleop`` and ``router`` to the `usv-swarm` subcommands."""
+    from usv_swarm.zenoh_config import add_zenoh_arguments
+
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--scenario", required=True, help="scenario TOML file (the same on every node)")
+    common.add_argument("--name", help="node name, unique in the swarm (default: the role; plant-<first USV>)")
+    common.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+    common.add_argument("--start-timeout", type=float, default=10.0, metavar="S",
+                        help="how long to wait for the other nodes at the start [s] (default 10)")
+    common.add_argument("--input-timeout", type=float, default=5.0, metavar="S",
+                        help="a connected member silent this long ends the run [s] (default 5)")
+    common.add_argument("--stale-periods", type=int, default=5, metavar="N",
+                        help="realtime: TAU more than N steps old means zero thrust (default 5)")
+    common.add_argument("--exit-with-parent", type=int, metavar="PID", help=argparse.SUPPRESS)
+    add_zenoh_arguments(common)
+
+    p = subparsers.add_parser("node", help="run one node of the distributed co-simulation")
+    roles = p.add_subparsers(dest="role", required=True)
+    r = roles.add_parser("plant", parents=[common], help="host hulls of the swarm (FMU plants)")
+    r.add_argument("--usv", type=_id_list, help="comma-separated USV ids to host (default: all)")
+    r.add_argument("--hold-s", type=float, default=1.0, metavar="S",
+                   help="after a failure, hold zero thrust this long before stopping [s] (default 1)")
+    roles.add_parser("controller", parents=[common], help="the swarm controller; coordinates the start")
+    roles.add_parser("operator", parents=[common], help="plays the scenario's target and obstacles, "
+                                                        "takes teleop commands")
+    r = roles.add_parser("recorder", parents=[common], help="write the results folder as the run goes")
+    r.add_argument("--out", required=True, help="results folder")
+    r.add_argument("--progress", action="store_true", help="print 'progress <steps>' lines on stdout")
+    p.set_defaults(func=_cmd_node)
+
+    p = subparsers.add_parser("teleop", help="send the operator node a live command X_h")
+    p.add_argument("--center", nargs=2, type=float, required=True, metavar=("X", "Y"),
+                   help="swarm centre, north and east [m]")
+    p.add_argument("--sigma", type=float, required=True, metavar="S",
+                   help="distance variance sigma_d [m^2] (> 0)")
+    p.add_argument("--scenario", help="take the swarm name from this scenario (or give --swarm)")
+    p.add_argument("--timeout", type=float, default=5.0, metavar="S",
+                   help="how long to wait for the operator [s] (default 5)")
+    add_zenoh_arguments(p)
+    p.set_defaults(func=_cmd_teleop)
+
+    p = subparsers.add_parser("router", help="run a Zenoh router (for nodes on several hosts)")
+    add_zenoh_arguments(p, swarm=False)
+    p.set_defaults(func=_cmd_router)
+
+
+def _id_list(text: str) -> list[int]:
+    try:
+        ids = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+    if not ids or len(set(ids)) != len(ids):
+        raise argparse.ArgumentTypeError(f"expected distinct USV ids, got {text!r}")
+    return ids
+
+
+def _exit_with_parent(pid: int):
+    """Die with the launching process even if it is killed without a chance to clean up."""
+    libc = ctypes.CDLL(None, use_errno=True)
+    libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+    if os.getppid() != pid:
+        sys.exit(EXIT_RUN_FAILED)
+
+
+def _raise_terminated(signum, _frame):
+    from usv_swarm.nodes.common import Terminated
+
+    raise Terminated(f"stopped by {signal.Signals(signum).name}")
+
+
+def _cmd_node(args) -> int:
+    from plants import PlantError
+    from usv_swarm.nodes.common import RunEnded, StartRefused
+    from usv_swarm.scenario import ScenarioError, load_scenario
+    from usv_swarm.wire import Keys
+    from usv_swarm.zenoh_config import config_from_args
+
+    if args.exit_with_parent:
+        _exit_with_parent(args.exit_with_parent)
+    name = args.name or (f"plant-{args.usv[0]}" if args.role == "plant" and args.usv else args.role)
+    log = logging.getLogger(f"usv_swarm.node.{name}")
+    logging.basicConfig(level=logging.INFO, stream=sys.stderr,
+                        format=f"%(asctime)s {args.role} '{name}' %(levelname)s: %(message)s")
+    signal.signal(signal.SIGTERM, _raise_terminated)
+    signal.signal(signal.SIGINT, _raise_terminated)
+    plant = None
+    try:
+        scenario = load_scenario(args.scenario)
+        node_args = dict(keys=Keys(args.swarm or scenario.run.swarm), name=name, mode=args.mode,
+                         scenario=scenario, log=log, start_timeout_s=args.start_timeout,
+                         input_timeout_s=args.input_timeout)
+        conf = config_from_args(args)
+        if args.role == "plant":
+            from usv_swarm.inprocess import make_plant
+            from usv_swarm.nodes import plant as plant_node
+
+            ids = args.usv or list(scenario.usv_ids)
+            unknown = sorted(set(ids) - set(scenario.usv_ids))
+            if unknown:
+                raise ScenarioError(args.scenario, [f"--usv {unknown}: not USVs of the scenario "
+                                                    f"(its USVs: {list(scenario.usv_ids)})"])
+            plant = make_plant(scenario, ids)
+            row = {u: i for i, u in enumerate(scenario.usv_ids)}
+            plant.setup(scenario.initial_states()[[row[u] for u in ids]], start_time_s=0.0)
+            return plant_node.main(conf, node_args, plant, stale_periods=args.stale_periods,
+                                   hold_s=args.hold_s)
+        if args.role == "controller":
+            from usv_swarm.nodes import controller
+
+            return controller.main(conf, node_args, stale_periods=args.stale_periods)
+        if args.role == "operator":
+            from usv_swarm.nodes import operator
+
+            return operator.main(conf, node_args)
+        from usv_swarm.nodes import recorder
+
+        return recorder.main(conf, node_args, args.out, stale_periods=args.stale_periods,
+                             progress_lines=args.progress)
+    except (ScenarioError, StartRefused, ValueError) as exc:
+        log.error("%s", getattr(exc, "reason", exc))
+        return EXIT_BAD_INPUT
+    except PlantError as exc:
+        log.error("plant failed: %s", exc)
+        return EXIT_RUN_FAILED
+    except RunEnded:
+        return EXIT_RUN_FAILED
+    finally:
+        if plant is not None:
+            plant.close()
+
+
+def _cmd_teleop(args) -> int:
+    import numpy as np
+    import zenoh
+
+    from usv_swarm.nodes.common import ExtraKeys
+    from usv_swarm.wire import COMMAND_DTYPE, Keys, MsgType, encode
+    from usv_swarm.zenoh_config import make_config
+
+    if args.swarm is None and args.scenario is None:
+        print("usv-swarm teleop: give --swarm NAME or --scenario FILE", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    if args.swarm is None:
+        from usv_swarm.scenario import load_scenario
+
+        args.swarm = load_scenario(args.scenario).run.swarm
+    if not args.sigma > 0:
+        print(f"usv-swarm teleop: --sigma must be > 0 m^2, got {args.sigma}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    keys = Keys(args.swarm)
+    connect = args.connect or ([] if args.zenoh_config else [DEFAULT_ENDPOINT])
+    record = np.zeros(1, dtype=COMMAND_DTYPE)
+    record["x"], record["y"], record["sigma"] = args.center[0], args.center[1], args.sigma
+    payload = encode(MsgType.COMMAND, record, epoch_ns=0, step=-1, t_s=0.0, wall_ns=0)
+    with zenoh.open(make_config(args.listen, connect, args.zenoh_config)) as session:
+        seen = threading.Event()
+        session.liveliness().declare_subscriber(
+            keys.alive("operator", "*"), lambda s: seen.set() if s.kind == zenoh.SampleKind.PUT else None,
+            history=True)
+        if not seen.wait(args.timeout):
+            print(f"usv-swarm teleop: no operator node of swarm '{args.swarm}' within {args.timeout:g} s "
+                  f"(no token on {keys.alive('operator', '*')}; connected to {', '.join(connect) or 'config'})",
+                  file=sys.stderr)
+            return EXIT_RUN_FAILED
+        replies = queue.SimpleQueue()
+        session.get(ExtraKeys(keys).teleop, replies.put, payload=payload, timeout=args.timeout)
+        try:
+            reply = replies.get(timeout=args.timeout + 1.0)
+        except queue.Empty:
+            print("usv-swarm teleop: the operator did not answer", file=sys.stderr)
+            return EXIT_RUN_FAILED
+        if reply.ok is None:
+            print(f"usv-swarm teleop: refused: {reply.err.payload.to_string()}", file=sys.stderr)
+            return EXIT_RUN_FAILED
+        ack = json.loads(reply.ok.payload.to_bytes())
+        print(f"operator '{ack['node']}' takes X_h = {ack['X_h']} from step {ack['step']}")
+    return 0
+
+
+def _cmd_router(args) -> int:
+    import zenoh
+
+    from usv_swarm.zenoh_config import config_from_args
+
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    with zenoh.open(config_from_args(args, mode="router")) as session:
+        endpoints = args.listen or ["the config's endpoints" if args.zenoh_config else "tcp/[::]:7447"]
+        print(f"zenoh router {session.zid()} listening on {', '.join(endpoints)}", flush=True)
+        while not stop.wait(1.0):
+            pass
+    return 0

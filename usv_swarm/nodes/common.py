@@ -1,0 +1,599 @@
+"""What every node shares: its inbox, the liveliness view, events, drop accounting and the start handshake.
+
+A node's Zenoh callbacks only copy the payload into one FIFO inbox (or a ring
+channel of size 1 for latest-value inputs in realtime); the node's main thread
+takes items from the inbox with a timeout, so it waits on data without polling
+and still notices a lost peer or a silent one. Malformed payloads, messages of
+another protocol version, of another run (epoch) or of the wrong type for their
+key are logged and dropped; they never end a node.
+
+Start handshake (docs/protocol.md): every node declares its subscribers, then its
+liveliness token. The controller waits until an operator, a recorder and plant
+nodes hosting every USV of the scenario are present, then publishes ``start``
+with the run's epoch and its members. Each member answers ``ready`` once it sees
+every member's token itself (peers do not route for each other, so a visible
+token means a working data path), and the controller publishes ``go``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import math
+import queue
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import zenoh
+
+from usv_swarm.scenario import Scenario, scenario_to_dict
+from usv_swarm.wire import Keys, Message, MsgType, WireError, WireVersionError, decode
+
+ROLES = ("plant", "controller", "operator", "recorder")
+MODES = ("lockstep", "realtime")
+
+#: Drops of one key logged individually before they are only counted (and logged at powers of ten).
+_DROPS_LOGGED = 3
+#: How often the controller repeats ``start`` while it waits for the members' ``ready``.
+_START_REPEAT_S = 0.5
+#: How much longer than the controller the other nodes wait for a start, so the
+#: controller's own timeout (which names what is missing) reaches them first.
+_FOLLOWER_EXTRA_WAIT_S = 3.0
+
+
+class RunEnded(Exception):
+    """The run cannot go on; `reason` says why in words a user can act on."""
+
+    def __init__(self, reason: str):
+        super().__init__(reason)
+        self.reason = reason
+
+
+class StartTimeout(RunEnded):
+    """The nodes a run needs did not all appear in time."""
+
+
+class StartRefused(RunEnded):
+    """The run's set-up is inconsistent (other scenario, mode or a USV hosted twice)."""
+
+
+class PeerLost(RunEnded):
+    """A member's liveliness token vanished before it finished."""
+
+
+class InputTimeout(RunEnded):
+    """A connected member stopped sending what this node needs."""
+
+
+class RunAborted(RunEnded):
+    """Another member ended the run and said why."""
+
+
+class Terminated(RunEnded):
+    """This node was asked to stop (SIGTERM or Ctrl-C)."""
+
+
+def scenario_digest(scenario: Scenario) -> str:
+    """A short hash of the resolved scenario; the FMU's path is left out as it differs between hosts."""
+    doc = scenario_to_dict(scenario)
+    doc["hull"] = {k: v for k, v in doc["hull"].items() if k != "fmu"}
+    return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+class ExtraKeys:
+    """Keys this package adds to `usv_swarm.wire.Keys` (proposed for wire.py, see docs/protocol.md)."""
+
+    def __init__(self, keys: Keys):
+        root = f"usv/{keys.swarm}"
+        #: Queryable on each plant node: its USVs and their hull parameters, JSON.
+        self.hull_all = f"{root}/hull/*"
+        #: Queryable on the operator: a person's COMMAND; the reply (JSON) acknowledges it.
+        self.teleop = f"{root}/teleop"
+        self._root = root
+
+    def hull(self, node: str) -> str:
+        return f"{self._root}/hull/{node}"
+
+
+def parse_alive_key(keys: Keys, key: str) -> tuple[str, str] | None:
+    """(role, name) of a liveliness key usv/<swarm>/alive/<role>/<name>, None if it is not one."""
+    prefix = f"usv/{keys.swarm}/alive/"
+    if not key.startswith(prefix):
+        return None
+    parts = key[len(prefix):].split("/")
+    if len(parts) != 2 or parts[0] not in ROLES:
+        return None
+    return parts[0], parts[1]
+
+
+def last_chunk(key: str) -> str:
+    return key.rsplit("/", 1)[-1]
+
+
+class Stats:
+    """Streaming statistics of a duration in microseconds: mean, std, percentiles from 1 us bins, max."""
+
+    _BINS = 100_000
+
+    def __init__(self):
+        self.n = 0
+        self._sum = 0.0
+        self._sq = 0.0
+        self.max = 0.0
+        self._hist = np.zeros(self._BINS + 1, dtype=np.int64)
+
+    def add(self, value_us: float):
+        self.n += 1
+        self._sum += value_us
+        self._sq += value_us * value_us
+        self.max = max(self.max, value_us)
+        self._hist[min(max(int(value_us), 0), self._BINS)] += 1
+
+    def percentile(self, q: float) -> float:
+        rank = math.ceil(q / 100.0 * self.n)
+        return float(np.searchsorted(np.cumsum(self._hist), rank))
+
+    def as_dict(self) -> dict:
+        if not self.n:
+            return {"n": 0}
+        mean = self._sum / self.n
+        return {"n": self.n, "mean_us": round(mean, 1),
+                "std_us": round(math.sqrt(max(self._sq / self.n - mean * mean, 0.0)), 1),
+                "p50_us": self.percentile(50), "p99_us": self.percentile(99),
+                "max_us": round(self.max, 1)}
+
+
+class Clock:
+    """Ticks at t0 + (k + phase) dt on the monotonic clock, started from a wall-clock instant.
+
+    The wall-clock start lets nodes on several hosts (with synchronised clocks) tick
+    together; a tick found late by more than one period is skipped, not caught up.
+    """
+
+    def __init__(self, t0_wall_ns: int, dt_s: float, phase: float = 0.0):
+        self.t0 = time.monotonic() + (t0_wall_ns - time.time_ns()) * 1e-9
+        self.dt = dt_s
+        self.phase = phase
+        self.lateness = Stats()
+        self.skipped = 0
+
+    def deadline(self, k: int) -> float:
+        return self.t0 + (k + self.phase) * self.dt
+
+    def late_ticks(self, k: int) -> int:
+        """Ticks after k whose deadline has passed too; the caller skips them."""
+        behind = (time.monotonic() - self.deadline(k)) / self.dt
+        return max(0, int(behind))
+
+
+@dataclass
+class RunPlan:
+    """What the controller's ``start`` fixed for everyone: the run's identity and members."""
+
+    epoch_ns: int
+    mode: str
+    n_steps: int
+    step_s: float
+    controller: str
+    #: Every member: name -> role (names are unique within a swarm).
+    members: dict[str, str]
+    #: Plant node name -> the USV ids it hosts, in the order of its STATE records.
+    plants: dict[str, list[int]]
+    t0_wall_ns: int = 0
+
+    def names(self, role: str) -> list[str]:
+        return [n for n, r in self.members.items() if r == role]
+
+    def as_event(self, scenario_hash: str) -> dict:
+        return {"event": "start", "epoch_ns": self.epoch_ns, "mode": self.mode, "n_steps": self.n_steps,
+                "step_s": self.step_s, "scenario": scenario_hash, "members": self.members,
+                "plants": self.plants}
+
+
+@dataclass
+class Item:
+    """One thing taken from the inbox: a decoded message, an event or a hull reply."""
+
+    kind: str
+    source: str
+    msg: Message | None = None
+    data: dict | None = None
+
+
+#: Inbox kinds of data subscriptions and the message type each key must carry.
+DATA_KINDS = {"state": MsgType.STATE, "tau": MsgType.TAU, "command": MsgType.COMMAND,
+              "obstacles": MsgType.OBSTACLES}
+
+
+@dataclass
+class Node:
+    """A node's session-side state; the node's main thread is the only reader of `inbox`."""
+
+    session: zenoh.Session
+    keys: Keys
+    role: str
+    name: str
+    mode: str
+    scenario: Scenario
+    log: logging.Logger
+    start_timeout_s: float = 10.0
+    input_timeout_s: float = 5.0
+    inbox: queue.SimpleQueue = field(default_factory=queue.SimpleQueue)
+    #: Liveliness view: name -> role of every token present.
+    present: dict[str, str] = field(default_factory=dict)
+    plan: RunPlan | None = None
+    #: Members that announced ``finished``: their later disappearance is the normal end.
+    finished: dict[str, dict] = field(default_factory=dict)
+    #: While True a member's vanishing raises `PeerLost`; cleared once this node's part is done.
+    watching: bool = False
+    drops: dict[str, int] = field(default_factory=dict)
+    #: The step this node is at (the last one it published), for its safe stop.
+    step: int = 0
+    _decl: list = field(default_factory=list)
+
+    def __post_init__(self):
+        self.extra_keys = ExtraKeys(self.keys)
+        self.digest = scenario_digest(self.scenario)
+        congestion = zenoh.CongestionControl.BLOCK if self.mode == "lockstep" else zenoh.CongestionControl.DROP
+        self._congestion = congestion
+        self._event_pub = self.session.declare_publisher(
+            self.keys.event(self.name), congestion_control=zenoh.CongestionControl.BLOCK)
+        self.subscribe(self.keys.events_all, "event")
+
+    # -- declarations ----------------------------------------------------------------
+
+    def subscribe(self, key: str, kind: str):
+        """Copy every sample on `key` into the inbox as `kind`; decoding happens in the main thread."""
+        put = self.inbox.put
+
+        def on_sample(sample: zenoh.Sample):
+            put((kind, str(sample.key_expr), sample.payload.to_bytes()))
+
+        self._decl.append(self.session.declare_subscriber(key, on_sample))
+
+    def publisher(self, key: str) -> zenoh.Publisher:
+        """Lockstep data must never be dropped (block); realtime data is the latest or nothing (drop)."""
+        pub = self.session.declare_publisher(key, congestion_control=self._congestion)
+        self._decl.append(pub)
+        return pub
+
+    def ring(self, key: str, msg_type: MsgType) -> "Latest":
+        return Latest(self, key, msg_type)
+
+    def declare_alive(self):
+        """Declare this node's token last, once its subscribers exist, so a peer seeing it can send to it."""
+        put = self.inbox.put
+
+        def on_alive(sample: zenoh.Sample):
+            put(("alive", str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
+
+        self._decl.append(self.session.liveliness().declare_subscriber(
+            self.keys.alive_all, on_alive, history=True))
+        self._decl.append(self.session.liveliness().declare_token(self.keys.alive(self.role, self.name)))
+
+    # -- events ----------------------------------------------------------------------
+
+    def event(self, kind: str, **fields):
+        doc = {"event": kind, "node": self.name, "role": self.role,
+               "epoch_ns": self.plan.epoch_ns if self.plan else 0, **fields}
+        self._event_pub.put(json.dumps(doc))
+
+    # -- the inbox -------------------------------------------------------------------
+
+    def drop(self, key: str, why: str):
+        n = self.drops.get(key, 0) + 1
+        self.drops[key] = n
+        if n <= _DROPS_LOGGED or math.log10(n).is_integer():
+            self.log.warning("dropped a message on %s (%d so far): %s", key, n, why)
+
+    def next(self, timeout_s: float) -> Item | None:
+        """The next data item or event; None when `timeout_s` passes without one.
+
+        Liveliness changes are applied here; a member vanishing while `watching`
+        raises `PeerLost`, an ``abort`` from a member raises `RunAborted`.
+        """
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                kind, key, payload = self.inbox.get(timeout=max(0.0, deadline - time.monotonic()))
+            except queue.Empty:
+                return None
+            if kind == "alive":
+                self._on_alive(key, payload)
+                continue
+            if kind == "event":
+                item = self._on_event(key, payload)
+            elif kind == "hull":
+                item = Item("hull", key, data=payload)
+            else:
+                item = self._decode(kind, key, payload)
+            if item is not None:
+                return item
+
+    def drain(self) -> list[Item]:
+        """Items already in the inbox, without waiting and without raising for lost peers."""
+        items, self.watching = [], False
+        while True:
+            try:
+                item = self.next(0.0)
+            except RunEnded:
+                continue
+            if item is None:
+                return items
+            items.append(item)
+
+    def _on_alive(self, key: str, is_put: bool):
+        parsed = parse_alive_key(self.keys, key)
+        if parsed is None:
+            return
+        role, name = parsed
+        if is_put:
+            self.present[name] = role
+            return
+        self.present.pop(name, None)
+        if (self.watching and self.plan is not None and name in self.plan.members
+                and name not in self.finished and name != self.name):
+            raise PeerLost(f"{role} node '{name}' vanished (its liveliness token "
+                           f"{self.keys.alive(role, name)} is gone)")
+
+    def _on_event(self, key: str, payload: bytes) -> Item | None:
+        try:
+            doc = json.loads(payload)
+            kind = doc["event"]
+            epoch = int(doc.get("epoch_ns", 0))
+        except (ValueError, KeyError, TypeError) as exc:
+            self.drop(key, f"not a JSON event: {exc}")
+            return None
+        source = last_chunk(key)
+        if source == self.name:
+            return None
+        if self.plan is not None and kind != "start" and epoch not in (0, self.plan.epoch_ns):
+            self.drop(key, f"event of another run (epoch {epoch})")
+            return None
+        if self.plan is not None and source in self.plan.members:
+            if kind == "finished":
+                self.finished[source] = doc
+            elif kind == "abort":
+                raise RunAborted(f"{doc.get('role', '?')} node '{source}' ended the run: "
+                                 f"{doc.get('reason', '(no reason given)')}")
+        elif kind == "abort" and doc.get("role") == "controller":
+            raise RunAborted(f"controller node '{source}' ended the run: {doc.get('reason')}")
+        return Item("event", source, data=doc)
+
+    def _decode(self, kind: str, key: str, payload: bytes) -> Item | None:
+        try:
+            msg = decode(payload)
+        except WireVersionError as exc:
+            self.drop(key, str(exc))
+            return None
+        except WireError as exc:
+            self.drop(key, f"malformed: {exc}")
+            return None
+        if msg.type is not DATA_KINDS[kind]:
+            self.drop(key, f"{msg.type.name} message on a {DATA_KINDS[kind].name} key")
+            return None
+        if self.plan is None or msg.epoch_ns != self.plan.epoch_ns:
+            self.drop(key, f"message of another run (epoch {msg.epoch_ns})")
+            return None
+        return Item(kind, last_chunk(key), msg=msg)
+
+    def wait_for_finish_of(self, names, timeout_s: float):
+        """Wait (without raising) until each of `names` said ``finished`` or vanished."""
+        self.watching = False
+        deadline = time.monotonic() + timeout_s
+        while any(n in self.present and n not in self.finished for n in names):
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return
+            try:
+                self.next(remaining)
+            except RunEnded:
+                continue
+
+    def close(self):
+        for decl in reversed(self._decl):
+            decl.undeclare()
+        self._decl.clear()
+
+
+class Latest:
+    """A latest-value input: a Zenoh ring channel of size 1, pulled in the step loop.
+
+    `pull` returns the newest valid message so far (kept when the ring is empty
+    or holds a message that is dropped), or None before the first one.
+    """
+
+    def __init__(self, node: Node, key: str, msg_type: MsgType):
+        self._node = node
+        self._key = key
+        self._type = msg_type
+        self._sub = node.session.declare_subscriber(key, zenoh.handlers.RingChannel(1))
+        node._decl.append(self._sub)
+        self.value: Message | None = None
+
+    def pull(self) -> Message | None:
+        sample = self._sub.try_recv()
+        if sample is not None:
+            kind = next(k for k, t in DATA_KINDS.items() if t is self._type)
+            item = self._node._decode(kind, str(sample.key_expr), sample.payload.to_bytes())
+            if item is not None:
+                self.value = item.msg
+        return self.value
+
+
+# -- start handshake --------------------------------------------------------------------
+
+
+def _plan_from_start(node: Node, doc: dict) -> RunPlan:
+    problems = []
+    if doc.get("scenario") != node.digest:
+        problems.append(f"the controller runs another scenario (digest {doc.get('scenario')}, "
+                        f"this node's {node.digest}); give every node the same file")
+    if doc.get("mode") != node.mode:
+        problems.append(f"the controller runs mode {doc.get('mode')!r}, this node {node.mode!r}")
+    members = {str(k): str(v) for k, v in doc.get("members", {}).items()}
+    if node.name not in members:
+        problems.append(f"this node ('{node.name}') is not a member of the run: "
+                        f"{', '.join(sorted(members))}")
+    if problems:
+        raise StartRefused("; ".join(problems))
+    return RunPlan(epoch_ns=int(doc["epoch_ns"]), mode=doc["mode"], n_steps=int(doc["n_steps"]),
+                   step_s=float(doc["step_s"]), controller=doc["node"], members=members,
+                   plants={str(k): [int(u) for u in v] for k, v in doc["plants"].items()})
+
+
+def _missing_members(node: Node) -> list[str]:
+    return sorted(f"{role} '{name}'" for name, role in node.plan.members.items()
+                  if name != node.name and name not in node.present)
+
+
+def await_start(node: Node) -> RunPlan:
+    """A member's side of the handshake: wait for ``start``, answer ``ready``, wait for ``go``."""
+    deadline = time.monotonic() + node.start_timeout_s + _FOLLOWER_EXTRA_WAIT_S
+    ready_sent = False
+    while True:
+        if node.plan is not None and not ready_sent and not _missing_members(node):
+            node.event("ready")
+            ready_sent = True
+        remaining = deadline - time.monotonic()
+        if remaining <= 0:
+            raise StartTimeout(_follower_timeout_reason(node))
+        item = node.next(min(remaining, _START_REPEAT_S))
+        if item is None or item.kind != "event" or item.data.get("role") != "controller":
+            continue
+        doc = item.data
+        if doc["event"] == "start" and (node.plan is None or doc["epoch_ns"] != node.plan.epoch_ns):
+            node.plan = _plan_from_start(node, doc)
+            ready_sent = False
+        elif doc["event"] == "start":
+            ready_sent = False
+        elif doc["event"] == "go" and node.plan is not None and doc["epoch_ns"] == node.plan.epoch_ns:
+            node.plan.t0_wall_ns = int(doc["t0_wall_ns"])
+            node.watching = True
+            for name in _missing_members(node):
+                raise PeerLost(f"member {name} is gone at the start")
+            return node.plan
+
+
+def _follower_timeout_reason(node: Node) -> str:
+    waited = node.start_timeout_s + _FOLLOWER_EXTRA_WAIT_S
+    controllers = [n for n, r in node.present.items() if r == "controller"]
+    if not controllers:
+        return (f"timed out after {waited:g} s waiting for the run to start: no controller node "
+                f"(no liveliness token on {node.keys.alive('controller', '*')}); start one, or check "
+                f"--connect/--listen and the swarm name '{node.keys.swarm}'")
+    if node.plan is None:
+        return (f"timed out after {waited:g} s waiting for the run to start: controller "
+                f"'{controllers[0]}' is present but has not started the run (it waits for the "
+                f"other nodes; its log names the missing ones)")
+    return (f"timed out after {waited:g} s waiting for the run to start: this node does not see "
+            f"{', '.join(_missing_members(node))} (no data path to them; check the endpoints)")
+
+
+def coordinate_start(node: Node, before_go=None) -> tuple[RunPlan, dict[str, dict]]:
+    """The controller's side of the handshake; returns the plan and each plant's hull reply."""
+    scenario = node.scenario
+    wanted = set(scenario.usv_ids)
+    deadline = time.monotonic() + node.start_timeout_s
+    hulls: dict[str, dict] = {}
+    queried: set[str] = set()
+    while True:
+        for name, role in list(node.present.items()):
+            if role == "plant" and name not in queried:
+                _query_hull(node, name)
+                queried.add(name)
+        queried &= set(node.present)
+        for name in set(hulls) - set(node.present):
+            del hulls[name]
+        plan_or_missing = _membership(node, hulls, wanted)
+        if isinstance(plan_or_missing, RunPlan):
+            plan = plan_or_missing
+            break
+        remaining = deadline - time.monotonic()
+        if remaining <= 0:
+            present = ", ".join(sorted(f"{r} '{n}'" for n, r in node.present.items())) or "none"
+            raise StartTimeout(f"timed out after {node.start_timeout_s:g} s waiting for the nodes of "
+                               f"swarm '{node.keys.swarm}': missing {'; '.join(plan_or_missing)} "
+                               f"(present: {present})")
+        item = node.next(min(remaining, _START_REPEAT_S))
+        if item is not None and item.kind == "hull":
+            hulls[item.source] = item.data
+
+    node.plan = plan
+    start_doc = plan.as_event(node.digest)
+    ready: set[str] = set()
+    others = {n for n in plan.members if n != node.name}
+    deadline = time.monotonic() + node.start_timeout_s
+    next_repeat = 0.0
+    node.watching = True
+    while ready != others:
+        now = time.monotonic()
+        if now >= deadline:
+            raise StartTimeout(f"timed out after {node.start_timeout_s:g} s waiting for 'ready' from "
+                               f"{', '.join(sorted(others - ready))} (they see the start but not "
+                               f"every member: no data path between them; check the endpoints)")
+        if now >= next_repeat:
+            node.event("start", **{k: v for k, v in start_doc.items() if k not in ("event",)})
+            next_repeat = now + _START_REPEAT_S
+        item = node.next(min(deadline, next_repeat) - now)
+        if item is not None and item.kind == "event" and item.data["event"] == "ready":
+            ready.add(item.source)
+    if before_go is not None:
+        before_go(plan)
+    plan.t0_wall_ns = time.time_ns() + int(0.2e9)
+    node.event("go", t0_wall_ns=plan.t0_wall_ns)
+    return plan, hulls
+
+
+def _membership(node: Node, hulls: dict[str, dict], wanted: set[int]) -> RunPlan | list[str]:
+    """The run's plan if the present nodes make a complete run, else what is missing."""
+    missing = []
+    members = {node.name: "controller"}
+    for role in ("operator", "recorder"):
+        names = sorted(n for n, r in node.present.items() if r == role)
+        if len(names) > 1:
+            raise StartRefused(f"{len(names)} {role} nodes present ({', '.join(names)}); a run has one")
+        if names:
+            members[names[0]] = role
+        else:
+            missing.append(f"{role} node (no liveliness token on {node.keys.alive(role, '*')})")
+    hosted: dict[int, str] = {}
+    for name, reply in sorted(hulls.items()):
+        for uid in reply["usv"]:
+            if uid in hosted:
+                raise StartRefused(f"USV {uid} is hosted by both plant '{hosted[uid]}' and plant '{name}'")
+            if uid not in wanted:
+                raise StartRefused(f"plant '{name}' hosts USV {uid}, which the scenario does not have "
+                                   f"(its USVs: {sorted(wanted)})")
+            hosted[uid] = name
+    unhosted = sorted(wanted - set(hosted))
+    if unhosted:
+        waiting = sorted(n for n, r in node.present.items() if r == "plant" and n not in hulls)
+        missing.append(f"USV {', '.join(map(str, unhosted))} (no plant node hosts "
+                       f"{'it' if len(unhosted) == 1 else 'them'}"
+                       + (f"; no hull reply yet from {', '.join(waiting)}" if waiting else "") + ")")
+    if missing:
+        return missing
+    plants = {name: [int(u) for u in reply["usv"]] for name, reply in sorted(hulls.items())}
+    members.update({name: "plant" for name in plants})
+    return RunPlan(epoch_ns=time.time_ns(), mode=node.mode, n_steps=node.scenario.run.n_steps,
+                   step_s=node.scenario.run.step_s, controller=node.name, members=members, plants=plants)
+
+
+def _query_hull(node: Node, plant: str):
+    put = node.inbox.put
+
+    def on_reply(reply: zenoh.Reply):
+        if reply.ok is None:
+            return
+        try:
+            doc = json.loads(reply.ok.payload.to_bytes())
+            doc = {"usv": [int(u) for u in doc["usv"]],
+                   "parameters": {str(r): [float(v) for v in vals] for r, vals in doc["parameters"].items()}}
+        except (ValueError, KeyError, TypeError):
+            return
+        put(("hull", plant, doc))
+
+    node.session.get(node.extra_keys.hull(plant), on_reply, timeout=node.start_timeout_s)

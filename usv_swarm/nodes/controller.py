@@ -1,0 +1,235 @@
+"""Controller node: the paper's controller (`usv_swarm.loop.SwarmController`, as in the in-process run).
+
+It coordinates the start (see `usv_swarm.nodes.common`) and builds its hull model
+from the hull parameters the plant nodes report, never from constants.
+
+lockstep: for step k wait for STATE k of every plant node and the operator's
+COMMAND k and OBSTACLES k, compute, publish TAU k. It also keeps at most
+`RECORDER_WINDOW` steps ahead of the recorder, so a slow disk bounds the run's
+speed instead of growing queues.
+realtime: tick half a period after the plants (states of step k have arrived by
+then), compute from the latest state of every plant node and publish TAU tagged
+with the oldest state's step. No new state means no TAU: the plants then fall
+back to zero thrust on their own.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import zenoh
+
+from plants import HULL_PARAMETER_ROLES
+from usv_swarm.loop import SwarmController
+from usv_swarm.nodes.common import (Clock, InputTimeout, Node, RunEnded, RunPlan, Stats, StartRefused,
+                                    coordinate_start)
+from usv_swarm.wire import TAU_DTYPE, Message, MsgType, TauFlag, encode
+
+#: Steps the controller may run ahead of the recorder's last reported step (lockstep).
+RECORDER_WINDOW = 1000
+_STATE_FIELDS = ("x", "y", "psi", "u", "v", "r")
+
+
+class SwarmInputs:
+    """Gathers the plant nodes' batched states into the scenario's USV order, and the hull model."""
+
+    def __init__(self, usv_ids, plan: RunPlan, hulls: dict[str, dict]):
+        self.usv_ids = np.array(usv_ids, dtype=np.uint32)
+        row_of = {int(u): i for i, u in enumerate(usv_ids)}
+        self.rows = {name: np.array([row_of[u] for u in ids]) for name, ids in plan.plants.items()}
+        self.ids = {name: np.array(ids, dtype=np.uint32) for name, ids in plan.plants.items()}
+        self.states = np.empty((len(usv_ids), 6))
+        params = {}
+        for name, reply in hulls.items():
+            missing = [r for r in HULL_PARAMETER_ROLES if r not in reply["parameters"]]
+            if missing:
+                raise StartRefused(f"plant '{name}' reports no hull parameters {missing}")
+            for role in HULL_PARAMETER_ROLES:
+                params.setdefault(role, np.empty(len(usv_ids)))[self.rows[name]] = reply["parameters"][role]
+        self.hull_parameters = params
+
+    def accepts(self, plant: str, msg: Message) -> bool:
+        return np.array_equal(msg.records["usv"], self.ids[plant])
+
+    def put(self, plant: str, msg: Message):
+        rows, rec = self.rows[plant], msg.records
+        for j, name in enumerate(_STATE_FIELDS):
+            self.states[rows, j] = rec[name]
+
+
+def command_arrays(msg: Message) -> tuple[np.ndarray, np.ndarray]:
+    """X_h and X_h_dot from a COMMAND message."""
+    c = msg.records[0]
+    return (np.array([c["x"], c["y"], c["sigma"]]), np.array([c["x_dot"], c["y_dot"], c["sigma_dot"]]))
+
+
+def obstacle_arrays(msg: Message) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Positions (m, 2), safe and avoidance radii (m,) from an OBSTACLES message."""
+    rec = msg.records
+    return (np.column_stack([rec["x"], rec["y"]]), np.array(rec["radius_safe_m"]),
+            np.array(rec["radius_avoid_m"]))
+
+
+class _TauPublisher:
+    def __init__(self, node: Node, usv_ids: np.ndarray):
+        self._node = node
+        self._pub = node.publisher(node.keys.tau)
+        self._records = np.zeros(len(usv_ids), dtype=TAU_DTYPE)
+        self._records["usv"] = usv_ids
+
+    def publish(self, step: int, out):
+        rec = self._records
+        rec["tau_u"] = out.tau_u
+        rec["tau_r"] = out.tau_r
+        rec["psi_err"] = out.psi_err
+        rec["flags"] = (np.where(out.saturated_u, TauFlag.SATURATED_U, 0)
+                        | np.where(out.saturated_r, TauFlag.SATURATED_R, 0))
+        self._send(step)
+
+    def safe_stop(self, step: int):
+        for name in ("tau_u", "tau_r", "psi_err"):
+            self._records[name] = 0.0
+        self._records["flags"] = TauFlag.SAFE_STOP
+        self._send(step)
+
+    def _send(self, step: int):
+        plan = self._node.plan
+        self._pub.put(encode(MsgType.TAU, self._records, epoch_ns=plan.epoch_ns, step=step,
+                             t_s=step * plan.step_s, wall_ns=time.time_ns()))
+
+
+def main(conf: zenoh.Config, node_args: dict, *, stale_periods: int = 5) -> int:
+    scenario = node_args["scenario"]
+    with zenoh.open(conf) as session:
+        node = Node(session, role="controller", **node_args)
+        if node.mode == "lockstep":
+            for key, kind in ((node.keys.state_all, "state"), (node.keys.command, "command"),
+                              (node.keys.obstacles, "obstacles")):
+                node.subscribe(key, kind)
+            inputs = None
+        else:
+            inputs = {"command": node.ring(node.keys.command, MsgType.COMMAND),
+                      "obstacles": node.ring(node.keys.obstacles, MsgType.OBSTACLES)}
+
+        def declare_state_rings(plan: RunPlan):
+            # Declared before 'go', so the plants know of these subscribers before their first state.
+            if inputs is not None:
+                inputs["states"] = {p: node.ring(node.keys.state(p), MsgType.STATE) for p in plan.plants}
+
+        tau = None
+        node.declare_alive()
+        try:
+            plan, hulls = coordinate_start(node, declare_state_rings)
+            swarm = SwarmInputs(scenario.usv_ids, plan, hulls)
+            controller = SwarmController(scenario.controller, swarm.hull_parameters, scenario.run.step_s)
+            tau = _TauPublisher(node, swarm.usv_ids)
+            if node.mode == "lockstep":
+                stats = _run_lockstep(node, swarm, controller, tau)
+            else:
+                stats = _run_realtime(node, swarm, controller, tau, inputs, stale_periods)
+        except RunEnded as exc:
+            node.log.error("%s", exc.reason)
+            if node.plan is not None:
+                if tau is not None:
+                    tau.safe_stop(node.step)
+                node.event("abort", reason=exc.reason)
+            node.close()
+            raise
+        node.event("finished", stats={**stats, "dropped": sum(node.drops.values())})
+        node.wait_for_finish_of(plan.names("recorder"), node.input_timeout_s)
+        node.close()
+    return 0
+
+
+def _run_lockstep(node: Node, swarm: SwarmInputs, controller: SwarmController, tau: _TauPublisher) -> dict:
+    plan = node.plan
+    plants = list(plan.plants)
+    recorder = plan.names("recorder")[0]
+    states: dict[int, dict[str, Message]] = {}
+    commands: dict[int, Message] = {}
+    obstacles: dict[int, Message] = {}
+    recorded = -1
+    compute = Stats()
+    for k in range(plan.n_steps + 1):
+        node.step = k
+        while True:
+            got = states.get(k, {})
+            if len(got) == len(plants) and k in commands and k in obstacles and k - recorded <= RECORDER_WINDOW:
+                break
+            item = node.next(node.input_timeout_s)
+            if item is None:
+                missing = [f"STATE from plant '{p}'" for p in plants if p not in got]
+                missing += [f"{kind} from the operator" for kind, have in
+                            (("COMMAND", commands), ("OBSTACLES", obstacles)) if k not in have]
+                if k - recorded > RECORDER_WINDOW:
+                    missing.append(f"progress from recorder '{recorder}' (at step {recorded})")
+                raise InputTimeout(f"step {k}: nothing received for {node.input_timeout_s:g} s; "
+                                   f"waiting for {', '.join(missing)}")
+            if item.kind == "event":
+                if item.data["event"] == "progress" and item.source == recorder:
+                    recorded = int(item.data["step"])
+                continue
+            if item.msg.step < k:
+                node.drop(item.source, f"{item.kind} for step {item.msg.step}, already past it")
+            elif item.kind == "state":
+                if item.source not in swarm.ids or not swarm.accepts(item.source, item.msg):
+                    node.drop(f"{node.keys.state(item.source)}", "STATE from a node or with USVs "
+                                                                  "not in the run's plan")
+                else:
+                    states.setdefault(item.msg.step, {})[item.source] = item.msg
+            else:
+                (commands if item.kind == "command" else obstacles)[item.msg.step] = item.msg
+        started = time.perf_counter()
+        for plant, msg in states.pop(k).items():
+            swarm.put(plant, msg)
+        X_h, X_h_dot = command_arrays(commands.pop(k))
+        obs_pos, obs_safe, obs_avoid = obstacle_arrays(obstacles.pop(k))
+        out = controller.step(swarm.states, X_h, X_h_dot, obs_pos, obs_safe, obs_avoid)
+        tau.publish(k, out)
+        compute.add((time.perf_counter() - started) * 1e6)
+    return {"compute": compute.as_dict()}
+
+
+def _run_realtime(node: Node, swarm: SwarmInputs, controller: SwarmController, tau: _TauPublisher,
+                  inputs: dict, stale_periods: int) -> dict:
+    plan = node.plan
+    clock = Clock(plan.t0_wall_ns, plan.step_s, phase=0.5)
+    compute = Stats()
+    answered = -1
+    no_new_state = 0
+    stale_reported = False
+    k = 0
+    while k <= plan.n_steps:
+        while (remaining := clock.deadline(k) - time.monotonic()) > 0:
+            node.next(remaining)
+        clock.lateness.add(-remaining * 1e6)
+        latest = {p: ring.pull() for p, ring in inputs["states"].items()}
+        command, obstacles = inputs["command"].pull(), inputs["obstacles"].pull()
+        fresh = [m for m in latest.values() if m is not None]
+        step = min(m.step for m in fresh) if len(fresh) == len(latest) else -1
+        if step > answered and command is not None and obstacles is not None:
+            started = time.perf_counter()
+            for plant, msg in latest.items():
+                if swarm.accepts(plant, msg):
+                    swarm.put(plant, msg)
+            X_h, X_h_dot = command_arrays(command)
+            obs_pos, obs_safe, obs_avoid = obstacle_arrays(obstacles)
+            out = controller.step(swarm.states, X_h, X_h_dot, obs_pos, obs_safe, obs_avoid)
+            tau.publish(step, out)
+            compute.add((time.perf_counter() - started) * 1e6)
+            answered = node.step = step
+            stale_reported = False
+        else:
+            no_new_state += 1
+            if k - max(step, answered) > stale_periods and not stale_reported:
+                lagging = [p for p, m in latest.items() if m is None or m.step <= answered]
+                node.log.warning("tick %d: no new state from %s for %d periods", k,
+                                 ", ".join(lagging) or "the operator", k - answered)
+                node.event("stale_input", step=k, nodes=lagging)
+                stale_reported = True
+        skip = clock.late_ticks(k)
+        clock.skipped += skip
+        k += 1 + skip
+    return {"tick_lateness": clock.lateness.as_dict(), "ticks_skipped": clock.skipped,
+            "ticks_without_new_state": no_new_state, "compute": compute.as_dict()}

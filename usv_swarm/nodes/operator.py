@@ -1,0 +1,154 @@
+"""Operator node: plays the scenario's target and obstacles, or a person's live command.
+
+`usv-swarm teleop --center X Y --sigma S` sends a COMMAND to this node's
+queryable (`usv/<swarm>/teleop`); from then on X_h is that command with zero
+rate. The reply says which step it applies from.
+
+lockstep: COMMAND and OBSTACLES run `LEAD` steps ahead of the controller's
+TAU, so the controller never waits for them; a teleop command therefore applies
+from LEAD + 1 steps after the step the controller was at.
+realtime: COMMAND k and OBSTACLES k are published at tick k.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+
+import numpy as np
+import zenoh
+
+from usv_swarm.nodes.common import Clock, InputTimeout, Node, RunEnded, await_start
+from usv_swarm.scenario import Scenario
+from usv_swarm.wire import COMMAND_DTYPE, OBSTACLE_DTYPE, MsgType, WireError, decode, encode
+
+#: Steps the operator's messages run ahead of the controller's TAU in lockstep.
+LEAD = 2
+
+
+class Teleop:
+    """The latest command a person sent, set from the queryable's callback and read by the step loop."""
+
+    def __init__(self, node: Node):
+        self._node = node
+        #: (X_h (3,), the step it applies from) once a person took over.
+        self.command: tuple[np.ndarray, int] | None = None
+        key = node.extra_keys.teleop
+        node._decl.append(node.session.declare_queryable(key, self._on_query))
+
+    def _on_query(self, query: zenoh.Query):
+        try:
+            if query.payload is None:
+                raise WireError("no payload")
+            msg = decode(query.payload.to_bytes())
+            if msg.type is not MsgType.COMMAND or len(msg.records) != 1:
+                raise WireError(f"expected one COMMAND record, got {len(msg.records)} {msg.type.name}")
+            c = msg.records[0]
+            X_h = np.array([c["x"], c["y"], c["sigma"]], dtype=float)
+            if not np.all(np.isfinite(X_h)) or not X_h[2] > 0:
+                raise WireError(f"X_h must be finite with sigma > 0, got {X_h.tolist()}")
+        except WireError as exc:
+            self._node.drop(self._node.extra_keys.teleop, str(exc))
+            query.reply_err(json.dumps({"accepted": False, "reason": str(exc)}))
+            return
+        applies_from = self._node.step + (LEAD + 1 if self._node.mode == "lockstep" else 1)
+        self.command = (X_h, applies_from)
+        query.reply(self._node.extra_keys.teleop,
+                    json.dumps({"accepted": True, "node": self._node.name, "step": applies_from,
+                                "X_h": X_h.tolist()}))
+
+
+class _Publisher:
+    def __init__(self, node: Node, scenario: Scenario, teleop: Teleop):
+        self._node = node
+        self._scenario = scenario
+        self._teleop = teleop
+        self._cmd_pub = node.publisher(node.keys.command)
+        self._obs_pub = node.publisher(node.keys.obstacles)
+        self._command = np.zeros(1, dtype=COMMAND_DTYPE)
+        self._obstacles = np.zeros(len(scenario.obstacles), dtype=OBSTACLE_DTYPE)
+        self._obstacles["obstacle"] = [ob.id for ob in scenario.obstacles]
+        self._reported = None
+
+    def publish(self, k: int):
+        plan = self._node.plan
+        t = k * plan.step_s
+        X_h, X_h_dot = self._scenario.command(t)
+        person = self._teleop.command
+        if person is not None and k >= person[1]:
+            X_h, X_h_dot = person[0], np.zeros(3)
+            if self._reported is not person:
+                self._reported = person
+                self._node.log.info("step %d: teleop X_h = %s", k, X_h.tolist())
+                self._node.event("teleop", step=k, X_h=X_h.tolist())
+        c = self._command
+        c["x"], c["y"], c["sigma"] = X_h
+        c["x_dot"], c["y_dot"], c["sigma_dot"] = X_h_dot
+        pos, vel, r_safe, r_avoid = self._scenario.obstacle_arrays(t)
+        o = self._obstacles
+        o["x"], o["y"], o["vx"], o["vy"] = pos[:, 0], pos[:, 1], vel[:, 0], vel[:, 1]
+        o["radius_safe_m"], o["radius_avoid_m"] = r_safe, r_avoid
+        header = dict(epoch_ns=plan.epoch_ns, step=k, t_s=t, wall_ns=time.time_ns())
+        self._cmd_pub.put(encode(MsgType.COMMAND, c, **header))
+        self._obs_pub.put(encode(MsgType.OBSTACLES, o, **header))
+
+
+def main(conf: zenoh.Config, node_args: dict) -> int:
+    scenario = node_args["scenario"]
+    with zenoh.open(conf) as session:
+        node = Node(session, role="operator", **node_args)
+        teleop = Teleop(node)
+        publisher = _Publisher(node, scenario, teleop)
+        if node.mode == "lockstep":
+            node.subscribe(node.keys.tau, "tau")
+        node.declare_alive()
+        try:
+            plan = await_start(node)
+            if node.mode == "lockstep":
+                stats = _run_lockstep(node, publisher)
+            else:
+                stats = _run_realtime(node, publisher)
+        except RunEnded as exc:
+            node.log.error("%s", exc.reason)
+            if node.plan is not None:
+                node.event("abort", reason=exc.reason)
+            node.close()
+            raise
+        node.event("finished", stats={**stats, "dropped": sum(node.drops.values())})
+        node.wait_for_finish_of(plan.names("recorder"), node.input_timeout_s)
+        node.close()
+    return 0
+
+
+def _run_lockstep(node: Node, publisher: _Publisher) -> dict:
+    n_steps = node.plan.n_steps
+    for k in range(min(LEAD, n_steps) + 1):
+        publisher.publish(k)
+    while node.step < n_steps:
+        item = node.next(node.input_timeout_s)
+        if item is None:
+            raise InputTimeout(f"no TAU for step {node.step} from controller '{node.plan.controller}' "
+                               f"within {node.input_timeout_s:g} s (connected but silent)")
+        if item.kind != "tau":
+            continue
+        node.step = item.msg.step
+        if node.step + LEAD + 1 <= n_steps:
+            publisher.publish(node.step + LEAD + 1)
+    return {}
+
+
+def _run_realtime(node: Node, publisher: _Publisher) -> dict:
+    plan = node.plan
+    clock = Clock(plan.t0_wall_ns, plan.step_s)
+    k = 0
+    while k <= plan.n_steps:
+        while (remaining := clock.deadline(k) - time.monotonic()) > 0:
+            node.next(remaining)
+        clock.lateness.add(-remaining * 1e6)
+        node.step = k
+        publisher.publish(k)
+        skip = clock.late_ticks(k)
+        clock.skipped += skip
+        k += 1 + skip
+    return {"tick_lateness": clock.lateness.as_dict(), "ticks_skipped": clock.skipped}

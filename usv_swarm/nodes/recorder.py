@@ -1,0 +1,247 @@
+"""Recorder node: writes the run's results folder as the run goes, with `usv_swarm.results.ResultsWriter`.
+
+Step k is written once the STATE k of every plant node, the TAU k and the
+operator's COMMAND and OBSTACLES are in, in step order, exactly as the
+in-process run records it (e_h = X_s(p) - X_h, Eq. 6). A run that ends early
+keeps every step written so far and is marked incomplete with the reason.
+
+In realtime a step whose pieces are not all in `grace` steps after a later
+step's states are complete is written with what there is (TAU: the latest one
+before it, the one the plants held) or skipped if states are missing; both are
+counted in metrics.json, with the step jitter the recorder saw and the nodes'
+own timing.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from controller import swarm_task_state, task_error
+from usv_swarm.nodes.common import InputTimeout, Node, RunEnded, Stats, Terminated, await_start
+from usv_swarm.nodes.controller import command_arrays, obstacle_arrays
+from usv_swarm.results import ResultsWriter
+from usv_swarm.scenario import scenario_to_dict
+from usv_swarm.wire import Message, TauFlag
+
+#: Recorded-step interval of the ``progress`` event (the controller's flow control) and progress lines.
+PROGRESS_EVERY = 100
+#: Realtime: how long after the producers' ``finished`` their last messages may still come in.
+_LAST_CALL_S = 0.5
+_STATE_FIELDS = ("x", "y", "psi", "u", "v", "r")
+
+
+class StepAssembler:
+    """Collects the pieces of each step and hands out complete steps in order."""
+
+    def __init__(self, usv_ids, plants: dict[str, list[int]], n_steps: int, strict: bool, grace: int):
+        self.usv_ids = tuple(usv_ids)
+        row_of = {int(u): i for i, u in enumerate(usv_ids)}
+        self.rows = {p: np.array([row_of[u] for u in ids]) for p, ids in plants.items()}
+        self.ids = {p: np.array(ids, dtype=np.uint32) for p, ids in plants.items()}
+        self.n_steps = n_steps
+        self.strict = strict
+        self.grace = grace
+        self.next_step = 0
+        self.states: dict[int, dict[str, Message]] = {}
+        self.state_arrival: dict[int, float] = {}
+        self.tau: dict[int, Message] = {}
+        self.command: dict[int, Message] = {}
+        self.obstacles: dict[int, Message] = {}
+        self.newest_complete = -1
+        self.held_tau: Message | None = None
+        self.held = {"command": None, "obstacles": None}
+        self.steps_with_held_tau = 0
+        self.steps_skipped = 0
+
+    def add(self, kind: str, source: str, msg: Message) -> str | None:
+        """Store one message; return why it is refused, or None."""
+        if msg.step < self.next_step:
+            return f"{kind} for step {msg.step}, already recorded"
+        if kind == "state":
+            if source not in self.ids or not np.array_equal(msg.records["usv"], self.ids[source]):
+                return "STATE from a node or with USVs not in the run's plan"
+            got = self.states.setdefault(msg.step, {})
+            got[source] = msg
+            if len(got) == len(self.ids):
+                self.state_arrival[msg.step] = time.monotonic()
+                self.newest_complete = max(self.newest_complete, msg.step)
+        elif kind == "tau":
+            if msg.records.size and msg.records["flags"][0] & TauFlag.SAFE_STOP:
+                return "a safe-stop TAU is not a control result"
+            if not np.array_equal(msg.records["usv"], np.asarray(self.usv_ids, dtype=np.uint32)):
+                return "TAU whose USVs are not the scenario's"
+            self.tau[msg.step] = msg
+        else:
+            getattr(self, kind)[msg.step] = msg
+        return None
+
+    def ready(self):
+        """Yield (k, states, tau msg, command msg, obstacles msg, state arrival time) of writable steps."""
+        while self.next_step <= self.n_steps:
+            k = self.next_step
+            have_states = len(self.states.get(k, {})) == len(self.ids)
+            complete = have_states and k in self.tau and k in self.command and k in self.obstacles
+            expired = not self.strict and self.newest_complete >= k + self.grace
+            if not complete and not expired:
+                return
+            for kind in ("command", "obstacles"):
+                if k in getattr(self, kind):
+                    self.held[kind] = getattr(self, kind)[k]
+                getattr(self, kind).pop(k, None)
+            tau = self.tau.pop(k, None)
+            states = self.states.pop(k, None)
+            arrival = self.state_arrival.pop(k, None)
+            self.next_step += 1
+            if tau is not None:
+                self.held_tau = tau
+            if not have_states or self.held_tau is None or None in self.held.values():
+                self.steps_skipped += 1
+                continue
+            self.steps_with_held_tau += tau is None
+            yield k, states, self.held_tau, self.held["command"], self.held["obstacles"], arrival
+
+    def assemble_states(self, states: dict[str, Message]) -> np.ndarray:
+        out = np.empty((len(self.usv_ids), 6))
+        for plant, msg in states.items():
+            for j, name in enumerate(_STATE_FIELDS):
+                out[self.rows[plant], j] = msg.records[name]
+        return out
+
+    def missing(self) -> list[str]:
+        k = self.next_step
+        got = self.states.get(k, {})
+        out = [f"STATE from plant '{p}'" for p in self.ids if p not in got]
+        out += [f"{kind} from the {who}" for kind, who, have in
+                (("TAU", "controller", self.tau), ("COMMAND", "operator", self.command),
+                 ("OBSTACLES", "operator", self.obstacles)) if k not in have]
+        return out
+
+
+class JitterMeter:
+    """|interval between complete steps' arrivals - their spacing in steps x dt| [us]."""
+
+    def __init__(self, dt_s: float):
+        self.dt_s = dt_s
+        self.stats = Stats()
+        self._last: tuple[int, float] | None = None
+
+    def add(self, k: int, arrival: float):
+        if self._last is not None:
+            k0, t0 = self._last
+            self.stats.add(abs(arrival - t0 - (k - k0) * self.dt_s) * 1e6)
+        self._last = (k, arrival)
+
+
+def _record(writer: ResultsWriter, usv_ids, dt: float, k: int, states: np.ndarray, tau_msg: Message,
+            command: Message, obstacles: Message):
+    t = k * dt
+    X_h, _ = command_arrays(command)
+    obs_pos, obs_safe, obs_avoid = obstacle_arrays(obstacles)
+    tau_rec = tau_msg.records
+    tau = np.column_stack([tau_rec["tau_u"], tau_rec["tau_r"]])
+    e_h = task_error(swarm_task_state(states[:, :2]), X_h)
+    flags = tau_rec["flags"]
+    writer.record(t, usv_ids, states, tau, tau_rec["psi_err"], obstacles.records["obstacle"], obs_pos,
+                  obs_safe, obs_avoid, e_h, X_h[:2], (flags & TauFlag.SATURATED_U) != 0,
+                  (flags & TauFlag.SATURATED_R) != 0)
+
+
+def main(conf: zenoh.Config, node_args: dict, out_dir: str | Path, *, stale_periods: int = 5,
+         progress_lines: bool = False) -> int:
+    scenario = node_args["scenario"]
+    with zenoh.open(conf) as session:
+        node = Node(session, role="recorder", **node_args)
+        for key, kind in ((node.keys.state_all, "state"), (node.keys.tau, "tau"),
+                          (node.keys.command, "command"), (node.keys.obstacles, "obstacles")):
+            node.subscribe(key, kind)
+        node.declare_alive()
+        try:
+            plan = await_start(node)
+        except RunEnded as exc:
+            node.log.error("%s", exc.reason)
+            node.close()
+            raise
+        assembler = StepAssembler(scenario.usv_ids, plan.plants, plan.n_steps,
+                                  strict=plan.mode == "lockstep", grace=stale_periods)
+        with ResultsWriter(out_dir, scenario_to_dict(scenario), scenario.controller.usv_safe_radius_m) as writer:
+            try:
+                extra = _run(node, assembler, writer, progress_lines)
+            except RunEnded as exc:
+                for item in node.drain():
+                    if item.msg is not None:
+                        assembler.add(item.kind, item.source, item.msg)
+                _write_ready(node, assembler, writer, JitterMeter(plan.step_s), progress_lines)
+                node.log.error("%s; results so far kept in %s (incomplete)", exc.reason, out_dir)
+                if not isinstance(exc, Terminated):
+                    node.event("abort", reason=exc.reason)
+                writer.abort(f"{exc.reason} (recorded {assembler.next_step} of {plan.n_steps + 1} steps)")
+                node.close()
+                raise
+            metrics = writer.finish(**extra)
+        node.event("finished", stats={"steps": metrics["steps"]})
+        node.close()
+    return 0
+
+
+def _run(node: Node, assembler: StepAssembler, writer: ResultsWriter, progress_lines: bool) -> dict:
+    plan = node.plan
+    others = [n for n in plan.members if n != node.name]
+    producers = plan.names("plant") + [plan.controller]
+    jitter = JitterMeter(plan.step_s)
+    last_call = None
+    started = time.perf_counter()
+    while assembler.next_step <= plan.n_steps:
+        wait = node.input_timeout_s if last_call is None else max(0.0, last_call - time.monotonic())
+        item = node.next(wait)
+        if item is None and last_call is not None:
+            assembler.newest_complete = plan.n_steps + assembler.grace
+        elif item is None:
+            raise InputTimeout(f"step {assembler.next_step}: nothing received for {node.input_timeout_s:g} s; "
+                               f"waiting for {', '.join(assembler.missing())}")
+        elif item.msg is not None:
+            refused = assembler.add(item.kind, item.source, item.msg)
+            if refused:
+                node.drop(item.source, refused)
+        elif (item.kind == "event" and not assembler.strict and item.data["event"] == "finished"
+              and last_call is None and all(n in node.finished for n in producers)):
+            # Realtime: the plants and the controller are done. Their last messages may still be
+            # behind this event in the inbox (other subscribers), so give them a moment.
+            last_call = time.monotonic() + _LAST_CALL_S
+        _write_ready(node, assembler, writer, jitter, progress_lines)
+    loop_wall = time.perf_counter() - started
+    node.event("progress", step=assembler.next_step)
+    node.wait_for_finish_of(others, node.input_timeout_s)
+    nodes = {f"{plan.members[n]}/{n}": node.finished[n].get("stats", {})
+             for n in others if n in node.finished}
+    extra = {"mode": plan.mode, "plant_nodes": len(plan.plants), "loop_wall_time_s": loop_wall,
+             "nodes": nodes, "dropped_messages": sum(node.drops.values()) + sum(
+                 s.get("dropped", 0) for s in nodes.values())}
+    if plan.mode == "realtime":
+        extra.update(step_period_jitter=jitter.stats.as_dict(), steps_skipped=assembler.steps_skipped,
+                     steps_with_held_tau=assembler.steps_with_held_tau,
+                     zero_thrust_steps=sum(s.get("zero_thrust_steps", 0) for s in nodes.values()))
+    else:
+        trips = [s["round_trip"] for s in nodes.values() if s.get("round_trip", {}).get("n")]
+        if trips:
+            extra["round_trip_mean_us"] = max(t["mean_us"] for t in trips)
+    return extra
+
+
+def _write_ready(node: Node, assembler: StepAssembler, writer: ResultsWriter, jitter: JitterMeter,
+                 progress_lines: bool):
+    dt = node.plan.step_s
+    for k, states, tau, command, obstacles, arrival in assembler.ready():
+        _record(writer, assembler.usv_ids, dt, k, assembler.assemble_states(states), tau, command, obstacles)
+        if arrival is not None:
+            jitter.add(k, arrival)
+        written = k + 1
+        if written % PROGRESS_EVERY == 0:
+            node.event("progress", step=written)
+            if progress_lines:
+                print(f"progress {written}", flush=True)
+    if progress_lines and assembler.next_step > assembler.n_steps:
+        print(f"progress {assembler.next_step}", flush=True)
