@@ -66,10 +66,12 @@ def one_run(job):
     from usv_swarm.scenario import UsvSpec, load_scenario
 
     scenario = load_scenario(ROOT / "scenarios" / f"{scenario_name}.toml")
-    start = random_start(scenario, seed, radius_m)
-    usvs = tuple(UsvSpec(u.id, tuple(float(v) for v in row)) for u, row in zip(scenario.usvs, start))
-    controller = dataclasses.replace(scenario.controller, **VARIANTS[variant])
-    scenario = dataclasses.replace(scenario, usvs=usvs, controller=controller)
+    if seed is not None:
+        start = random_start(scenario, seed, radius_m)
+        usvs = tuple(UsvSpec(u.id, tuple(float(v) for v in row)) for u, row in zip(scenario.usvs, start))
+        scenario = dataclasses.replace(scenario, usvs=usvs)
+    scenario = dataclasses.replace(scenario, controller=dataclasses.replace(scenario.controller,
+                                                                            **VARIANTS[variant]))
     metrics = run_inprocess(scenario, None, progress=False)
     return {"scenario": scenario_name, "variant": variant, "seed": seed, **metrics}
 
@@ -95,6 +97,20 @@ def summarise(rows):
     return "\n".join(lines)
 
 
+def as_written_table(rows):
+    lines = ["| scenario | variant | min separation [m] | separation violations [steps] "
+             "| min clearance beyond r_o [m] | clearance violations [steps] | centre RMS t>=20 s [m] "
+             "| centre max t>=20 s [m] | saturated tau_u / tau_r |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for r in rows:
+        lines.append(f"| {r['scenario']} | {r['variant']} | {r['min_separation_m']:.2f} "
+                     f"| {r['separation_violations']} | {r['min_obstacle_clearance_m']:.2f} "
+                     f"| {r['clearance_violations']} | {r[SETTLED_KEY]:.1f} "
+                     f"| {r['tracking_error_max_after_20s_m']:.1f} "
+                     f"| {100 * r['saturated_tau_u_fraction']:.0f} % / {100 * r['saturated_tau_r_fraction']:.0f} % |")
+    return "\n".join(lines)
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=100)
@@ -102,18 +118,21 @@ def main(argv=None):
     parser.add_argument("--radius", type=float, default=60.0, help="start disc radius [m]")
     parser.add_argument("--variants", nargs="*", default=list(VARIANTS), choices=list(VARIANTS))
     parser.add_argument("--json", type=Path, help="write every run's metrics here")
+    parser.add_argument("--as-written", action="store_true",
+                        help="run each scenario once per variant from its own start poses instead")
     args = parser.parse_args(argv)
     from fmu_build import ensure_fmu
 
     ensure_fmu()
-    jobs = [(s, v, seed, args.radius) for s in SCENARIOS for v in args.variants for seed in range(args.seeds)]
+    seeds = [None] if args.as_written else range(args.seeds)
+    jobs = [(s, v, seed, args.radius) for s in SCENARIOS for v in args.variants for seed in seeds]
     rows = []
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
         for i, row in enumerate(pool.map(one_run, jobs, chunksize=4), 1):
             rows.append(row)
             if i % 20 == 0:
                 print(f"{i}/{len(jobs)} runs", file=sys.stderr, flush=True)
-    print(summarise(rows))
+    print(as_written_table(rows) if args.as_written else summarise(rows))
     if args.json:
         args.json.write_text(json.dumps({"radius_m": args.radius, "seeds": args.seeds, "runs": rows}, indent=1))
 
