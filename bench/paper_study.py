@@ -61,11 +61,13 @@ def random_start(scenario, seed: int, radius_m: float) -> np.ndarray:
 
 
 def one_run(job):
-    scenario_name, variant, seed, radius_m = job
+    scenario_name, variant, seed, radius_m, fmu = job
     from usv_swarm.inprocess import run_inprocess
     from usv_swarm.scenario import UsvSpec, load_scenario
 
     scenario = load_scenario(ROOT / "scenarios" / f"{scenario_name}.toml")
+    if fmu is not None:
+        scenario = dataclasses.replace(scenario, hull=dataclasses.replace(scenario.hull, fmu=str(fmu)))
     if seed is not None:
         start = random_start(scenario, seed, radius_m)
         usvs = tuple(UsvSpec(u.id, tuple(float(v) for v in row)) for u, row in zip(scenario.usvs, start))
@@ -118,14 +120,16 @@ def main(argv=None):
     parser.add_argument("--radius", type=float, default=60.0, help="start disc radius [m]")
     parser.add_argument("--variants", nargs="*", default=list(VARIANTS), choices=list(VARIANTS))
     parser.add_argument("--json", type=Path, help="write every run's metrics here")
+    parser.add_argument("--fmu", type=Path,
+                        help="hull FMU to use (default: build the project's own once, before the runs)")
     parser.add_argument("--as-written", action="store_true",
                         help="run each scenario once per variant from its own start poses instead")
     args = parser.parse_args(argv)
     from fmu_build import ensure_fmu
 
-    ensure_fmu()
+    fmu = (args.fmu or ensure_fmu()).resolve()
     seeds = [None] if args.as_written else range(args.seeds)
-    jobs = [(s, v, seed, args.radius) for s in SCENARIOS for v in args.variants for seed in seeds]
+    jobs = [(s, v, seed, args.radius, fmu) for s in SCENARIOS for v in args.variants for seed in seeds]
     rows = []
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
         for i, row in enumerate(pool.map(one_run, jobs, chunksize=4), 1):
