@@ -45,5 +45,9 @@ class PeriodicTimer:
         """True once per tick whose time has come; then the next tick is the first after `now_s`."""
         if now_s < self.next_due_s:
             return False
-        self._tick = math.floor((now_s - self.start_s) / self.period_s) + 1
+        tick = max(self._tick + 1, math.floor((now_s - self.start_s) / self.period_s) + 1)
+        # The division can round down across a tick boundary (0.3 / 0.1 = 2.999...).
+        while self.start_s + tick * self.period_s <= now_s:
+            tick += 1
+        self._tick = tick
         return True

@@ -94,8 +94,16 @@ def _export_usv(rows: np.ndarray, link: LinkConfig, profile: Profile, config: Br
     vehicle = _Frames(link.target_system, link.target_component, frames)
     targets = dict(target_system=link.target_system, target_component=link.target_component)
     rate_hz = link.stream_rate_hz
-    end_s = float(rows[-1, 0])
-    last_tick = math.floor(end_s * rate_hz + _TIME_TOLERANCE_S)
+    last_tick = math.floor(float(rows[-1, 0]) * rate_hz + _TIME_TOLERANCE_S)
+    stop_us = round((last_tick + 1) * 1e6 / rate_hz)
+    heartbeat_us = round(HEARTBEAT_PERIOD_S * 1e6)
+    # Made first, so that at equal times a heartbeat precedes the setpoint; the last
+    # is the first after the HOLD request, showing HOLD.
+    for time_us in range(0, stop_us + heartbeat_us + 1, heartbeat_us):
+        bridge.add(time_us, mavlink2.MAVLink_heartbeat_message(
+            mavlink2.MAV_TYPE_GCS, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, mavlink2.MAV_STATE_ACTIVE, 3))
+        mode = profile.vehicle_mode if time_us <= stop_us else RoverMode.HOLD
+        vehicle.add(time_us, vehicle_heartbeat(mode, armed=True))
     times_s = rows[:, 0]
     for tick in range(last_tick + 1):
         t_s = tick / rate_hz
@@ -106,19 +114,11 @@ def _export_usv(rows: np.ndarray, link: LinkConfig, profile: Profile, config: Br
             vehicle.add(time_us, msg)
         bridge.add(time_us, profile.setpoint(float(row[8]), float(row[9]), state, config.hull, link.autopilot,
                                              time_boot_ms=round(t_s * 1000), **targets))
-    stop_tick = last_tick + 1
-    stop_us = round(stop_tick * 1e6 / rate_hz)
     bridge.add(stop_us, profile.zero_setpoint(config.hull, link.autopilot,
                                               time_boot_ms=round(stop_us / 1000), **targets))
     bridge.add(stop_us, mavlink2.MAVLink_command_long_message(
         link.target_system, link.target_component, mavlink2.MAV_CMD_DO_SET_MODE, 0,
         mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, RoverMode.HOLD, 0, 0, 0, 0, 0))
-    heartbeat_us = round(HEARTBEAT_PERIOD_S * 1e6)
-    for time_us in range(0, stop_us + heartbeat_us, heartbeat_us):
-        bridge.add(time_us, mavlink2.MAVLink_heartbeat_message(
-            mavlink2.MAV_TYPE_GCS, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, mavlink2.MAV_STATE_ACTIVE, 3))
-        mode = profile.vehicle_mode if time_us < stop_us else RoverMode.HOLD
-        vehicle.add(time_us, vehicle_heartbeat(mode, armed=True))
     for time_us, _, frame in sorted(frames):
         out.write(EXPORT_EPOCH_US + time_us, frame)
 

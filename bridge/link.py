@@ -1,12 +1,13 @@
 """One MAVLink 2 link to one vehicle, behaving as a well-mannered ground station.
 
-Threads and call order. `MavlinkLink.open` -> `start` (receiving thread) -> any of
-`wait_heartbeat`, `send`, `set_mode`, `arm`, ... -> `close`. A `HeartbeatPump`
-thread sends the 1 Hz HEARTBEATs of every link, so neither the setpoint stream nor
-a command waiting for its ACK can delay them. `send` may be called from any thread;
-each frame is sent and logged under the link's lock, which is held for one frame only.
-Commands (`command_long`, `set_mode`, `arm`) block until acknowledged and confirmed;
-`submit` runs them on the link's own worker thread instead.
+Threads and call order. `MavlinkLink.open` -> any of `wait_heartbeat`, `send`,
+`set_mode`, `arm`, ... -> `close`. A `ReceiveHub` thread receives on every link it
+is given (one of its own when none is), waiting on all their sockets at once. A
+`HeartbeatPump` thread sends the 1 Hz HEARTBEATs of every link, so neither the
+setpoint stream nor a command waiting for its ACK can delay them. `send` may be called
+from any thread; each frame is sent and logged under the link's lock, which is held
+for one frame only. Commands (`command_long`, `set_mode`, `arm`) block until
+acknowledged and confirmed; `submit` runs them on the link's own worker thread instead.
 
 Every wait that can time out raises a named exception (`HeartbeatTimeout`,
 `CommandTimeout`, `NotConfirmed`); none returns None.
@@ -16,6 +17,8 @@ from __future__ import annotations
 
 import logging
 import queue
+import selectors
+import socket
 import threading
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -35,8 +38,6 @@ from bridge.tlog import TlogWriter
 logger = logging.getLogger(__name__)
 
 HEARTBEAT_PERIOD_S = 1.0
-#: How long the receiving thread waits for data before checking whether to stop [s].
-_RECEIVE_POLL_S = 0.1
 _RESULT_NAMES = {entry: value.name.removeprefix("MAV_RESULT_")
                  for entry, value in mavlink2.enums["MAV_RESULT"].items()}
 _STATUSTEXT_LOG_LEVELS = {
@@ -170,7 +171,8 @@ class MavlinkLink:
         self.bad_frames = 0
         self.lost: str | None = None
         self._closing = threading.Event()
-        self._receiver = threading.Thread(target=self._receive_loop, name=f"usv{self.usv}-receive", daemon=True)
+        self._hub: ReceiveHub | None = None
+        self._own_hub = False
         self._commands = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"usv{self.usv}-commands")
         if signing is not None:
             signing.install(conn.mav)
@@ -180,20 +182,30 @@ class MavlinkLink:
 
     @classmethod
     def open(cls, config: LinkConfig, *, clock: Clock, tlog: TlogWriter | None = None,
-             signing_key: bytes | None = None,
+             signing_key: bytes | None = None, hub: ReceiveHub | None = None,
              on_statustext: Callable[[int, StatusText], None] | None = None,
              wall_clock: Callable[[], int] = wall_clock_us) -> MavlinkLink:
-        """Open `config.url` and start receiving; raise `LinkOpenError` when the URL cannot be opened."""
+        """Open `config.url` and start receiving on `hub` (a private one if None).
+
+        Raises `LinkOpenError` when the URL cannot be opened.
+        """
         link = cls(open_connection(config), config, clock=clock, tlog=tlog,
                    signing=SignatureGuard(signing_key) if signing_key is not None else None,
                    on_statustext=on_statustext, wall_clock=wall_clock)
-        link.start()
+        link.start(hub)
         return link
 
     # -- sending -----------------------------------------------------------------------------
 
-    def start(self) -> None:
-        self._receiver.start()
+    def start(self, hub: ReceiveHub | None = None) -> None:
+        """Start receiving on `hub`, or on a hub of the link's own that `close` stops."""
+        self._own_hub = hub is None
+        self._hub = ReceiveHub().start() if hub is None else hub
+        self._hub.add(self)
+
+    @property
+    def fd(self) -> int:
+        return self._conn.fd
 
     def time_boot_ms(self) -> int:
         """Milliseconds since the link opened, the bridge's "time since boot" in setpoints."""
@@ -220,21 +232,21 @@ class MavlinkLink:
             self.lost = f"{self.url}: connection closed by the vehicle"
             logger.error("USV %d: %s", self.usv, self.lost)
 
-    def _receive_loop(self) -> None:
-        while not self._closing.is_set() and self.lost is None:
-            if not self._conn.select(_RECEIVE_POLL_S):
-                continue
-            while not self._closing.is_set():
-                try:
-                    with self._lock:
-                        msg = self._conn.recv_msg()
-                except OSError as exc:
-                    self._on_connection_lost()
-                    logger.error("USV %d: receiving on %s failed: %s", self.usv, self.url, exc)
-                    return
-                if msg is None:
-                    break
-                self._dispatch(msg)
+    def receive_available(self) -> None:
+        """Parse and handle every frame that has arrived; called by the hub when the socket is readable."""
+        while True:
+            try:
+                with self._lock:
+                    if self._closing.is_set():
+                        return
+                    msg = self._conn.recv_msg()
+            except OSError as exc:
+                self._on_connection_lost()
+                logger.error("USV %d: receiving on %s failed: %s", self.usv, self.url, exc)
+                return
+            if msg is None:
+                return
+            self._dispatch(msg)
 
     def _dispatch(self, msg: mavlink2.MAVLink_message) -> None:
         msg_type = msg.get_type()
@@ -302,7 +314,7 @@ class MavlinkLink:
             lambda heartbeat: True, newer_than=0, timeout_s=timeout_s,
             error=lambda _: HeartbeatTimeout(
                 f"{self.url}: no HEARTBEAT from system {self.config.target_system} component "
-                f"{self.config.target_component} within {timeout_s:g} s (USV {self.usv})"))
+                f"{self.config.target_component} within {timeout_s:g} s"))
 
     # -- commands ----------------------------------------------------------------------------
 
@@ -390,12 +402,78 @@ class MavlinkLink:
                               ack_timeout_s=ack_timeout_s, attempts=attempts)
 
     def close(self) -> None:
-        """Stop the threads and close the connection (the log is the caller's)."""
-        self._closing.set()
+        """Stop receiving and commanding, and close the connection (the log is the caller's); idempotent."""
+        if self._closing.is_set():
+            return
         self._commands.shutdown(wait=True, cancel_futures=True)
-        if self._receiver.is_alive():
-            self._receiver.join()
-        self._conn.close()
+        self._closing.set()
+        if self._hub is not None:
+            self._hub.remove(self)
+            if self._own_hub:
+                self._hub.stop()
+        with self._lock:
+            self._conn.close()
+
+
+class ReceiveHub:
+    """One thread receiving on many links: it sleeps until one of their sockets is readable.
+
+    With a thread per link, a swarm of a thousand links would wake a thousand threads
+    to poll; here nothing runs while nothing arrives, and stopping is immediate.
+    mavutil's own select() is not used: it refuses descriptors >= FD_SETSIZE (1024),
+    which a bridge of a few hundred links (a socket and a log each) passes.
+    """
+
+    def __init__(self):
+        self._selector = selectors.DefaultSelector()
+        self._wake_receive, self._wake_send = socket.socketpair()
+        self._wake_receive.setblocking(False)
+        self._selector.register(self._wake_receive, selectors.EVENT_READ)
+        self._lock = threading.Lock()
+        self._stopping = False
+        self._thread = threading.Thread(target=self._run, name="mavlink-receive", daemon=True)
+
+    def start(self) -> ReceiveHub:
+        self._thread.start()
+        return self
+
+    def add(self, link: MavlinkLink) -> None:
+        with self._lock:
+            self._selector.register(link.fd, selectors.EVENT_READ, link)
+
+    def remove(self, link: MavlinkLink) -> None:
+        """Stop receiving on `link`; returns once the hub is no longer handling it."""
+        with self._lock:
+            try:
+                self._selector.unregister(link.fd)
+            except KeyError:  # a lost link is unregistered as soon as it is found lost
+                pass
+
+    def _run(self) -> None:
+        while True:
+            events = self._selector.select()
+            with self._lock:
+                if self._stopping:
+                    return
+                links = [key.data for key, _ in events if key.data is not None
+                         and key.fd in self._selector.get_map()]
+                for link in links:
+                    link.receive_available()
+                    if link.lost is not None:
+                        self._selector.unregister(link.fd)
+                try:
+                    self._wake_receive.recv(4096)
+                except BlockingIOError:
+                    pass
+
+    def stop(self) -> None:
+        with self._lock:
+            self._stopping = True
+        self._wake_send.send(b"\0")
+        self._thread.join()
+        self._selector.close()
+        self._wake_receive.close()
+        self._wake_send.close()
 
 
 class HeartbeatPump:

@@ -26,7 +26,7 @@ import zenoh
 from bridge.clock import Clock, MonotonicClock, PeriodicTimer
 from bridge.config import BridgeConfig, BridgeConfigError, parse_bridge_config
 from bridge.export import ExportError, export_tlogs
-from bridge.link import HeartbeatPump, LinkError, LinkOpenError, MavlinkLink, StatusText
+from bridge.link import HeartbeatPump, LinkError, LinkOpenError, MavlinkLink, ReceiveHub, StatusText
 from bridge.profiles import PROFILES, UnknownProfileError
 from bridge.signing import SigningKeyError, load_signing_key
 from bridge.stream import Bridge, BridgeStartError, start_links
@@ -108,11 +108,13 @@ def main(zenoh_config: zenoh.Config, swarm: str, bridge_config: BridgeConfig, ou
         def on_statustext(usv: int, status: StatusText) -> None:
             publish_event({"event": "statustext", "usv": usv, "severity": status.severity, "text": status.text})
 
+        hub = ReceiveHub().start()
+        stack.callback(hub.stop)
         links: list[MavlinkLink] = []
         for link_config in bridge_config.links:
             tlog = TlogWriter(tlog_path(out_dir, link_config.usv))
             stack.callback(tlog.close)
-            link = MavlinkLink.open(link_config, clock=clock, tlog=tlog, signing_key=signing_key,
+            link = MavlinkLink.open(link_config, clock=clock, tlog=tlog, signing_key=signing_key, hub=hub,
                                     on_statustext=on_statustext)
             stack.callback(link.close)
             links.append(link)

@@ -7,6 +7,7 @@ bits of the timestamp as a link number, so they are cleared (link 0).
 
 from __future__ import annotations
 
+import os
 import struct
 import threading
 from pathlib import Path
@@ -46,3 +47,28 @@ class TlogWriter:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def read_tlog(path: Path | str) -> list[tuple[int, object]]:
+    """Every message of a .tlog with its timestamp [us], decoded by pymavlink's own log reader.
+
+    mavutil switches its process-wide dialect and MAVLINK20 setting when it meets a
+    MAVLink 2 frame; both are put back afterwards so other users of mavutil are unaffected.
+    """
+    from pymavlink import mavutil
+
+    saved = (os.environ.get("MAVLINK20"), mavutil.mavlink, mavutil.current_dialect)
+    try:
+        log = mavutil.mavlink_connection(str(path))
+        messages = []
+        while (msg := log.recv_match()) is not None:
+            if msg.get_type() != "BAD_DATA":
+                messages.append((round(msg._timestamp * 1e6), msg))
+        log.close()
+        return messages
+    finally:
+        mavlink20, mavutil.mavlink, mavutil.current_dialect = saved
+        if mavlink20 is None:
+            os.environ.pop("MAVLINK20", None)
+        else:
+            os.environ["MAVLINK20"] = mavlink20

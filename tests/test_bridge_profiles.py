@@ -143,6 +143,12 @@ def test_periodic_timer_counts_ticks_and_skips_missed_ones():
     assert not timer.poll(5.58)
 
 
+def test_periodic_timer_never_fires_twice_for_one_tick():
+    timer = PeriodicTimer(0.1, start_s=50.0)
+    fired = [timer.poll(50.0 + tick * 0.1) for tick in range(40)]  # 50.3 - 50.0 = 0.2999...
+    assert all(fired) and timer.next_due_s > 50.0 + 39 * 0.1
+
+
 class _RecordingLink:
     lost = None
 

@@ -1,0 +1,143 @@
+"""MAVLink 2 signing on a loopback link: signed frames accepted; unsigned, forged and replayed refused."""
+
+import time
+
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from bridge.clock import MonotonicClock
+from bridge.config import LinkConfig
+from bridge.link import MavlinkLink
+from bridge.signing import SignatureGuard, SigningKeyError, load_signing_key, signing_timestamp_now
+from bridge.sim_autopilot import FakeAutopilot
+from bridge.telemetry import vehicle_heartbeat
+
+KEY = bytes(range(32))
+WRONG_KEY = bytes(range(1, 33))
+CLOCK = MonotonicClock()
+
+
+def wait_until(predicate, timeout_s, what):
+    deadline_s = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline_s:
+            pytest.fail(f"timed out after {timeout_s} s waiting for {what}")
+        time.sleep(0.005)
+
+
+def frame(msg, *, key=None, timestamp=None, system=1, component=1):
+    """`msg` packed as `system` would, signed with `key` at `timestamp` (10 us units), or unsigned."""
+    packer = mavlink2.MAVLink(None, srcSystem=system, srcComponent=component)
+    if key is not None:
+        packer.signing.secret_key = key
+        packer.signing.sign_outgoing = True
+        packer.signing.timestamp = timestamp
+    return bytes(msg.pack(packer))
+
+
+@pytest.fixture
+def signed_pair():
+    """A signed fake autopilot and a signed bridge link that has seen its first HEARTBEAT."""
+    autopilot = FakeAutopilot(heartbeat_period_s=0.05, signing_key=KEY)
+    link = MavlinkLink.open(LinkConfig(usv=0, url=autopilot.url, target_system=1), clock=CLOCK, signing_key=KEY)
+    link.send_heartbeat()
+    link.wait_heartbeat(2.0)
+    yield autopilot, link
+    link.close()
+    autopilot.close()
+
+
+def test_key_file_must_hold_32_bytes(tmp_path):
+    good, short = tmp_path / "good.key", tmp_path / "short.key"
+    good.write_bytes(KEY)
+    short.write_bytes(KEY[:16])
+    assert load_signing_key(good) == KEY
+    with pytest.raises(SigningKeyError, match=r"short\.key: 16 bytes, a MAVLink 2 key is 32 raw bytes"):
+        load_signing_key(short)
+    with pytest.raises(SigningKeyError, match=r"missing\.key: No such file"):
+        load_signing_key(tmp_path / "missing.key")
+
+
+def test_signed_link_accepts_signed_frames_both_ways(signed_pair):
+    autopilot, link = signed_pair
+    link.send(mavlink2.MAVLink_manual_control_message(1, 32767, 0, 250, 32767, 0))
+    got = autopilot.wait_for(lambda m: m.get_type() == "MANUAL_CONTROL", 2.0, "MANUAL_CONTROL").msg
+    assert got.z == 250 and got.get_signed()
+    assert all(r.msg.get_signed() for r in autopilot.received)
+    assert autopilot.signing.counts.refused == 0 and link.signing_counts.refused == 0
+
+
+def test_unsigned_bridge_is_refused_by_a_signed_autopilot():
+    with FakeAutopilot(heartbeat_period_s=0.05, signing_key=KEY) as autopilot:
+        link = MavlinkLink.open(LinkConfig(usv=0, url=autopilot.url, target_system=1), clock=CLOCK)
+        try:
+            for _ in range(3):
+                link.send_heartbeat()
+            wait_until(lambda: autopilot.signing.counts.unsigned == 3, 2.0, "3 unsigned refusals")
+            assert autopilot.received == []
+        finally:
+            link.close()
+
+
+def statustext(text):
+    return mavlink2.MAVLink_statustext_message(mavlink2.MAV_SEVERITY_INFO, text.encode())
+
+
+def texts_after_a_genuine_one(autopilot, link):
+    """Send a signed STATUSTEXT; once it is in, every frame sent before it has been judged."""
+    autopilot.send(statustext("genuine"))
+    wait_until(lambda: "genuine" in [s.text for s in link.statustexts], 2.0, "the genuine STATUSTEXT")
+    return [s.text for s in link.statustexts]
+
+
+def test_unsigned_frames_are_refused_and_counted(signed_pair):
+    autopilot, link = signed_pair
+    autopilot.send_raw(frame(statustext("unsigned")))
+    assert texts_after_a_genuine_one(autopilot, link) == ["genuine"]
+    assert (link.signing_counts.unsigned, link.signing_counts.refused) == (1, 1)
+
+
+def test_forged_frames_are_refused_and_counted(signed_pair):
+    autopilot, link = signed_pair
+    autopilot.send_raw(frame(statustext("forged"), key=WRONG_KEY, timestamp=signing_timestamp_now()))
+    assert texts_after_a_genuine_one(autopilot, link) == ["genuine"]
+    assert (link.signing_counts.bad_signature, link.signing_counts.refused) == (1, 1)
+
+
+def test_replayed_frames_are_refused_and_counted(signed_pair):
+    autopilot, link = signed_pair
+    texts_after_a_genuine_one(autopilot, link)
+    autopilot.send_raw(autopilot.sent_frames[-1])
+    wait_until(lambda: link.signing_counts.replayed == 1, 2.0, "the replay's refusal")
+    assert [s.text for s in link.statustexts] == ["genuine"]
+
+
+def test_forged_future_timestamp_does_not_lock_out_the_vehicle(signed_pair):
+    autopilot, link = signed_pair
+    # Claims the vehicle's stream (link 0, system 1, component 1) a day ahead.
+    future = signing_timestamp_now() + 24 * 3600 * 100_000
+    autopilot.send_raw(frame(statustext("forged"), key=WRONG_KEY, timestamp=future))
+    assert texts_after_a_genuine_one(autopilot, link) == ["genuine"]
+    autopilot.mode = 5  # and the vehicle's heartbeats, signed with its own clock, still count
+    wait_until(lambda: link.heartbeat.custom_mode == 5, 2.0, "a HEARTBEAT in mode 5")
+    assert (link.signing_counts.bad_signature, link.signing_counts.replayed) == (1, 0)
+
+
+def test_pymavlink_alone_is_locked_out_by_the_same_frame():
+    """Why the guard exists: pymavlink 2.4.50 stores the forged timestamp before checking the signature."""
+    now = signing_timestamp_now()
+    forged = frame(vehicle_heartbeat(mode=7, armed=True), key=WRONG_KEY, timestamp=now + 24 * 3600 * 100_000)
+    genuine = frame(vehicle_heartbeat(mode=5, armed=True), key=KEY, timestamp=now + 1)
+
+    def receiver(guarded):
+        mav = mavlink2.MAVLink(None)
+        mav.robust_parsing = True
+        mav.signing.secret_key = KEY
+        mav.signing.timestamp = now
+        mav.signing.allow_unsigned_callback = lambda mav, msg_id: False
+        if guarded:
+            SignatureGuard(KEY).install(mav, initial_timestamp=now)
+        return [m.get_type() for m in mav.parse_buffer(forged + genuine)]
+
+    assert receiver(guarded=False) == ["BAD_DATA", "BAD_DATA"]
+    assert receiver(guarded=True) == ["BAD_DATA", "HEARTBEAT"]
