@@ -77,6 +77,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("plot", help="redraw the plots of a results folder")
     p.add_argument("results")
     p.set_defaults(func=_cmd_plot)
+
+    from bridge.node import add_export_arguments, run_export_from_args
+
+    p = sub.add_parser("export-mavlink", help="write a finished run's tau as MAVLink tlogs (DIR/mavlink/usv<N>.tlog)")
+    add_export_arguments(p)
+    p.set_defaults(func=run_export_from_args)
     return parser
 
 
