@@ -63,14 +63,16 @@ def random_start(scenario, seed: int, radius_m: float) -> np.ndarray:
 def one_run(job):
     scenario_name, variant, seed, radius_m, fmu = job
     from usv_swarm.inprocess import run_inprocess
-    from usv_swarm.scenario import UsvSpec, load_scenario
+    from usv_swarm.scenario import load_scenario
 
     scenario = load_scenario(ROOT / "scenarios" / f"{scenario_name}.toml")
     if fmu is not None:
-        scenario = dataclasses.replace(scenario, hull=dataclasses.replace(scenario.hull, fmu=str(fmu)))
+        scenario = dataclasses.replace(scenario, hulls={
+            name: dataclasses.replace(hull, fmu=str(fmu)) for name, hull in scenario.hulls.items()})
     if seed is not None:
         start = random_start(scenario, seed, radius_m)
-        usvs = tuple(UsvSpec(u.id, tuple(float(v) for v in row)) for u, row in zip(scenario.usvs, start))
+        usvs = tuple(dataclasses.replace(u, initial_state=tuple(float(v) for v in row))
+                     for u, row in zip(scenario.usvs, start))
         scenario = dataclasses.replace(scenario, usvs=usvs)
     scenario = dataclasses.replace(scenario, controller=dataclasses.replace(scenario.controller,
                                                                             **VARIANTS[variant]))

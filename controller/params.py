@@ -209,7 +209,7 @@ class ControllerParams:
     boundary_layer_width: float = 0.1
     inside_safe_radius: InsideSafeRadius = InsideSafeRadius.CLAMP
     clamp_margin_m: float = 0.5
-    task_speed_limit_mps: float | None = 10.0
+    task_speed_limit_mps: float | None = 5.0
 
     def __post_init__(self) -> None:
         for name in _POSITIVE_FIELDS:
