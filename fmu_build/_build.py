@@ -1,4 +1,4 @@
-"""Compile a model folder and the shared FMI 2 code into a co-simulation FMU."""
+"""Compile a model folder and the shared FMI code into a co-simulation FMU (FMI 2.0 or 3.0)."""
 
 from __future__ import annotations
 
@@ -14,19 +14,27 @@ from pathlib import Path
 
 import fmpy
 
-from ._codegen import model_description_xml, variables_h
+from ._codegen import build_description_xml, model_description_xml, variables_h
 from ._errors import FmuBuildError
-from ._table import load_table
+from ._table import VariableTable, load_table
 
 PACKAGE_DIR = Path(__file__).resolve().parent
 PROJECT_ROOT = PACKAGE_DIR.parent
 DEFAULT_OUT_DIR = PROJECT_ROOT / "build" / "fmu"
 
 SHARED_DIR = "fmi2"
+#: FMI 3.0 builds take the API layer from here and the version-independent
+#: headers (model.h, engine.h) from SHARED_DIR.
+SHARED_DIR_FMI3 = "fmi3"
 TABLE = "variables.toml"
 README = "README.md"
 FMI_HEADER_DIR = Path(fmpy.__file__).parent / "c-code"
-FMI_HEADERS = ("fmi2Functions.h", "fmi2FunctionTypes.h", "fmi2TypesPlatform.h")
+FMI_HEADERS = {
+    "2.0": ("fmi2Functions.h", "fmi2FunctionTypes.h", "fmi2TypesPlatform.h"),
+    "3.0": ("fmi3Functions.h", "fmi3FunctionTypes.h", "fmi3PlatformTypes.h"),
+}
+#: The binaries/ sub-folder of each FMI version for this machine.
+BINARY_PLATFORM = {"2.0": fmpy.platform, "3.0": fmpy.platform_tuple}
 
 CFLAGS = ("-std=c99", "-O2", "-fPIC", "-shared", "-Wall", "-Wextra", "-Wpedantic", "-Werror",
           "-fvisibility=hidden")
@@ -47,21 +55,30 @@ def _model_dir(model: str, source_root: Path) -> Path:
     return model_dir
 
 
-def _build_inputs(model_dir: Path, shared_dir: Path) -> list[Path]:
+def _c_files(table: VariableTable, source_root: Path) -> list[Path]:
+    """The C sources and headers compiled into the FMU, in a fixed order."""
+    shared = source_root / SHARED_DIR
+    if table.fmi_version == "3.0":
+        files = sorted(shared.glob("*.h")) + sorted((source_root / SHARED_DIR_FMI3).glob("*.[ch]"))
+    else:
+        files = sorted(shared.glob("*.[ch]"))
+    files += sorted(table.c_sources.glob("*.[ch]"))
+    return files + [FMI_HEADER_DIR / h for h in FMI_HEADERS[table.fmi_version]]
+
+
+def _build_inputs(table: VariableTable, model_dir: Path, source_root: Path) -> list[Path]:
     """Every file whose content shapes the FMU, in a fixed order."""
-    files = sorted(shared_dir.glob("*.[ch]")) + sorted(model_dir.glob("*.[ch]")) + [model_dir / TABLE]
+    files = _c_files(table, source_root) + list(table.tables)
     if (model_dir / README).is_file():
         files.append(model_dir / README)
-    files += [FMI_HEADER_DIR / h for h in FMI_HEADERS]
-    files += sorted(PACKAGE_DIR.glob("*.py"))
-    return files
+    return files + sorted(PACKAGE_DIR.glob("*.py"))
 
 
-def _digest(model_dir: Path, shared_dir: Path) -> str:
+def _digest(table: VariableTable, model_dir: Path, source_root: Path) -> str:
     h = hashlib.sha256()
-    for part in (*CFLAGS, _compiler(), fmpy.platform):
+    for part in (*CFLAGS, _compiler(), BINARY_PLATFORM[table.fmi_version]):
         h.update(part.encode() + b"\0")
-    for path in _build_inputs(model_dir, shared_dir):
+    for path in _build_inputs(table, model_dir, source_root):
         data = path.read_bytes()
         # The role of a file (shared, model, header, generator) is part of its identity.
         h.update(f"{path.parent.name}/{path.name}\0{len(data)}\0".encode() + data)
@@ -91,17 +108,27 @@ def _zip(root: Path, archive: Path) -> None:
                 zf.write(path, path.relative_to(root).as_posix())
 
 
+def _load(model: str, source_root: Path) -> tuple[VariableTable, Path]:
+    model_dir = _model_dir(model, source_root)
+    table = load_table(model_dir / TABLE)
+    if table.identifier != model:
+        raise FmuBuildError(f"{model_dir / TABLE}: identifier {table.identifier!r} must equal the folder name")
+    return table, model_dir
+
+
 def build_fmu(model: str = "usv3dof", out_dir: Path | None = None, *, source_root: Path | None = None) -> Path:
-    """Build ``out_dir/<model>.fmu`` from ``source_root/<model>/`` and the shared FMI 2 code.
+    """Build ``out_dir/<model>.fmu`` from ``source_root/<model>/`` and the shared FMI code.
 
     Parameters
     ----------
     model : str
-        Name of the model folder (``variables.toml``, ``model.c``, ``README.md``).
+        Name of the model folder (``variables.toml``, ``model.c``, ``README.md``; a
+        table that derives from another model brings no C files of its own).
     out_dir : Path, optional
         Where the FMU goes; default ``<project root>/build/fmu``. Created if missing.
     source_root : Path, optional
-        Folder holding ``fmi2/`` and the model folders; default this package.
+        Folder holding ``fmi2/`` (and ``fmi3/`` for FMI 3.0 models) and the model
+        folders; default this package.
 
     Returns
     -------
@@ -118,11 +145,8 @@ def build_fmu(model: str = "usv3dof", out_dir: Path | None = None, *, source_roo
     """
     source_root = Path(source_root) if source_root is not None else PACKAGE_DIR
     out_dir = Path(out_dir) if out_dir is not None else DEFAULT_OUT_DIR
-    model_dir, shared_dir = _model_dir(model, source_root), source_root / SHARED_DIR
-    table = load_table(model_dir / TABLE)
-    if table.identifier != model:
-        raise FmuBuildError(f"{model_dir / TABLE}: identifier {table.identifier!r} must equal the folder name")
-    guid = _guid(_digest(model_dir, shared_dir))
+    table, model_dir = _load(model, source_root)
+    guid = _guid(_digest(table, model_dir, source_root))
 
     out_dir.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=out_dir, prefix=f".{model}-build-") as tmp:
@@ -130,18 +154,20 @@ def build_fmu(model: str = "usv3dof", out_dir: Path | None = None, *, source_roo
         sources = root / "sources"
         sources.mkdir(parents=True)
         # Flat sources/: fmpy's CMake rebuild puts only sources/ on the include path.
-        for path in [*sorted(shared_dir.glob("*.[ch]")), *sorted(model_dir.glob("*.[ch]")),
-                     *(FMI_HEADER_DIR / h for h in FMI_HEADERS)]:
+        for path in _c_files(table, source_root):
             if (sources / path.name).exists():
                 raise FmuBuildError(f"{path}: a file named {path.name} already comes from another folder")
             shutil.copyfile(path, sources / path.name)
         (sources / "variables.h").write_text(variables_h(table, guid), encoding="utf-8")
         c_files = sorted(p.name for p in sources.glob("*.c"))
         (root / "modelDescription.xml").write_bytes(model_description_xml(table, guid, c_files))
+        if table.fmi_version == "3.0":
+            (sources / "buildDescription.xml").write_bytes(build_description_xml(table, c_files))
         if (model_dir / README).is_file():
             (root / "documentation").mkdir()
             shutil.copyfile(model_dir / README, root / "documentation" / README)
-        _compile(sources, c_files, root / "binaries" / fmpy.platform / (model + fmpy.sharedLibraryExtension))
+        _compile(sources, c_files, root / "binaries" / BINARY_PLATFORM[table.fmi_version]
+                 / (model + fmpy.sharedLibraryExtension))
         archive = Path(tmp) / f"{model}.fmu"
         _zip(root, archive)
         target = out_dir / f"{model}.fmu"
@@ -152,7 +178,8 @@ def build_fmu(model: str = "usv3dof", out_dir: Path | None = None, *, source_roo
 def _fmu_guid(fmu: Path) -> str | None:
     try:
         with zipfile.ZipFile(fmu) as zf:
-            return ET.fromstring(zf.read("modelDescription.xml")).get("guid")
+            root = ET.fromstring(zf.read("modelDescription.xml"))
+            return root.get("guid") or root.get("instantiationToken")
     except (OSError, KeyError, zipfile.BadZipFile, ET.ParseError):
         return None
 
@@ -161,7 +188,7 @@ def ensure_fmu(model: str = "usv3dof", out_dir: Path | None = None, *, source_ro
     """Return ``out_dir/<model>.fmu``, building it only if it is missing or stale.
 
     The FMU's GUID is a hash of everything that goes into it (shared and model C
-    sources, the variable table, the readme, fmpy's FMI headers, this package's
+    sources, the variable tables, the readme, fmpy's FMI headers, this package's
     generator code, compiler and flags), so comparing the GUID in its
     modelDescription.xml with the hash of the current sources tells whether it is
     up to date. Safe to call from several processes at once: see `build_fmu`.
@@ -169,7 +196,8 @@ def ensure_fmu(model: str = "usv3dof", out_dir: Path | None = None, *, source_ro
     """
     source_root = Path(source_root) if source_root is not None else PACKAGE_DIR
     out_dir = Path(out_dir) if out_dir is not None else DEFAULT_OUT_DIR
-    expected = _guid(_digest(_model_dir(model, source_root), source_root / SHARED_DIR))
+    table, model_dir = _load(model, source_root)
+    expected = _guid(_digest(table, model_dir, source_root))
     target = out_dir / f"{model}.fmu"
     if _fmu_guid(target) == expected:
         return target

@@ -1,6 +1,7 @@
-"""Write variables.h and modelDescription.xml from one `VariableTable`.
+"""Write variables.h, modelDescription.xml (FMI 2.0 or 3.0) and, for FMI 3.0,
+buildDescription.xml from one `VariableTable`.
 
-Both come from the same rows, so a value reference cannot differ between the C
+All come from the same rows, so a value reference cannot differ between the C
 code and the XML. The C side of the contract is ``fmi2/model.h``.
 """
 
@@ -40,9 +41,12 @@ def variables_h(table: VariableTable, guid: str) -> str:
         "typedef enum {",
     ]
     lines += [f"    VR_{v.name} = {v.value_reference}," for v in table.variables]
+    lines += ["} ValueReference;", ""]
+    if table.aliases:
+        lines.append("/* The names the C code (of the model this one derives from) uses for renamed variables. */")
+        lines += [f"#define VR_{old} VR_{new}" for old, new in table.aliases.items()]
+        lines.append("")
     lines += [
-        "} ValueReference;",
-        "",
         f"#define NUM_REALS {len(table.variables)}",
         f"#define NUM_STATES {len(table.states)}",
         f"#define VR_MAX_STEP VR_{table.max_step}",
@@ -63,8 +67,35 @@ def variables_h(table: VariableTable, guid: str) -> str:
     return "\n".join(lines)
 
 
+def _units_and_categories(root: ET.Element, table: VariableTable):
+    units = ET.SubElement(root, "UnitDefinitions")
+    for name, exponents in table.units.items():
+        unit = ET.SubElement(units, "Unit", {"name": name})
+        ET.SubElement(unit, "BaseUnit", {k: _number(e) if k == "factor" else str(e) for k, e in exponents.items()})
+
+    categories = ET.SubElement(root, "LogCategories")
+    for name, description in LOG_CATEGORIES:
+        ET.SubElement(categories, "Category", {"name": name, "description": description})
+
+    if table.default_experiment:
+        keys = {"start_time": "startTime", "stop_time": "stopTime", "step_size": "stepSize"}
+        ET.SubElement(root, "DefaultExperiment",
+                      {keys[k]: _number(v) for k, v in table.default_experiment.items()})
+
+
+def _serialise(root: ET.Element) -> bytes:
+    ET.indent(root)
+    return ET.tostring(root, encoding="UTF-8", xml_declaration=True) + b"\n"
+
+
 def model_description_xml(table: VariableTable, guid: str, source_files: list[str]) -> bytes:
-    """modelDescription.xml for an FMI 2.0 co-simulation FMU built by fmu_build."""
+    """modelDescription.xml for an FMU built by fmu_build, FMI 2.0 or 3.0 as the table says."""
+    if table.fmi_version == "3.0":
+        return _model_description_fmi3(table, guid)
+    return _model_description_fmi2(table, guid, source_files)
+
+
+def _model_description_fmi2(table: VariableTable, guid: str, source_files: list[str]) -> bytes:
     root = ET.Element("fmiModelDescription", {
         "fmiVersion": "2.0",
         "modelName": table.identifier,
@@ -88,20 +119,7 @@ def model_description_xml(table: VariableTable, guid: str, source_files: list[st
     files = ET.SubElement(cs, "SourceFiles")
     for name in source_files:
         ET.SubElement(files, "File", {"name": name})
-
-    units = ET.SubElement(root, "UnitDefinitions")
-    for name, exponents in table.units.items():
-        unit = ET.SubElement(units, "Unit", {"name": name})
-        ET.SubElement(unit, "BaseUnit", {k: str(e) for k, e in exponents.items()})
-
-    categories = ET.SubElement(root, "LogCategories")
-    for name, description in LOG_CATEGORIES:
-        ET.SubElement(categories, "Category", {"name": name, "description": description})
-
-    if table.default_experiment:
-        keys = {"start_time": "startTime", "stop_time": "stopTime", "step_size": "stepSize"}
-        ET.SubElement(root, "DefaultExperiment",
-                      {keys[k]: _number(v) for k, v in table.default_experiment.items()})
+    _units_and_categories(root, table)
 
     variables = ET.SubElement(root, "ModelVariables")
     for v in table.variables:
@@ -127,6 +145,69 @@ def model_description_xml(table: VariableTable, guid: str, source_files: list[st
         ET.SubElement(outputs, "Unknown", {"index": str(index[v.name]), "dependencies": ""})
         ET.SubElement(initial_unknowns, "Unknown",
                       {"index": str(index[v.name]), "dependencies": str(index[v.start_from])})
+    return _serialise(root)
 
-    ET.indent(root)
-    return ET.tostring(root, encoding="UTF-8", xml_declaration=True) + b"\n"
+
+def time_value_reference(table: VariableTable) -> int:
+    """FMI 3.0's independent variable follows the table's variables (VR_TIME in fmi3_slave.c)."""
+    return len(table.variables)
+
+
+def _model_description_fmi3(table: VariableTable, guid: str) -> bytes:
+    root = ET.Element("fmiModelDescription", {
+        "fmiVersion": "3.0",
+        "modelName": table.identifier,
+        "instantiationToken": guid,
+        "description": table.description,
+        "generationTool": GENERATION_TOOL,
+        "variableNamingConvention": "flat",
+    })
+    ET.SubElement(root, "CoSimulation", {
+        "modelIdentifier": table.identifier,
+        "canHandleVariableCommunicationStepSize": "true",
+        "canBeInstantiatedOnlyOncePerProcess": "false",
+        "canGetAndSetFMUState": "false",
+        "canSerializeFMUState": "false",
+        "providesDirectionalDerivatives": "false",
+        "providesAdjointDerivatives": "false",
+        "maxOutputDerivativeOrder": "0",
+        "providesIntermediateUpdate": "false",
+        "mightReturnEarlyFromDoStep": "false",
+        "hasEventMode": "false",
+    })
+    _units_and_categories(root, table)
+
+    variables = ET.SubElement(root, "ModelVariables")
+    ET.SubElement(variables, "Float64", {"name": "time", "valueReference": str(time_value_reference(table)),
+                                         "description": "Simulation time", "causality": "independent",
+                                         "variability": "continuous"})
+    for v in table.variables:
+        attributes = {"name": v.name, "valueReference": str(v.value_reference), "description": v.description,
+                      "causality": v.causality,
+                      "variability": "fixed" if v.causality == "parameter" else "continuous"}
+        if v.causality == "output":
+            attributes["initial"] = "calculated"
+        attributes["unit"] = v.unit
+        if v.start is not None:
+            attributes["start"] = _number(v.start)
+        ET.SubElement(variables, "Float64", attributes)
+
+    # FMI 3.0 refers to variables by value reference; a state changes only in doStep.
+    structure = ET.SubElement(root, "ModelStructure")
+    for v in table.states:
+        ET.SubElement(structure, "Output", {"valueReference": str(v.value_reference), "dependencies": ""})
+    vr = {v.name: v.value_reference for v in table.variables}
+    for v in table.states:
+        ET.SubElement(structure, "InitialUnknown",
+                      {"valueReference": str(v.value_reference), "dependencies": str(vr[v.start_from])})
+    return _serialise(root)
+
+
+def build_description_xml(table: VariableTable, source_files: list[str]) -> bytes:
+    """sources/buildDescription.xml of an FMI 3.0 FMU: how to rebuild its binary."""
+    root = ET.Element("fmiBuildDescription", {"fmiVersion": "3.0"})
+    configuration = ET.SubElement(root, "BuildConfiguration", {"modelIdentifier": table.identifier})
+    files = ET.SubElement(configuration, "SourceFileSet", {"language": "C99"})
+    for name in source_files:
+        ET.SubElement(files, "SourceFile", {"name": name})
+    return _serialise(root)

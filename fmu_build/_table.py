@@ -9,19 +9,22 @@ from __future__ import annotations
 import math
 import re
 import tomllib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from ._errors import FmuBuildError
 
 CAUSALITIES = ("input", "output", "parameter")
+FMI_VERSIONS = ("2.0", "3.0")
 SI_BASE_UNITS = ("kg", "m", "s", "A", "K", "mol", "cd", "rad")
 
 _IDENTIFIER = re.compile(r"[A-Za-z_][A-Za-z0-9_]*\Z")
-_MODEL_KEYS = {"identifier", "description", "max_step", "default_experiment"}
+_MODEL_KEYS = {"identifier", "description", "max_step", "default_experiment", "fmi_version"}
+_DERIVED_MODEL_KEYS = {"identifier", "description", "fmi_version", "derive_from"}
 _EXPERIMENT_KEYS = {"start_time", "stop_time", "step_size"}
 _VARIABLE_KEYS = {"name", "causality", "unit", "description", "start", "start_from", "positive"}
 _TOP_KEYS = {"model", "units", "variables"}
+_DERIVED_TOP_KEYS = {"model", "rename"}
 
 
 @dataclass(frozen=True)
@@ -41,14 +44,25 @@ class Variable:
 @dataclass(frozen=True)
 class VariableTable:
     """A checked table: `variables` in value-reference order, `units` maps a unit
-    name to its SI base-unit exponents, `max_step` names the sub-step parameter."""
+    name to its SI base-unit exponents (and an optional ``factor``: value in SI =
+    factor x value in the unit), `max_step` names the sub-step parameter.
+
+    `c_sources` is the model folder whose C files are compiled (the table's own
+    folder, or the one it derives from); `aliases` maps each name the C code uses
+    to the variable's name in this FMU (empty unless the table renames);
+    `tables` lists every table file read, for the build's digest.
+    """
 
     identifier: str
     description: str
+    fmi_version: str
     max_step: str
     default_experiment: dict[str, float]
-    units: dict[str, dict[str, int]]
+    units: dict[str, dict[str, float]]
     variables: tuple[Variable, ...]
+    c_sources: Path
+    aliases: dict[str, str]
+    tables: tuple[Path, ...]
 
     @property
     def states(self) -> tuple[Variable, ...]:
@@ -67,19 +81,38 @@ def _finite_number(where: str, value) -> float:
     return float(value)
 
 
-def load_table(path: Path) -> VariableTable:
-    """Parse and check ``path``; raise `FmuBuildError` naming the file and the entry."""
+def _read(path: Path) -> dict:
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
+        return tomllib.loads(path.read_text(encoding="utf-8"))
     except (OSError, tomllib.TOMLDecodeError) as e:
         raise FmuBuildError(f"{path}: {e}") from e
+
+
+def _fmi_version(path: Path, model: dict) -> str:
+    version = model.get("fmi_version", "2.0")
+    if version not in FMI_VERSIONS:
+        raise FmuBuildError(f"{path} [model]: fmi_version must be one of {FMI_VERSIONS}, got {version!r}")
+    return version
+
+
+def load_table(path: Path) -> VariableTable:
+    """Parse and check ``path``; raise `FmuBuildError` naming the file and the entry.
+
+    A table with ``[model] derive_from = "<model>"`` takes the variables, units,
+    max_step, default experiment and C sources of that sibling model folder,
+    optionally renaming variables (``[rename] old = "new"``).
+    """
+    data = _read(path)
+    model = data.get("model", {})
+    if isinstance(model, dict) and "derive_from" in model:
+        return _load_derived(path, data)
     _refuse_unknown(str(path), data, _TOP_KEYS)
 
-    model = data.get("model", {})
     _refuse_unknown(f"{path} [model]", model, _MODEL_KEYS)
     for key in ("identifier", "description", "max_step"):
         if not isinstance(model.get(key), str):
             raise FmuBuildError(f"{path} [model]: '{key}' (a string) is required")
+    fmi_version = _fmi_version(path, model)
     experiment = model.get("default_experiment", {})
     _refuse_unknown(f"{path} [model.default_experiment]", experiment, _EXPERIMENT_KEYS)
     experiment = {k: _finite_number(f"{path} [model.default_experiment] {k}", v) for k, v in experiment.items()}
@@ -88,9 +121,11 @@ def load_table(path: Path) -> VariableTable:
     for unit, exponents in units.items():
         if not isinstance(exponents, dict):
             raise FmuBuildError(f"{path} [units] {unit!r}: must be a table of SI base-unit exponents")
-        _refuse_unknown(f"{path} [units] {unit!r}", exponents, set(SI_BASE_UNITS))
-        if not all(isinstance(e, int) and not isinstance(e, bool) for e in exponents.values()):
+        _refuse_unknown(f"{path} [units] {unit!r}", exponents, {*SI_BASE_UNITS, "factor"})
+        if not all(isinstance(e, int) and not isinstance(e, bool) for k, e in exponents.items() if k != "factor"):
             raise FmuBuildError(f"{path} [units] {unit!r}: exponents must be integers")
+        if "factor" in exponents and not _finite_number(f"{path} [units] {unit!r} factor", exponents["factor"]) > 0:
+            raise FmuBuildError(f"{path} [units] {unit!r}: factor must be > 0")
 
     rows = data.get("variables", [])
     if not rows or not isinstance(rows, list) or not all(isinstance(row, dict) for row in rows):
@@ -140,5 +175,52 @@ def load_table(path: Path) -> VariableTable:
     if max_step not in parameters or not next(v for v in variables if v.name == max_step).positive:
         raise FmuBuildError(f"{path} [model]: max_step {max_step!r} must name a parameter with positive = true")
 
-    return VariableTable(identifier=model["identifier"], description=model["description"], max_step=max_step,
-                         default_experiment=experiment, units=units, variables=tuple(variables))
+    return VariableTable(identifier=model["identifier"], description=model["description"],
+                         fmi_version=fmi_version, max_step=max_step, default_experiment=experiment, units=units,
+                         variables=tuple(variables), c_sources=path.parent, aliases={}, tables=(path,))
+
+
+def _load_derived(path: Path, data: dict) -> VariableTable:
+    _refuse_unknown(str(path), data, _DERIVED_TOP_KEYS)
+    model = data["model"]
+    _refuse_unknown(f"{path} [model]", model, _DERIVED_MODEL_KEYS)
+    for key in ("identifier", "description", "derive_from"):
+        if not isinstance(model.get(key), str):
+            raise FmuBuildError(f"{path} [model]: '{key}' (a string) is required")
+    base_path = path.parent.parent / model["derive_from"] / path.name
+    if not base_path.is_file():
+        raise FmuBuildError(f"{path} [model]: derive_from names {model['derive_from']!r}, but {base_path} "
+                            "does not exist")
+    if "derive_from" in _read(base_path).get("model", {}):
+        raise FmuBuildError(f"{path} [model]: derive_from must name a model with its own table, "
+                            f"but {base_path} derives from another")
+    base = load_table(base_path)
+
+    rename = data.get("rename", {})
+    if not isinstance(rename, dict):
+        raise FmuBuildError(f"{path} [rename]: must be a table of old name = \"new name\"")
+    names = [v.name for v in base.variables]
+    unknown = sorted(set(rename) - set(names))
+    if unknown:
+        raise FmuBuildError(f"{path} [rename]: {unknown} are not variables of {model['derive_from']}")
+    for old, new in rename.items():
+        if not isinstance(new, str) or not _IDENTIFIER.match(new):
+            raise FmuBuildError(f"{path} [rename] {old}: the new name must be a C identifier, got {new!r}")
+    clashing = sorted(new for old, new in rename.items() if new in names)
+    if clashing:
+        # The C code keeps the base's names as aliases; a new name equal to a base
+        # name would make one C identifier mean two variables.
+        raise FmuBuildError(f"{path} [rename]: new names {clashing} are names of {model['derive_from']}")
+    new_names = [rename.get(n, n) for n in names]
+    duplicates = sorted({n for n in new_names if new_names.count(n) > 1})
+    if duplicates:
+        raise FmuBuildError(f"{path} [rename]: duplicate variable names {duplicates} after renaming")
+
+    def renamed(name):
+        return rename.get(name, name) if name is not None else None
+
+    variables = tuple(replace(v, name=renamed(v.name), start_from=renamed(v.start_from)) for v in base.variables)
+    return VariableTable(identifier=model["identifier"], description=model["description"],
+                         fmi_version=_fmi_version(path, model), max_step=renamed(base.max_step),
+                         default_experiment=base.default_experiment, units=base.units, variables=variables,
+                         c_sources=base.c_sources, aliases=dict(rename), tables=(path, *base.tables))

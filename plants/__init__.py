@@ -2,12 +2,15 @@
 
 A *plant* hosts one or more vehicles and offers one call order:
 ``setup`` (again to reset) -> any number of ``step`` / ``state`` -> ``close``.
-`FmuPlant` implements it on FMI 2.0 co-simulation FMUs through fmpy.
+`FmuPlant` implements it on FMI 2.0 and 3.0 co-simulation FMUs through fmpy,
+`CompositePlant` joins plants of different hull models into one.
 """
 
 from plants.base import Plant, PlantError, STATE_FIELDS
-from plants.hull import HULL_PARAMETER_ROLES, HullInterface, USV3DOF_INTERFACE
-from plants.fmu import FmuPlant
+from plants.hull import (HULL_PARAMETER_ROLES, INITIAL_STATE_ROLES, STATE_ROLES, HullInterface,
+                         USV3DOF_INTERFACE)
+from plants.fmu import FmuPlant, HullFmuProblem, check_hull_fmu
+from plants.composite import CompositePlant
 from plants.conformance import check_plant_conformance
 
 __all__ = [
@@ -15,8 +18,13 @@ __all__ = [
     "PlantError",
     "STATE_FIELDS",
     "HULL_PARAMETER_ROLES",
+    "STATE_ROLES",
+    "INITIAL_STATE_ROLES",
     "HullInterface",
     "USV3DOF_INTERFACE",
     "FmuPlant",
+    "HullFmuProblem",
+    "check_hull_fmu",
+    "CompositePlant",
     "check_plant_conformance",
 ]

@@ -59,7 +59,12 @@ class Plant(abc.ABC):
 
     @abc.abstractmethod
     def hull_parameters(self) -> dict[str, np.ndarray]:
-        """The hull model each vehicle is simulated with: role (m11 .. dr) -> (k,) array, SI units."""
+        """The model of each vehicle's hull the controller uses: role (m11 .. dr) -> (k,) array, SI.
+
+        Eq. 1's diagonal M and linear D. An FMU plant reads each role from the FMU
+        after `setup` where its interface maps one, else reports the value it was
+        given (a hull with quadratic damping gets an equivalent linear D there).
+        """
 
     @abc.abstractmethod
     def close(self) -> None:

@@ -7,17 +7,38 @@ from pathlib import Path
 
 import numpy as np
 
-from plants import FmuPlant, Plant
+from plants import CompositePlant, FmuPlant, Plant
 from usv_swarm.loop import SwarmController
 from usv_swarm.results import MetricsOnly, ResultsWriter
-from usv_swarm.scenario import Scenario, scenario_to_dict
+from usv_swarm.scenario import HullSpec, Scenario, scenario_to_dict
 
 
-def make_plant(scenario: Scenario, usv_ids=None) -> FmuPlant:
-    """The FMU plant hosting `usv_ids` (default: every USV of the scenario)."""
-    ids = scenario.usv_ids if usv_ids is None else tuple(usv_ids)
-    return FmuPlant(scenario.hull.fmu_path(), ids, interface=scenario.hull.interface,
-                    parameter_values=scenario.hull.parameters)
+def _fmu_plant(hull: HullSpec, ids: tuple[int, ...]) -> FmuPlant:
+    return FmuPlant(hull.fmu_path(), ids, interface=hull.interface, parameter_values=hull.parameters,
+                    controller_model=hull.model)
+
+
+def make_plant(scenario: Scenario, usv_ids=None) -> Plant:
+    """The plant hosting `usv_ids` (default: every USV of the scenario), rows in that order.
+
+    One `FmuPlant` per hull model among them; several are joined in a `CompositePlant`.
+    """
+    ids = scenario.usv_ids if usv_ids is None else tuple(int(i) for i in usv_ids)
+    groups: dict[str, list[int]] = {}
+    for vid in ids:
+        groups.setdefault(scenario.hull_of(vid).name, []).append(vid)
+    if len(groups) == 1:
+        (name, members), = groups.items()
+        return _fmu_plant(scenario.hulls[name], tuple(members))
+    parts = []
+    try:
+        for name, members in groups.items():
+            parts.append(_fmu_plant(scenario.hulls[name], tuple(members)))
+    except BaseException:
+        for part in parts:
+            part.close()
+        raise
+    return CompositePlant(parts, ids)
 
 
 def run_inprocess(scenario: Scenario, out_dir: str | Path | None, *, progress: bool = True,

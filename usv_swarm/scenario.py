@@ -10,18 +10,28 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from types import MappingProxyType
+from typing import Any, Mapping
 
 import numpy as np
 
 from controller import ControllerParams, ControllerParamsError
-from plants import HULL_PARAMETER_ROLES, HullInterface, USV3DOF_INTERFACE
+from plants import (HULL_PARAMETER_ROLES, INITIAL_STATE_ROLES, STATE_ROLES, HullInterface, USV3DOF_INTERFACE,
+                    check_hull_fmu)
+from plants.hull import ANGLE_UNITS, FRAMES, SCALED_ROLES
 
-#: `hull.fmu` value naming the project's own hull FMU, built on demand.
+#: `hull.fmu` value naming one of the project's own hull FMUs, built on demand.
 BUILTIN_FMU_PREFIX = "builtin:"
+#: The name of the fleet's hull, the ``[hull]`` section: every USV without a ``hull`` key.
+DEFAULT_HULL = "default"
+#: Roles every variable map must name; tau_v and the hull parameters are optional.
+REQUIRED_ROLES = ("tau_u", "tau_r", *STATE_ROLES, *INITIAL_STATE_ROLES)
+VARIABLE_ROLES = (*REQUIRED_ROLES[:2], "tau_v", *REQUIRED_ROLES[2:], *HULL_PARAMETER_ROLES)
+_HULL_NAME = re.compile(r"[A-Za-z0-9_-]+\Z")
 
 
 class ScenarioError(ValueError):
@@ -64,10 +74,11 @@ class Track:
 
 @dataclass(frozen=True)
 class UsvSpec:
-    """One vehicle and its start state (NED, body velocities)."""
+    """One vehicle, its start state (NED, body velocities) and the name of its hull."""
 
     id: int
     initial_state: tuple[float, float, float, float, float, float]
+    hull: str = DEFAULT_HULL
 
 
 @dataclass(frozen=True)
@@ -90,11 +101,28 @@ class OperatorSpec:
 
 @dataclass(frozen=True)
 class HullSpec:
-    """Which FMU simulates the hulls, its variable names, and parameter values to set."""
+    """One hull model: the FMU, its variable map and conventions, parameter values to set,
+    and the controller's model for the hull parameters the map does not name.
+
+    `parameters` are FMU variable name -> value in the FMU's units; `model` is
+    role (m11 .. dr) -> SI value. Together the map's hull parameters and `model`
+    name every role of `plants.HULL_PARAMETER_ROLES`, each once.
+    """
 
     fmu: str
     interface: HullInterface
-    parameters: dict[str, float] = field(default_factory=dict)
+    parameters: Mapping[str, float] = field(default_factory=dict)
+    model: Mapping[str, float] = field(default_factory=dict)
+    name: str = DEFAULT_HULL
+
+    def __post_init__(self):
+        object.__setattr__(self, "parameters", MappingProxyType(dict(self.parameters)))
+        object.__setattr__(self, "model", MappingProxyType(dict(self.model)))
+
+    @property
+    def key(self) -> str:
+        """Where the hull is in the scenario file: ``hull`` or ``hulls.<name>``."""
+        return "hull" if self.name == DEFAULT_HULL else f"hulls.{self.name}"
 
     def fmu_path(self) -> Path:
         """The FMU file, building the project's own FMU when it is missing or stale."""
@@ -128,7 +156,8 @@ class Scenario:
 
     source: str
     run: RunSpec
-    hull: HullSpec
+    #: Every hull of the file by name; `DEFAULT_HULL` is the ``[hull]`` section.
+    hulls: Mapping[str, HullSpec]
     usvs: tuple[UsvSpec, ...]
     operator: OperatorSpec
     obstacles: tuple[ObstacleSpec, ...]
@@ -137,6 +166,21 @@ class Scenario:
     @property
     def usv_ids(self) -> tuple[int, ...]:
         return tuple(u.id for u in self.usvs)
+
+    def hull_of(self, usv_id: int) -> HullSpec:
+        """The hull USV `usv_id` runs on."""
+        for usv in self.usvs:
+            if usv.id == usv_id:
+                return self.hulls[usv.hull]
+        raise KeyError(f"no USV {usv_id} in the scenario (its USVs: {list(self.usv_ids)})")
+
+    @property
+    def hull(self) -> HullSpec:
+        """The hull of every USV; a `ValueError` for a mixed fleet (use `hull_of`)."""
+        used = sorted({u.hull for u in self.usvs})
+        if len(used) != 1:
+            raise ValueError(f"{self.source}: the fleet has several hulls ({', '.join(used)}); use hull_of(usv_id)")
+        return self.hulls[used[0]]
 
     def initial_states(self) -> np.ndarray:
         return np.array([u.initial_state for u in self.usvs], dtype=float)
@@ -251,31 +295,128 @@ class _Reader:
         return Track(tuple(times), tuple(xs), tuple(ys))
 
 
-_TOP_KEYS = {"run", "hull", "controller", "operator", "usv", "obstacle"}
+_TOP_KEYS = {"run", "hull", "hulls", "controller", "operator", "usv", "obstacle"}
 _RUN_KEYS = {"name", "swarm", "step_s", "duration_s", "seed", "snapshot_times_s"}
-_HULL_KEYS = {"fmu", "parameters", "variables"}
+_HULL_KEYS = {"fmu", "frame", "angle_unit", "variables", "scale", "parameters", "model"}
 _OPERATOR_KEYS = {"sigma_m2", "target"}
-_USV_KEYS = {"id", "x", "y", "psi", "u", "v", "r"}
+_USV_KEYS = {"id", "x", "y", "psi", "u", "v", "r", "hull"}
 _OBSTACLE_KEYS = {"id", "x", "y", "track", "radius_safe_m", "radius_avoid_m"}
-_VARIABLE_ROLES = {"tau_u", "tau_r", "tau_v", "x", "y", "psi", "u", "v", "r",
-                   "x0", "y0", "psi0", "u0", "v0", "r0", *HULL_PARAMETER_ROLES}
 
 
-def _interface_from(reader: _Reader, raw: Any) -> HullInterface:
-    base = USV3DOF_INTERFACE
-    names = {"tau_u": base.tau_u, "tau_r": base.tau_r, "tau_v": base.tau_v,
-             **dict(zip(("x", "y", "psi", "u", "v", "r"), base.state)),
-             **dict(zip(("x0", "y0", "psi0", "u0", "v0", "r0"), base.initial_state)),
-             **dict(base.parameters)}
-    raw = reader.table(raw, "hull.variables", _VARIABLE_ROLES)
-    for role in raw:
-        if role in _VARIABLE_ROLES:
-            names[role] = reader.string(raw, role, "hull.variables")
-    return HullInterface(
-        tau_u=names["tau_u"], tau_r=names["tau_r"], tau_v=names["tau_v"],
-        state=tuple(names[r] for r in ("x", "y", "psi", "u", "v", "r")),
-        initial_state=tuple(names[r] for r in ("x0", "y0", "psi0", "u0", "v0", "r0")),
-        parameters={r: names[r] for r in HULL_PARAMETER_ROLES})
+def _builtin_models() -> list[str]:
+    import fmu_build
+
+    return sorted(p.parent.name for p in Path(fmu_build.__file__).parent.glob("*/variables.toml"))
+
+
+def _variable_map(rd: _Reader, raw: Any, path: str) -> dict[str, str]:
+    """role -> FMU name: usv3dof's names when the table is absent, else exactly the table."""
+    if raw is None:
+        return USV3DOF_INTERFACE.names()
+    if not isinstance(raw, dict):
+        rd.problem(path, raw, "expected a table of role = \"FMU variable name\"")
+        return {}
+    rd.table(raw, path, set(VARIABLE_ROLES))
+    names = {role: rd.string(raw, role, path) for role in VARIABLE_ROLES if role in raw}
+    missing = [role for role in REQUIRED_ROLES if role not in raw]
+    if missing:
+        rd.problems.append(f"{path}: missing roles {', '.join(missing)} (a variable map names every role "
+                           f"of {', '.join(REQUIRED_ROLES)}; tau_v and {', '.join(HULL_PARAMETER_ROLES)} "
+                           "are optional)")
+    return names
+
+
+def _numbers(rd: _Reader, raw: Any, path: str, allowed: set[str] | None, *, positive=False) -> dict[str, float]:
+    raw = rd.table(raw, path, allowed if allowed is not None else set(raw if isinstance(raw, dict) else ()))
+    return {key: rd.number(raw, key, path, positive=positive) for key in raw
+            if allowed is None or key in allowed}
+
+
+def _hull_from(rd: _Reader, raw: Any, name: str, base_dir: Path) -> HullSpec | None:
+    """One [hull] or [hulls.<name>] table, its problems recorded.
+
+    None when the FMU or the variable map cannot be known; otherwise the spec, even
+    if other keys (parameters, model) have problems, so that its FMU is still checked
+    and every problem of the file comes out at once.
+    """
+    key = "hull" if name == DEFAULT_HULL else f"hulls.{name}"
+    before = len(rd.problems)
+    raw = rd.table(raw, key, _HULL_KEYS, required=set() if name == DEFAULT_HULL else {"fmu"})
+    fmu = rd.string(raw, "fmu", key, default=BUILTIN_FMU_PREFIX + "usv3dof")
+    if fmu.startswith(BUILTIN_FMU_PREFIX):
+        if fmu[len(BUILTIN_FMU_PREFIX):] not in _builtin_models():
+            rd.problem(f"{key}.fmu", fmu, f"no such built-in hull (built-in: {', '.join(_builtin_models())})")
+    elif fmu:
+        fmu_path = (base_dir / fmu).resolve()
+        if not fmu_path.is_file():
+            rd.problem(f"{key}.fmu", fmu, f"no such file ({fmu_path})")
+        fmu = str(fmu_path)
+    frame = rd.string(raw, "frame", key, default="NED")
+    if frame and frame not in FRAMES:
+        rd.problem(f"{key}.frame", frame, f"expected one of {', '.join(FRAMES)}")
+    angle_unit = rd.string(raw, "angle_unit", key, default="rad")
+    if angle_unit and angle_unit not in ANGLE_UNITS:
+        rd.problem(f"{key}.angle_unit", angle_unit, f"expected one of {', '.join(ANGLE_UNITS)}")
+    names = _variable_map(rd, raw.get("variables"), f"{key}.variables")
+    scale = _numbers(rd, raw.get("scale", {}), f"{key}.scale", set(SCALED_ROLES))
+    for role, factor in scale.items():
+        if factor == 0:
+            rd.problem(f"{key}.scale.{role}", factor, "must not be 0")
+    known = len(rd.problems) == before
+    parameters = _numbers(rd, raw.get("parameters", {}), f"{key}.parameters", None)
+    model = _numbers(rd, raw.get("model", {}), f"{key}.model", set(HULL_PARAMETER_ROLES), positive=True)
+    for role in sorted(set(model) & set(names)):
+        rd.problem(f"{key}.model.{role}", model[role],
+                   f"{role} is also mapped to the FMU's {names[role]!r} in {key}.variables: give it once")
+    missing = [role for role in HULL_PARAMETER_ROLES if role not in names and role not in model]
+    if missing:
+        rd.problems.append(f"{key}: the controller's model has no {', '.join(missing)}: map them to FMU "
+                           f"parameters in {key}.variables or give them in {key}.model [SI units]")
+    if not known:
+        return None
+    interface = HullInterface(
+        tau_u=names["tau_u"], tau_r=names["tau_r"], tau_v=names.get("tau_v"),
+        state=tuple(names[r] for r in STATE_ROLES), initial_state=tuple(names[r] for r in INITIAL_STATE_ROLES),
+        parameters={r: names[r] for r in HULL_PARAMETER_ROLES if r in names},
+        frame=frame, angle_unit=angle_unit, scale=scale)
+    return HullSpec(fmu=fmu, interface=interface, parameters=parameters, model=model, name=name)
+
+
+def _check_fmu(rd: _Reader, hull: HullSpec, explicit_map: bool):
+    """The FMU of a hull some USV uses: file, version, kind, validator, every mapped variable."""
+    try:
+        path = hull.fmu_path()
+    except Exception as exc:  # FmuBuildError, or anything else ensure_fmu runs into
+        rd.problem(f"{hull.key}.fmu", hull.fmu, f"cannot build the built-in hull: {exc}")
+        return
+    hint = "" if explicit_map else f" (without a {hull.key}.variables table the roles take usv3dof's names)"
+    for found in check_hull_fmu(path, hull.interface, hull.parameters):
+        where = f"{hull.key}.{found.key}"
+        value = hull.fmu if found.key == "fmu" else found.value
+        rd.problem(where, value, found.message + (hint if found.key.startswith("variables.") else ""))
+
+
+def _hulls_from(rd: _Reader, raw: dict, base_dir: Path) -> tuple[dict[str, HullSpec], set[str], set[str]]:
+    """The hulls whose FMU and map are known, by name; every hull name defined; those whose section maps variables."""
+    sections = {DEFAULT_HULL: raw.get("hull", {})}
+    named = raw.get("hulls", {})
+    if not isinstance(named, dict):
+        rd.problem("hulls", named, "expected a table of named hulls, [hulls.<name>]")
+        named = {}
+    for name, section in named.items():
+        if name == DEFAULT_HULL:
+            rd.problems.append(f"hulls.{name}: {DEFAULT_HULL!r} is the name of the [hull] section; choose another")
+        elif not _HULL_NAME.match(name):
+            rd.problems.append(f"hulls.{name}: a hull name has letters, digits, '_' and '-' only")
+        else:
+            sections[name] = section
+    hulls = {}
+    for name, section in sections.items():
+        hull = _hull_from(rd, section, name, base_dir)
+        if hull is not None:
+            hulls[name] = hull
+    explicit = {name for name, section in sections.items() if isinstance(section, dict) and "variables" in section}
+    return hulls, set(sections), explicit
 
 
 def _controller_from(reader: _Reader, raw: Any) -> ControllerParams:
@@ -324,22 +465,7 @@ def parse_scenario(raw: dict, source: str, base_dir: Path) -> Scenario:
         if abs(ratio - round(ratio)) > 1e-6 * max(1.0, ratio):
             rd.problem("run.duration_s", run.duration_s, f"must be a whole number of steps of {run.step_s} s")
 
-    hull_raw = rd.table(raw.get("hull", {}), "hull", _HULL_KEYS)
-    fmu = rd.string(hull_raw, "fmu", "hull", default=BUILTIN_FMU_PREFIX + "usv3dof")
-    if fmu and not fmu.startswith(BUILTIN_FMU_PREFIX):
-        fmu_path = (base_dir / fmu).resolve()
-        if not fmu_path.is_file():
-            rd.problem("hull.fmu", fmu, f"no such file ({fmu_path})")
-        fmu = str(fmu_path)
-    params_raw = rd.table(hull_raw.get("parameters", {}), "hull.parameters", set(hull_raw.get("parameters", {})))
-    hull_params = {}
-    for key in params_raw:
-        value = rd.number(params_raw, key, "hull.parameters")
-        if key in HULL_PARAMETER_ROLES and not value > 0:
-            rd.problem(f"hull.parameters.{key}", value, "hull masses and damping must be > 0")
-        hull_params[key] = value
-    hull = HullSpec(fmu=fmu, interface=_interface_from(rd, hull_raw.get("variables", {})),
-                    parameters=hull_params)
+    hulls, hull_names, explicit_map = _hulls_from(rd, raw, base_dir)
 
     controller = _controller_from(rd, raw.get("controller", {}))
 
@@ -368,7 +494,11 @@ def parse_scenario(raw: dict, source: str, base_dir: Path) -> Scenario:
         seen_ids.setdefault(uid, i)
         state = tuple(rd.number(u_raw, key, path, default=None if key in ("x", "y") else 0.0)
                       for key in ("x", "y", "psi", "u", "v", "r"))
-        usvs.append(UsvSpec(uid, state))
+        hull = rd.string(u_raw, "hull", path, default=DEFAULT_HULL)
+        if hull and hull not in hull_names:
+            rd.problem(f"{path}.hull", hull, f"no such hull (defined: {', '.join(sorted(hull_names))}; "
+                                             "a named hull is a [hulls.<name>] section)")
+        usvs.append(UsvSpec(uid, state, hull or DEFAULT_HULL))
 
     obstacles = []
     obstacle_list = raw.get("obstacle", [])
@@ -401,17 +531,28 @@ def parse_scenario(raw: dict, source: str, base_dir: Path) -> Scenario:
         if track is not None:
             obstacles.append(ObstacleSpec(oid, track, r_safe, r_avoid))
 
+    r_r = controller.usv_safe_radius_m
     for i, usv in enumerate(usvs):
         p = np.array(usv.initial_state[:2])
+        for j, other in enumerate(usvs[:i]):
+            d = float(np.hypot(*(p - np.array(other.initial_state[:2]))))
+            if d <= r_r:
+                rd.problem(f"usv[{i}]", {"x": usv.initial_state[0], "y": usv.initial_state[1]},
+                           f"starts {d:.3g} m from usv[{j}] (id {other.id}), inside the USVs' safe radius "
+                           f"r_r = {r_r} m")
         for ob in obstacles:
             d = float(np.hypot(*(p - ob.track.position(0.0))))
             if d <= ob.radius_safe_m:
                 rd.problem(f"usv[{i}]", {"x": usv.initial_state[0], "y": usv.initial_state[1]},
                            f"starts {d:.3g} m from obstacle {ob.id}, inside its safe radius "
                            f"{ob.radius_safe_m} m")
+    # The FMUs are opened last, after everything the file alone can tell, and only
+    # for the hulls that run: a hull no USV uses costs no build and no validation.
+    for name in sorted({u.hull for u in usvs} & set(hulls)):
+        _check_fmu(rd, hulls[name], name in explicit_map)
     if rd.problems:
         raise ScenarioError(source, rd.problems)
-    return Scenario(source=source, run=run, hull=hull, usvs=tuple(usvs), operator=operator,
+    return Scenario(source=source, run=run, hulls=MappingProxyType(hulls), usvs=tuple(usvs), operator=operator,
                     obstacles=tuple(obstacles), controller=controller)
 
 
@@ -431,15 +572,14 @@ def _track_rows(track: Track) -> list[list[float]]:
     return [[t, x, y] for t, x, y in zip(track.t_s, track.x_m, track.y_m)]
 
 
+def _hull_to_dict(hull: HullSpec) -> dict:
+    itf = hull.interface
+    return {"fmu": hull.fmu, "frame": itf.frame, "angle_unit": itf.angle_unit, "variables": itf.names(),
+            "scale": dict(itf.scale), "parameters": dict(hull.parameters), "model": dict(hull.model)}
+
+
 def scenario_to_dict(s: Scenario) -> dict:
     """The resolved scenario (every default filled in) as a TOML-ready document."""
-    itf = s.hull.interface
-    variables = {"tau_u": itf.tau_u, "tau_r": itf.tau_r,
-                 **dict(zip(("x", "y", "psi", "u", "v", "r"), itf.state)),
-                 **dict(zip(("x0", "y0", "psi0", "u0", "v0", "r0"), itf.initial_state)),
-                 **dict(itf.parameters)}
-    if itf.tau_v is not None:
-        variables["tau_v"] = itf.tau_v
     controller = {}
     for f in dataclasses.fields(s.controller):
         value = getattr(s.controller, f.name)
@@ -447,10 +587,12 @@ def scenario_to_dict(s: Scenario) -> dict:
             controller[f.name] = value.value if hasattr(value, "value") else value
     return {
         "run": dataclasses.asdict(s.run),
-        "hull": {"fmu": s.hull.fmu, "parameters": dict(s.hull.parameters), "variables": variables},
+        "hull": _hull_to_dict(s.hulls[DEFAULT_HULL]),
+        "hulls": {name: _hull_to_dict(h) for name, h in s.hulls.items() if name != DEFAULT_HULL},
         "controller": controller,
         "operator": {"sigma_m2": s.operator.sigma_m2, "target": _track_rows(s.operator.target)},
-        "usv": [dict(zip(("id", "x", "y", "psi", "u", "v", "r"), (u.id, *u.initial_state))) for u in s.usvs],
+        "usv": [dict(zip(("id", "x", "y", "psi", "u", "v", "r", "hull"), (u.id, *u.initial_state, u.hull)))
+                for u in s.usvs],
         "obstacle": [{"id": o.id, "track": _track_rows(o.track), "radius_safe_m": o.radius_safe_m,
                       "radius_avoid_m": o.radius_avoid_m} for o in s.obstacles],
     }

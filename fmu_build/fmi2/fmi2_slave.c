@@ -13,33 +13,8 @@
 #include <stdio.h>
 #include <string.h>
 
+#include "engine.h"
 #include "fmi2Functions.h"
-#include "model.h"
-
-typedef enum {
-    CAUSALITY_PARAMETER, /* variability fixed: settable before exitInitializationMode */
-    CAUSALITY_INPUT,     /* variability continuous: settable until terminated */
-    CAUSALITY_OUTPUT     /* an RK4 state: never settable */
-} Causality;
-
-typedef struct {
-    const char *name;
-    Causality causality;
-    double start;
-    int must_be_positive; /* checked at fmi2ExitInitializationMode */
-} VariableInfo;
-
-typedef struct {
-    fmi2ValueReference vr;
-    fmi2ValueReference initial_vr; /* the parameter the state starts from */
-} StateInfo;
-
-#define AS_VARIABLE_INFO(name, causality, start, positive) \
-    [VR_##name] = {#name, causality, start, positive},
-static const VariableInfo variables[NUM_REALS] = {MODEL_VARIABLES(AS_VARIABLE_INFO)};
-
-#define AS_STATE_INFO(state, initial) {VR_##state, VR_##initial},
-static const StateInfo states[NUM_STATES] = {MODEL_STATES(AS_STATE_INFO)};
 
 /* Must match LOG_CATEGORIES in fmu_build/_codegen.py (modelDescription.xml). */
 static const char *const log_categories[] = {"logStatusError", "logStatusDiscard", "logCalls"};
@@ -66,18 +41,6 @@ typedef enum {
 #define MASK_SET_PARAMETER (INSTANTIATED | INITIALIZATION_MODE)
 #define MASK_DO_STEP STEP_COMPLETE
 #define MASK_GET_STATUS (STEP_COMPLETE | STEP_FAILED | TERMINATED)
-
-/* More sub-steps than this means h_max is absurdly small for the step: refuse
- * rather than run for hours or overflow the counter. */
-#define MAX_SUBSTEPS 1e9
-
-/* Relative slack on h / h_max: 0.07 / 0.01 is 7.000000000000001 in binary, and
- * without the slack ceil() would take 8 sub-steps instead of 7. */
-#define SUBSTEP_SLACK 1e-12
-
-/* A master whose time is start + k * h and ours (cp + h per step) differ by a few
- * ulps; anything beyond this is a master that lost track of time. */
-#define TIME_TOLERANCE 1e-9
 
 #define LOG_BUFFER_SIZE 1024
 
@@ -161,58 +124,6 @@ static Instance *enter(fmi2Component c, const char *function, unsigned allowed)
     return inst;
 }
 
-static void load_initial_states(Instance *inst)
-{
-    size_t i;
-    for (i = 0; i < NUM_STATES; i++) inst->value[states[i].vr] = inst->value[states[i].initial_vr];
-}
-
-static void load_start_values(Instance *inst)
-{
-    size_t i;
-    for (i = 0; i < NUM_REALS; i++) inst->value[i] = variables[i].start;
-    load_initial_states(inst);
-    inst->start_time = 0.0;
-    inst->time = 0.0;
-}
-
-/* ds = d(state)/dt at stage state s; w holds the step's inputs and parameters. */
-static void derivatives(double w[], const double s[], double ds[])
-{
-    double der[NUM_REALS];
-    size_t i;
-    for (i = 0; i < NUM_STATES; i++) {
-        w[states[i].vr] = s[i];
-        /* A derivative the model forgets to write then shows up as a non-finite state. */
-        der[states[i].vr] = NAN;
-    }
-    model_derivatives(w, der);
-    for (i = 0; i < NUM_STATES; i++) ds[i] = der[states[i].vr];
-}
-
-static void rk4_substep(double w[], double s[], double dt)
-{
-    double k1[NUM_STATES], k2[NUM_STATES], k3[NUM_STATES], k4[NUM_STATES], stage[NUM_STATES];
-    size_t i;
-    derivatives(w, s, k1);
-    for (i = 0; i < NUM_STATES; i++) stage[i] = s[i] + 0.5 * dt * k1[i];
-    derivatives(w, stage, k2);
-    for (i = 0; i < NUM_STATES; i++) stage[i] = s[i] + 0.5 * dt * k2[i];
-    derivatives(w, stage, k3);
-    for (i = 0; i < NUM_STATES; i++) stage[i] = s[i] + dt * k3[i];
-    derivatives(w, stage, k4);
-    for (i = 0; i < NUM_STATES; i++) s[i] += dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
-}
-
-/* Index of the first non-finite state, or -1. */
-static int first_non_finite(const double s[])
-{
-    int i;
-    for (i = 0; i < NUM_STATES; i++)
-        if (!isfinite(s[i])) return i;
-    return -1;
-}
-
 /* ---------------------------------------------------------------- common functions */
 
 FMI2_Export const char *fmi2GetTypesPlatform(void) { return fmi2TypesPlatform; }
@@ -282,7 +193,9 @@ FMI2_Export fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuT
     inst->functions = functions;
     inst->log_calls = loggingOn != fmi2False;
     inst->state = INSTANTIATED;
-    load_start_values(inst);
+    load_start_values(inst->value);
+    inst->start_time = 0.0;
+    inst->time = 0.0;
     return inst;
 }
 
@@ -321,13 +234,13 @@ FMI2_Export fmi2Status fmi2EnterInitializationMode(fmi2Component c)
 FMI2_Export fmi2Status fmi2ExitInitializationMode(fmi2Component c)
 {
     Instance *inst = enter(c, "fmi2ExitInitializationMode", MASK_EXIT_INITIALIZATION);
-    size_t i;
+    int bad;
     if (inst == NULL) return fmi2Error;
-    for (i = 0; i < NUM_REALS; i++)
-        if (variables[i].must_be_positive && !(inst->value[i] > 0.0))
-            return fail(inst, "fmi2ExitInitializationMode: %s = %.17g must be > 0", variables[i].name,
-                        inst->value[i]);
-    load_initial_states(inst);
+    bad = first_non_positive(inst->value);
+    if (bad >= 0)
+        return fail(inst, "fmi2ExitInitializationMode: %s = %.17g must be > 0", variables[bad].name,
+                    inst->value[bad]);
+    load_initial_states(inst->value);
     inst->time = inst->start_time;
     inst->state = STEP_COMPLETE;
     return fmi2OK;
@@ -345,7 +258,9 @@ FMI2_Export fmi2Status fmi2Reset(fmi2Component c)
 {
     Instance *inst = enter(c, "fmi2Reset", ANY_STATE);
     if (inst == NULL) return fmi2Error;
-    load_start_values(inst);
+    load_start_values(inst->value);
+    inst->start_time = 0.0;
+    inst->time = 0.0;
     inst->state = INSTANTIATED;
     return fmi2OK;
 }
@@ -358,7 +273,7 @@ FMI2_Export fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[
     if (nvr > 0 && (vr == NULL || value == NULL)) return fail(inst, "fmi2GetReal: vr or value is NULL");
     /* Outputs are calculated from their initial-value parameters, which may have
      * been set since entering initialization mode. */
-    if (inst->state == INITIALIZATION_MODE) load_initial_states(inst);
+    if (inst->state == INITIALIZATION_MODE) load_initial_states(inst->value);
     for (i = 0; i < nvr; i++) {
         if (vr[i] >= NUM_REALS) return fail(inst, "fmi2GetReal: no Real variable has value reference %u", vr[i]);
         value[i] = inst->value[vr[i]];
@@ -533,9 +448,8 @@ FMI2_Export fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunication
 {
     Instance *inst = enter(c, "fmi2DoStep", MASK_DO_STEP);
     const double t = currentCommunicationPoint, h = communicationStepSize;
-    double w[NUM_REALS], s[NUM_STATES], q, dt;
-    unsigned long n, k;
-    size_t i;
+    StepFailure failure;
+    unsigned long n;
     (void)noSetFMUStatePriorToCurrentPoint; /* no FMU state is kept */
     if (inst == NULL) return fmi2Error;
     if (!(h > 0.0) || !isfinite(h))
@@ -543,32 +457,20 @@ FMI2_Export fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunication
     if (!isfinite(t) || fabs(t - inst->time) > TIME_TOLERANCE * fmax(1.0, fabs(inst->time)))
         return fail(inst, "fmi2DoStep: currentCommunicationPoint = %.17g, but the last step ended at %.17g", t,
                     inst->time);
-    q = h / inst->value[VR_MAX_STEP];
-    if (!(q <= MAX_SUBSTEPS))
+    n = substeps(h, inst->value[VR_MAX_STEP]);
+    if (n == 0)
         return fail(inst, "fmi2DoStep: communicationStepSize = %.17g needs more than %g sub-steps of %s = %.17g", h,
                     MAX_SUBSTEPS, variables[VR_MAX_STEP].name, inst->value[VR_MAX_STEP]);
-    n = (unsigned long)ceil(q * (1.0 - SUBSTEP_SLACK));
-    if (n < 1) n = 1;
-    dt = h / (double)n;
-
-    memcpy(w, inst->value, sizeof w);
-    for (i = 0; i < NUM_STATES; i++) s[i] = inst->value[states[i].vr];
-    for (k = 0; k < n; k++) {
-        int bad;
-        rk4_substep(w, s, dt);
-        bad = first_non_finite(s);
-        if (bad >= 0) {
-            /* Keep the state of the communication point; the master may read it,
-             * and fmi2GetBooleanStatus(fmi2Terminated) then reports true. */
-            log_to(inst->functions, inst->instance_name, fmi2Discard, "logStatusDiscard",
-                   "fmi2DoStep: %s = %g at t = %.17g (sub-step %lu of %lu from t = %.17g); "
-                   "state kept at t = %.17g",
-                   variables[states[bad].vr].name, s[bad], t + (double)(k + 1) * dt, k + 1, n, t, t);
-            inst->state = STEP_FAILED;
-            return fmi2Discard;
-        }
+    if (rk4_step(inst->value, h, n, &failure)) {
+        /* The state of the communication point is kept; the master may read it,
+         * and fmi2GetBooleanStatus(fmi2Terminated) then reports true. */
+        log_to(inst->functions, inst->instance_name, fmi2Discard, "logStatusDiscard",
+               "fmi2DoStep: %s = %g at t = %.17g (sub-step %lu of %lu from t = %.17g); state kept at t = %.17g",
+               variables[states[failure.state].vr].name, failure.value, t + (double)failure.substep * (h / (double)n),
+               failure.substep, n, t, t);
+        inst->state = STEP_FAILED;
+        return fmi2Discard;
     }
-    for (i = 0; i < NUM_STATES; i++) inst->value[states[i].vr] = s[i];
     inst->time = t + h;
     return fmi2OK;
 }
