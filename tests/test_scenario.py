@@ -111,3 +111,35 @@ def test_missing_file_and_broken_toml(tmp_path):
         load_scenario(tmp_path / "nope.toml")
     with pytest.raises(ScenarioError, match="not valid TOML"):
         load_scenario(write(tmp_path, "[run\nstep_s = 1"))
+
+
+BRIDGE = """
+[bridge]
+profile = "ardupilot-guided"
+
+[[bridge.links]]
+usv = 1
+url = "udpout:127.0.0.1:14550"
+target_system = 1
+
+[[bridge.links]]
+usv = 2
+url = "URL2"
+target_system = 2
+"""
+
+
+def test_bridge_section_is_part_of_the_scenario(tmp_path):
+    s = load_scenario(write(tmp_path, MINIMAL + BRIDGE.replace("URL2", "tcp:127.0.0.1:5760")))
+    assert [link.usv for link in s.bridge.links] == [1, 2]
+    assert s.bridge.links[1].target_system == 2
+
+
+def test_bridge_problems_are_reported_with_the_scenario_problems(tmp_path):
+    text = (MINIMAL + BRIDGE.replace("URL2", "udp:127.0.0.1:1").replace("usv = 2", "usv = 9")
+            ).replace("sigma_m2 = 80.0", "sigma_m2 = -1.0")
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(write(tmp_path, text))
+    text = str(info.value)
+    assert "bridge.links[1].url = 'udp:127.0.0.1:1'" in text
+    assert "operator.sigma_m2 = -1.0" in text

@@ -15,7 +15,7 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any, Mapping
+from typing import TYPE_CHECKING, Any, Mapping
 
 import numpy as np
 
@@ -23,6 +23,9 @@ from controller import ControllerParams, ControllerParamsError
 from plants import (HULL_PARAMETER_ROLES, INITIAL_STATE_ROLES, STATE_ROLES, HullInterface, USV3DOF_INTERFACE,
                     check_hull_fmu)
 from plants.hull import ANGLE_UNITS, FRAMES, SCALED_ROLES
+
+if TYPE_CHECKING:
+    from bridge.config import BridgeConfig
 
 #: `hull.fmu` value naming one of the project's own hull FMUs, built on demand.
 BUILTIN_FMU_PREFIX = "builtin:"
@@ -162,6 +165,8 @@ class Scenario:
     operator: OperatorSpec
     obstacles: tuple[ObstacleSpec, ...]
     controller: ControllerParams
+    #: The MAVLink bridge's links and profile (`[bridge]`, see docs/mavlink.md), if any.
+    bridge: BridgeConfig | None = None
 
     @property
     def usv_ids(self) -> tuple[int, ...]:
@@ -295,7 +300,7 @@ class _Reader:
         return Track(tuple(times), tuple(xs), tuple(ys))
 
 
-_TOP_KEYS = {"run", "hull", "hulls", "controller", "operator", "usv", "obstacle"}
+_TOP_KEYS = {"run", "hull", "hulls", "controller", "operator", "usv", "obstacle", "bridge"}
 _RUN_KEYS = {"name", "swarm", "step_s", "duration_s", "seed", "snapshot_times_s"}
 _HULL_KEYS = {"fmu", "frame", "angle_unit", "variables", "scale", "parameters", "model"}
 _OPERATOR_KEYS = {"sigma_m2", "target"}
@@ -546,6 +551,18 @@ def parse_scenario(raw: dict, source: str, base_dir: Path) -> Scenario:
                 rd.problem(f"usv[{i}]", {"x": usv.initial_state[0], "y": usv.initial_state[1]},
                            f"starts {d:.3g} m from obstacle {ob.id}, inside its safe radius "
                            f"{ob.radius_safe_m} m")
+    bridge = None
+    if "bridge" in raw:
+        from bridge.config import BridgeConfigError, parse_bridge_config
+
+        try:
+            bridge = parse_bridge_config(raw["bridge"], source)
+        except BridgeConfigError as exc:
+            rd.problems.extend(exc.problems)
+        else:
+            unknown = sorted({link.usv for link in bridge.links} - {u.id for u in usvs})
+            if unknown:
+                rd.problem("bridge.links", unknown, "links name USV ids that the scenario has no [[usv]] for")
     # The FMUs are opened last, after everything the file alone can tell, and only
     # for the hulls that run: a hull no USV uses costs no build and no validation.
     for name in sorted({u.hull for u in usvs} & set(hulls)):
@@ -553,7 +570,7 @@ def parse_scenario(raw: dict, source: str, base_dir: Path) -> Scenario:
     if rd.problems:
         raise ScenarioError(source, rd.problems)
     return Scenario(source=source, run=run, hulls=MappingProxyType(hulls), usvs=tuple(usvs), operator=operator,
-                    obstacles=tuple(obstacles), controller=controller)
+                    obstacles=tuple(obstacles), controller=controller, bridge=bridge)
 
 
 def load_scenario(path: str | Path) -> Scenario:
