@@ -57,6 +57,9 @@ def _cmd_plot(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from bridge.node import add_bridge_arguments, add_export_arguments, run_export_from_args, run_from_args
+    from usv_swarm.nodes import register_commands
+
     parser = argparse.ArgumentParser(prog="usv-swarm", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
 
@@ -72,13 +75,29 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="results folder (default: results/<scenario name>)")
     p.add_argument("--no-plots", action="store_true", help="skip drawing plots/*.png")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--plant-nodes", type=int, default=1, metavar="N",
+                   help="lockstep/realtime: split the swarm across N plant nodes (default 1)")
+    p.add_argument("--stale-periods", type=int, default=5, metavar="N",
+                   help="realtime: tau older than N steps makes a plant apply zero thrust (default 5)")
+    p.add_argument("--start-timeout", type=float, default=10.0, metavar="S",
+                   help="how long the nodes wait for each other at the start [s] (default 10)")
+    p.add_argument("--input-timeout", type=float, default=5.0, metavar="S",
+                   help="an input silent this long ends the run safely [s] (default 5)")
+    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                   help="Zenoh endpoint the controller node listens on, e.g. tcp/0.0.0.0:7447 (repeatable)")
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="Zenoh endpoint every node connects to, e.g. a router (repeatable)")
+    p.add_argument("--zenoh-config", metavar="FILE", help="a Zenoh JSON5 config file for every node")
     p.set_defaults(func=_cmd_run)
 
     p = sub.add_parser("plot", help="redraw the plots of a results folder")
     p.add_argument("results")
     p.set_defaults(func=_cmd_plot)
 
-    from bridge.node import add_export_arguments, run_export_from_args
+    node_roles = register_commands(sub)
+    bridge_parser = node_roles.add_parser("bridge", help="MAVLink bridge: tau to a boat's autopilot, one link per USV")
+    add_bridge_arguments(bridge_parser)
+    bridge_parser.set_defaults(func=run_from_args)
 
     p = sub.add_parser("export-mavlink", help="write a finished run's tau as MAVLink tlogs (DIR/mavlink/usv<N>.tlog)")
     add_export_arguments(p)
@@ -88,6 +107,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     from plants import PlantError
+    from usv_swarm.distributed import DistributedRunError
     from usv_swarm.plots import ResultsFolderError
     from usv_swarm.scenario import ScenarioError
 
@@ -99,6 +119,9 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_BAD_INPUT
     except PlantError as exc:
         print(f"usv-swarm: plant failed: {exc}", file=sys.stderr)
+        return EXIT_RUN_FAILED
+    except DistributedRunError as exc:
+        print(f"usv-swarm: {exc}", file=sys.stderr)
         return EXIT_RUN_FAILED
     except KeyboardInterrupt:
         print("usv-swarm: interrupted", file=sys.stderr)

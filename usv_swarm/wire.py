@@ -30,6 +30,8 @@ from enum import IntEnum
 import numpy as np
 
 PROTOCOL_VERSION = 1
+#: The step number of a probe: a message with no records that only proves a data path at start.
+PROBE_STEP = -1
 MAGIC = b"UV"
 _HEADER = struct.Struct("<2sBBIqqdq")
 HEADER_SIZE = _HEADER.size
@@ -159,6 +161,8 @@ class Keys:
         self.alive_all = f"{root}/alive/**"
         #: Human-readable events (JSON): faults, safe stops, end of run.
         self.events_all = f"{root}/event/*"
+        #: Queryable on the operator: a person's COMMAND; the reply (JSON) acknowledges it.
+        self.teleop = f"{root}/teleop"
 
     def state(self, node: str) -> str:
         return f"usv/{self.swarm}/state/{node}"
@@ -168,3 +172,7 @@ class Keys:
 
     def event(self, node: str) -> str:
         return f"usv/{self.swarm}/event/{node}"
+
+    def hull(self, node: str) -> str:
+        """Queryable on each plant node: its USVs and their hull parameters, JSON."""
+        return f"usv/{self.swarm}/hull/{node}"

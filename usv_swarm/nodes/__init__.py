@@ -26,14 +26,19 @@ EXIT_RUN_FAILED = 3
 _PR_SET_PDEATHSIG = 1
 
 
-def register_commands(subparsers) -> None:
-    """Add ``node``, ``teleop`` and ``router`` to the `usv-swarm` subcommands."""
+def register_commands(subparsers):
+    """Add ``node``, ``teleop`` and ``router`` to the `usv-swarm` subcommands.
+
+    Returns the subparsers action of ``node``, so that other packages (the MAVLink
+    bridge) can add their node roles beside the four of the co-simulation.
+    """
     from usv_swarm.zenoh_config import add_zenoh_arguments
 
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--scenario", required=True, help="scenario TOML file (the same on every node)")
     common.add_argument("--name", help="node name, unique in the swarm (default: the role; plant-<first USV>)")
-    common.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+    common.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
+                        help="lockstep (default): every step waits for every input; realtime: paced by the clock")
     common.add_argument("--start-timeout", type=float, default=10.0, metavar="S",
                         help="how long to wait for the other nodes at the start [s] (default 10)")
     common.add_argument("--input-timeout", type=float, default=5.0, metavar="S",
@@ -71,6 +76,7 @@ def register_commands(subparsers) -> None:
     p = subparsers.add_parser("router", help="run a Zenoh router (for nodes on several hosts)")
     add_zenoh_arguments(p, swarm=False)
     p.set_defaults(func=_cmd_router)
+    return roles
 
 
 def _id_list(text: str) -> list[int]:
@@ -119,6 +125,10 @@ def _cmd_node(args) -> int:
                          scenario=scenario, log=log, start_timeout_s=args.start_timeout,
                          input_timeout_s=args.input_timeout)
         conf = config_from_args(args)
+    except (ScenarioError, ValueError) as exc:
+        log.error("%s", exc)
+        return EXIT_BAD_INPUT
+    try:
         if args.role == "plant":
             from usv_swarm.inprocess import make_plant
             from usv_swarm.nodes import plant as plant_node
@@ -145,13 +155,18 @@ def _cmd_node(args) -> int:
 
         return recorder.main(conf, node_args, args.out, stale_periods=args.stale_periods,
                              progress_lines=args.progress)
-    except (ScenarioError, StartRefused, ValueError) as exc:
-        log.error("%s", getattr(exc, "reason", exc))
+    except ScenarioError as exc:
+        log.error("%s", exc)
+        return EXIT_BAD_INPUT
+    except StartRefused:  # the node logged why
         return EXIT_BAD_INPUT
     except PlantError as exc:
         log.error("plant failed: %s", exc)
         return EXIT_RUN_FAILED
     except RunEnded:
+        return EXIT_RUN_FAILED
+    except Exception as exc:
+        log.error("failed: %r", exc, exc_info=True)
         return EXIT_RUN_FAILED
     finally:
         if plant is not None:
@@ -162,7 +177,6 @@ def _cmd_teleop(args) -> int:
     import numpy as np
     import zenoh
 
-    from usv_swarm.nodes.common import ExtraKeys
     from usv_swarm.wire import COMMAND_DTYPE, Keys, MsgType, encode
     from usv_swarm.zenoh_config import make_config
 
@@ -192,7 +206,7 @@ def _cmd_teleop(args) -> int:
                   file=sys.stderr)
             return EXIT_RUN_FAILED
         replies = queue.SimpleQueue()
-        session.get(ExtraKeys(keys).teleop, replies.put, payload=payload, timeout=args.timeout)
+        session.get(keys.teleop, replies.put, payload=payload, timeout=args.timeout)
         try:
             reply = replies.get(timeout=args.timeout + 1.0)
         except queue.Empty:
@@ -214,7 +228,12 @@ def _cmd_router(args) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    with zenoh.open(config_from_args(args, mode="router")) as session:
+    try:
+        session = zenoh.open(config_from_args(args, mode="router"))
+    except zenoh.ZError as exc:
+        print(f"usv-swarm router: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    with session:
         endpoints = args.listen or ["the config's endpoints" if args.zenoh_config else "tcp/[::]:7447"]
         print(f"zenoh router {session.zid()} listening on {', '.join(endpoints)}", flush=True)
         while not stop.wait(1.0):

@@ -10,18 +10,24 @@ key are logged and dropped; they never end a node.
 Start handshake (docs/protocol.md): every node declares its subscribers, then its
 liveliness token. The controller waits until an operator, a recorder and plant
 nodes hosting every USV of the scenario are present, then publishes ``start``
-with the run's epoch and its members. Each member answers ``ready`` once it sees
-every member's token itself (peers do not route for each other, so a visible
-token means a working data path), and the controller publishes ``go``.
+with the run's epoch and its members. From then until ``go`` every member sends
+probes (empty messages of step `PROBE_STEP`) on each of its data keys. A member
+answers ``ready`` once it sees every member's token and has heard a probe on each
+of its inputs from each sender, and the controller publishes ``go`` once every
+member is ready and its own inputs are heard. A visible token alone is not
+enough: Zenoh tells a publisher about a new peer's subscriptions separately
+from its tokens, so messages sent right after a token appears can be lost.
 """
 
 from __future__ import annotations
 
+import collections
 import hashlib
 import json
 import logging
 import math
 import queue
+import resource
 import time
 from dataclasses import dataclass, field
 
@@ -29,7 +35,9 @@ import numpy as np
 import zenoh
 
 from usv_swarm.scenario import Scenario, scenario_to_dict
-from usv_swarm.wire import Keys, Message, MsgType, WireError, WireVersionError, decode
+from plants import STATE_FIELDS
+from usv_swarm.wire import (PROBE_STEP, RECORD_DTYPES, STATE_DTYPE, Keys, Message, MsgType, WireError,
+                            WireVersionError, decode, encode)
 
 ROLES = ("plant", "controller", "operator", "recorder")
 MODES = ("lockstep", "realtime")
@@ -38,6 +46,17 @@ MODES = ("lockstep", "realtime")
 _DROPS_LOGGED = 3
 #: How often the controller repeats ``start`` while it waits for the members' ``ready``.
 _START_REPEAT_S = 0.5
+#: How often members probe their data keys during the handshake.
+_PROBE_PERIOD_S = 0.05
+#: Recorded-step interval of the recorder's ``progress`` event.
+PROGRESS_EVERY = 100
+#: Lockstep: steps the controller may run ahead of the recorder's last ``progress``, so a slow
+#: disk bounds the run's speed instead of growing queues.
+RECORDER_WINDOW = 1000
+#: Scheduling niceness of nodes no step waits for (the recorder; the operator in lockstep). On a
+#: host with few cores they then yield to the plants and the controller, whose alternation is
+#: the run's critical path (sim 1 lockstep on 2 cores: about 15 % faster).
+OFF_CRITICAL_PATH_NICENESS = 10
 #: How much longer than the controller the other nodes wait for a start, so the
 #: controller's own timeout (which names what is missing) reaches them first.
 _FOLLOWER_EXTRA_WAIT_S = 3.0
@@ -76,25 +95,12 @@ class Terminated(RunEnded):
 
 
 def scenario_digest(scenario: Scenario) -> str:
-    """A short hash of the resolved scenario; the FMU's path is left out as it differs between hosts."""
+    """A short hash of the resolved scenario; FMU paths are left out as they differ between hosts."""
     doc = scenario_to_dict(scenario)
-    doc["hull"] = {k: v for k, v in doc["hull"].items() if k != "fmu"}
+    hulls = [doc["hull"], *doc.get("hulls", {}).values()]
+    for hull in hulls:
+        hull.pop("fmu", None)
     return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()[:16]
-
-
-class ExtraKeys:
-    """Keys this package adds to `usv_swarm.wire.Keys` (proposed for wire.py, see docs/protocol.md)."""
-
-    def __init__(self, keys: Keys):
-        root = f"usv/{keys.swarm}"
-        #: Queryable on each plant node: its USVs and their hull parameters, JSON.
-        self.hull_all = f"{root}/hull/*"
-        #: Queryable on the operator: a person's COMMAND; the reply (JSON) acknowledges it.
-        self.teleop = f"{root}/teleop"
-        self._root = root
-
-    def hull(self, node: str) -> str:
-        return f"{self._root}/hull/{node}"
 
 
 def parse_alive_key(keys: Keys, key: str) -> tuple[str, str] | None:
@@ -197,14 +203,63 @@ class Item:
     """One thing taken from the inbox: a decoded message, an event or a hull reply."""
 
     kind: str
+    #: The sending node (plant name for states, the key's last chunk otherwise).
     source: str
+    key: str = ""
     msg: Message | None = None
     data: dict | None = None
+
+
+#: Fields the handshake and flow control read from events, and their JSON types.
+_EVENT_FIELDS = {
+    "start": (("epoch_ns", int), ("mode", str), ("n_steps", int), ("step_s", (int, float)),
+              ("scenario", str), ("members", dict), ("plants", dict), ("node", str)),
+    "go": (("epoch_ns", int), ("t0_wall_ns", int)),
+    "progress": (("step", int),),
+}
 
 
 #: Inbox kinds of data subscriptions and the message type each key must carry.
 DATA_KINDS = {"state": MsgType.STATE, "tau": MsgType.TAU, "command": MsgType.COMMAND,
               "obstacles": MsgType.OBSTACLES}
+
+
+def _float_block(dtype: np.dtype) -> tuple[int, int]:
+    """(byte offset, count) of a record's f64 fields, which every message type keeps contiguous."""
+    offsets = [dtype.fields[n][1] for n in dtype.names if dtype[n].kind == "f"]
+    if offsets != list(range(offsets[0], offsets[0] + 8 * len(offsets), 8)):
+        raise TypeError(f"the f64 fields of {dtype} are not contiguous")
+    return offsets[0], len(offsets)
+
+
+_FLOAT_BLOCKS = {t: _float_block(RECORD_DTYPES[t]) for t in MsgType}
+if STATE_DTYPE.names[1:7] != STATE_FIELDS:
+    raise TypeError("STATE's float fields must be the plants' state columns, in order")
+
+
+def float_view(msg_type: MsgType, records: np.ndarray) -> np.ndarray:
+    """The records' f64 fields as one (n, k) array view, in field order (for STATE: `STATE_FIELDS`).
+
+    One strided view instead of a copy per field: a whole batch is checked or moved in one call.
+    """
+    first, count = _FLOAT_BLOCKS[msg_type]
+    if not len(records):
+        return np.zeros((0, count))
+    return np.ndarray((len(records), count), dtype="<f8", buffer=records, offset=first,
+                      strides=(records.itemsize, 8))
+
+
+def implausible_records(msg: Message) -> str | None:
+    """Why a well-formed message cannot be used (non-finite values, impossible radii), or None."""
+    rec = msg.records
+    if not np.isfinite(float_view(msg.type, rec)).all():
+        return f"{msg.type.name} with non-finite values"
+    if msg.type is MsgType.COMMAND and (len(rec) != 1 or not rec["sigma"][0] > 0):
+        return f"COMMAND needs one record with sigma > 0, got {len(rec)} record(s)"
+    if msg.type is MsgType.OBSTACLES and not np.all(
+            (rec["radius_safe_m"] > 0) & (rec["radius_safe_m"] < rec["radius_avoid_m"])):
+        return "OBSTACLES need 0 < radius_safe_m < radius_avoid_m"
+    return None
 
 
 @dataclass
@@ -231,10 +286,17 @@ class Node:
     drops: dict[str, int] = field(default_factory=dict)
     #: The step this node is at (the last one it published), for its safe stop.
     step: int = 0
+    #: (kind, source) of the inputs a probe arrived on: the data paths proven to work.
+    heard: set = field(default_factory=set)
+    #: Latest-value inputs, pulled during the handshake so their probes count.
+    rings: list = field(default_factory=list)
+    #: Data items that arrived during the handshake (other subscribers can overtake ``go``).
+    backlog: collections.deque = field(default_factory=collections.deque)
+    held: list = field(default_factory=list)
+    _probed: list = field(default_factory=list)
     _decl: list = field(default_factory=list)
 
     def __post_init__(self):
-        self.extra_keys = ExtraKeys(self.keys)
         self.digest = scenario_digest(self.scenario)
         congestion = zenoh.CongestionControl.BLOCK if self.mode == "lockstep" else zenoh.CongestionControl.DROP
         self._congestion = congestion
@@ -253,11 +315,20 @@ class Node:
 
         self._decl.append(self.session.declare_subscriber(key, on_sample))
 
-    def publisher(self, key: str) -> zenoh.Publisher:
-        """Lockstep data must never be dropped (block); realtime data is the latest or nothing (drop)."""
+    def publisher(self, key: str, msg_type: MsgType) -> zenoh.Publisher:
+        """A data publisher, probed during the handshake.
+
+        Lockstep data must never be dropped (block); realtime data is the latest or nothing (drop).
+        """
         pub = self.session.declare_publisher(key, congestion_control=self._congestion)
         self._decl.append(pub)
+        self._probed.append((pub, msg_type))
         return pub
+
+    def send_probes(self):
+        for pub, msg_type in self._probed:
+            pub.put(encode(msg_type, np.zeros(0, dtype=RECORD_DTYPES[msg_type]), epoch_ns=self.plan.epoch_ns,
+                           step=PROBE_STEP, t_s=0.0, wall_ns=time.time_ns()))
 
     def ring(self, key: str, msg_type: MsgType) -> "Latest":
         return Latest(self, key, msg_type)
@@ -280,6 +351,16 @@ class Node:
                "epoch_ns": self.plan.epoch_ns if self.plan else 0, **fields}
         self._event_pub.put(json.dumps(doc))
 
+    def own_stats(self) -> dict:
+        """What every node reports about itself: messages dropped, peak memory, CPU time so far."""
+        usage = resource.getrusage(resource.RUSAGE_SELF)
+        return {"dropped": sum(self.drops.values()), "peak_rss_mb": round(usage.ru_maxrss / 1024, 1),
+                "cpu_s": round(usage.ru_utime + usage.ru_stime, 2)}
+
+    def announce_finished(self, stats: dict):
+        """Tell the others this node's part is done (its disappearance is then no failure)."""
+        self.event("finished", stats={**stats, **self.own_stats()})
+
     # -- the inbox -------------------------------------------------------------------
 
     def drop(self, key: str, why: str):
@@ -294,6 +375,8 @@ class Node:
         Liveliness changes are applied here; a member vanishing while `watching`
         raises `PeerLost`, an ``abort`` from a member raises `RunAborted`.
         """
+        if self.backlog:
+            return self.backlog.popleft()
         deadline = time.monotonic() + timeout_s
         while True:
             try:
@@ -306,7 +389,7 @@ class Node:
             if kind == "event":
                 item = self._on_event(key, payload)
             elif kind == "hull":
-                item = Item("hull", key, data=payload)
+                item = Item("hull", key, key=key, data=payload)
             else:
                 item = self._decode(kind, key, payload)
             if item is not None:
@@ -343,8 +426,11 @@ class Node:
             doc = json.loads(payload)
             kind = doc["event"]
             epoch = int(doc.get("epoch_ns", 0))
+            for name, json_type in _EVENT_FIELDS.get(kind, ()):
+                if not isinstance(doc[name], json_type):
+                    raise TypeError(f"{name} = {doc[name]!r}")
         except (ValueError, KeyError, TypeError) as exc:
-            self.drop(key, f"not a JSON event: {exc}")
+            self.drop(key, f"not a JSON event: {exc!r}")
             return None
         source = last_chunk(key)
         if source == self.name:
@@ -360,7 +446,7 @@ class Node:
                                  f"{doc.get('reason', '(no reason given)')}")
         elif kind == "abort" and doc.get("role") == "controller":
             raise RunAborted(f"controller node '{source}' ended the run: {doc.get('reason')}")
-        return Item("event", source, data=doc)
+        return Item("event", source, key=key, data=doc)
 
     def _decode(self, kind: str, key: str, payload: bytes) -> Item | None:
         try:
@@ -374,10 +460,20 @@ class Node:
         if msg.type is not DATA_KINDS[kind]:
             self.drop(key, f"{msg.type.name} message on a {DATA_KINDS[kind].name} key")
             return None
-        if self.plan is None or msg.epoch_ns != self.plan.epoch_ns:
+        same_run = self.plan is not None and msg.epoch_ns == self.plan.epoch_ns
+        if msg.step == PROBE_STEP:
+            # A probe can overtake the 'start' it belongs to; the next one will count.
+            if same_run:
+                self.heard.add((kind, last_chunk(key)))
+            return None
+        if not same_run:
             self.drop(key, f"message of another run (epoch {msg.epoch_ns})")
             return None
-        return Item(kind, last_chunk(key), msg=msg)
+        implausible = implausible_records(msg)
+        if implausible:
+            self.drop(key, implausible)
+            return None
+        return Item(kind, last_chunk(key), key=key, msg=msg)
 
     def wait_for_finish_of(self, names, timeout_s: float):
         """Wait (without raising) until each of `names` said ``finished`` or vanished."""
@@ -411,6 +507,7 @@ class Latest:
         self._type = msg_type
         self._sub = node.session.declare_subscriber(key, zenoh.handlers.RingChannel(1))
         node._decl.append(self._sub)
+        node.rings.append(self)
         self.value: Message | None = None
 
     def pull(self) -> Message | None:
@@ -444,40 +541,68 @@ def _plan_from_start(node: Node, doc: dict) -> RunPlan:
                    plants={str(k): [int(u) for u in v] for k, v in doc["plants"].items()})
 
 
+def _next_in_handshake(node: Node, timeout_s: float) -> Item | None:
+    """`Node.next`, keeping data items for the step loop instead of handing them to the handshake."""
+    item = node.next(timeout_s)
+    if item is not None and item.msg is not None:
+        node.held.append(item)
+        return None
+    return item
+
+
 def _missing_members(node: Node) -> list[str]:
     return sorted(f"{role} '{name}'" for name, role in node.plan.members.items()
                   if name != node.name and name not in node.present)
 
 
-def await_start(node: Node) -> RunPlan:
-    """A member's side of the handshake: wait for ``start``, answer ``ready``, wait for ``go``."""
+def _unheard(node: Node, expected) -> list[str]:
+    """The inputs `expected(plan)` lists ((kind, source) pairs) that no probe arrived on yet."""
+    for ring in node.rings:
+        ring.pull()
+    return sorted(f"{kind} from '{source}'" for kind, source in expected(node.plan) - node.heard)
+
+
+def await_start(node: Node, expected) -> RunPlan:
+    """A member's side of the handshake: wait for ``start``, probe, answer ``ready``, wait for ``go``.
+
+    `expected(plan)` is the set of (kind, source) inputs this node needs, e.g. ("tau", "tau").
+    """
     deadline = time.monotonic() + node.start_timeout_s + _FOLLOWER_EXTRA_WAIT_S
     ready_sent = False
+    next_probe = 0.0
     while True:
-        if node.plan is not None and not ready_sent and not _missing_members(node):
-            node.event("ready")
-            ready_sent = True
-        remaining = deadline - time.monotonic()
-        if remaining <= 0:
-            raise StartTimeout(_follower_timeout_reason(node))
-        item = node.next(min(remaining, _START_REPEAT_S))
+        now = time.monotonic()
+        if node.plan is not None:
+            if now >= next_probe:
+                node.send_probes()
+                next_probe = now + _PROBE_PERIOD_S
+            if not ready_sent and not _missing_members(node) and not _unheard(node, expected):
+                node.event("ready")
+                ready_sent = True
+        if now >= deadline:
+            raise StartTimeout(_follower_timeout_reason(node, expected))
+        wait = min(deadline, next_probe) - now if node.plan is not None else deadline - now
+        item = _next_in_handshake(node, min(wait, _START_REPEAT_S))
         if item is None or item.kind != "event" or item.data.get("role") != "controller":
             continue
         doc = item.data
         if doc["event"] == "start" and (node.plan is None or doc["epoch_ns"] != node.plan.epoch_ns):
             node.plan = _plan_from_start(node, doc)
+            node.heard.clear()
             ready_sent = False
         elif doc["event"] == "start":
             ready_sent = False
         elif doc["event"] == "go" and node.plan is not None and doc["epoch_ns"] == node.plan.epoch_ns:
             node.plan.t0_wall_ns = int(doc["t0_wall_ns"])
+            node.backlog.extend(node.held)
+            node.held.clear()
             node.watching = True
             for name in _missing_members(node):
                 raise PeerLost(f"member {name} is gone at the start")
             return node.plan
 
 
-def _follower_timeout_reason(node: Node) -> str:
+def _follower_timeout_reason(node: Node, expected) -> str:
     waited = node.start_timeout_s + _FOLLOWER_EXTRA_WAIT_S
     controllers = [n for n, r in node.present.items() if r == "controller"]
     if not controllers:
@@ -488,23 +613,29 @@ def _follower_timeout_reason(node: Node) -> str:
         return (f"timed out after {waited:g} s waiting for the run to start: controller "
                 f"'{controllers[0]}' is present but has not started the run (it waits for the "
                 f"other nodes; its log names the missing ones)")
-    return (f"timed out after {waited:g} s waiting for the run to start: this node does not see "
-            f"{', '.join(_missing_members(node))} (no data path to them; check the endpoints)")
+    unseen = _missing_members(node) + _unheard(node, expected)
+    return (f"timed out after {waited:g} s waiting for the run to start: no token or data from "
+            f"{', '.join(unseen) or 'nobody (no go from the controller)'} (no data path; check the endpoints)")
 
 
-def coordinate_start(node: Node, before_go=None) -> tuple[RunPlan, dict[str, dict]]:
-    """The controller's side of the handshake; returns the plan and each plant's hull reply."""
+def coordinate_start(node: Node, expected, before_start=None) -> tuple[RunPlan, dict[str, dict]]:
+    """The controller's side of the handshake; returns the plan and each plant's hull reply.
+
+    `expected(plan)` lists the controller's inputs as for `await_start`; `before_start(plan)`
+    may declare subscribers that depend on the members (they are probed like the others).
+    """
     scenario = node.scenario
     wanted = set(scenario.usv_ids)
     deadline = time.monotonic() + node.start_timeout_s
     hulls: dict[str, dict] = {}
-    queried: set[str] = set()
+    queried: dict[str, float] = {}
     while True:
+        now = time.monotonic()
         for name, role in list(node.present.items()):
-            if role == "plant" and name not in queried:
+            # Asked again until it answers: a new peer's queryable may not be known yet.
+            if role == "plant" and name not in hulls and now - queried.get(name, -math.inf) > _START_REPEAT_S:
                 _query_hull(node, name)
-                queried.add(name)
-        queried &= set(node.present)
+                queried[name] = now
         for name in set(hulls) - set(node.present):
             del hulls[name]
         plan_or_missing = _membership(node, hulls, wanted)
@@ -522,27 +653,32 @@ def coordinate_start(node: Node, before_go=None) -> tuple[RunPlan, dict[str, dic
             hulls[item.source] = item.data
 
     node.plan = plan
-    start_doc = plan.as_event(node.digest)
+    if before_start is not None:
+        before_start(plan)
+    start_doc = {k: v for k, v in plan.as_event(node.digest).items() if k != "event"}
     ready: set[str] = set()
     others = {n for n in plan.members if n != node.name}
     deadline = time.monotonic() + node.start_timeout_s
-    next_repeat = 0.0
+    next_start = next_probe = 0.0
     node.watching = True
-    while ready != others:
+    while ready != others or _unheard(node, expected):
         now = time.monotonic()
         if now >= deadline:
-            raise StartTimeout(f"timed out after {node.start_timeout_s:g} s waiting for 'ready' from "
-                               f"{', '.join(sorted(others - ready))} (they see the start but not "
-                               f"every member: no data path between them; check the endpoints)")
-        if now >= next_repeat:
-            node.event("start", **{k: v for k, v in start_doc.items() if k not in ("event",)})
-            next_repeat = now + _START_REPEAT_S
-        item = node.next(min(deadline, next_repeat) - now)
+            waiting = [f"'ready' from {n}" for n in sorted(others - ready)] + _unheard(node, expected)
+            raise StartTimeout(f"timed out after {node.start_timeout_s:g} s waiting for {', '.join(waiting)} "
+                               "(no data path between some members; check the endpoints)")
+        if now >= next_start:
+            node.event("start", **start_doc)
+            next_start = now + _START_REPEAT_S
+        if now >= next_probe:
+            node.send_probes()
+            next_probe = now + _PROBE_PERIOD_S
+        item = _next_in_handshake(node, min(deadline, next_start, next_probe) - now)
         if item is not None and item.kind == "event" and item.data["event"] == "ready":
             ready.add(item.source)
-    if before_go is not None:
-        before_go(plan)
     plan.t0_wall_ns = time.time_ns() + int(0.2e9)
+    node.backlog.extend(node.held)
+    node.held.clear()
     node.event("go", t0_wall_ns=plan.t0_wall_ns)
     return plan, hulls
 
@@ -596,4 +732,4 @@ def _query_hull(node: Node, plant: str):
             return
         put(("hull", plant, doc))
 
-    node.session.get(node.extra_keys.hull(plant), on_reply, timeout=node.start_timeout_s)
+    node.session.get(node.keys.hull(plant), on_reply, timeout=_START_REPEAT_S)

@@ -22,20 +22,16 @@ import zenoh
 
 from plants import HULL_PARAMETER_ROLES
 from usv_swarm.loop import SwarmController
-from usv_swarm.nodes.common import (Clock, InputTimeout, Node, RunEnded, RunPlan, Stats, StartRefused,
-                                    coordinate_start)
+from usv_swarm.nodes.common import (RECORDER_WINDOW, Clock, InputTimeout, Node, RunEnded, RunPlan, Stats,
+                                    StartRefused, coordinate_start, float_view)
 from usv_swarm.wire import TAU_DTYPE, Message, MsgType, TauFlag, encode
 
-#: Steps the controller may run ahead of the recorder's last reported step (lockstep).
-RECORDER_WINDOW = 1000
-_STATE_FIELDS = ("x", "y", "psi", "u", "v", "r")
 
 
 class SwarmInputs:
     """Gathers the plant nodes' batched states into the scenario's USV order, and the hull model."""
 
     def __init__(self, usv_ids, plan: RunPlan, hulls: dict[str, dict]):
-        self.usv_ids = np.array(usv_ids, dtype=np.uint32)
         row_of = {int(u): i for i, u in enumerate(usv_ids)}
         self.rows = {name: np.array([row_of[u] for u in ids]) for name, ids in plan.plants.items()}
         self.ids = {name: np.array(ids, dtype=np.uint32) for name, ids in plan.plants.items()}
@@ -53,9 +49,7 @@ class SwarmInputs:
         return np.array_equal(msg.records["usv"], self.ids[plant])
 
     def put(self, plant: str, msg: Message):
-        rows, rec = self.rows[plant], msg.records
-        for j, name in enumerate(_STATE_FIELDS):
-            self.states[rows, j] = rec[name]
+        self.states[self.rows[plant]] = float_view(MsgType.STATE, msg.records)
 
 
 def command_arrays(msg: Message) -> tuple[np.ndarray, np.ndarray]:
@@ -74,7 +68,7 @@ def obstacle_arrays(msg: Message) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 class _TauPublisher:
     def __init__(self, node: Node, usv_ids: np.ndarray):
         self._node = node
-        self._pub = node.publisher(node.keys.tau)
+        self._pub = node.publisher(node.keys.tau, MsgType.TAU)
         self._records = np.zeros(len(usv_ids), dtype=TAU_DTYPE)
         self._records["usv"] = usv_ids
 
@@ -99,6 +93,11 @@ class _TauPublisher:
                              t_s=step * plan.step_s, wall_ns=time.time_ns()))
 
 
+def expected_inputs(plan: RunPlan) -> set[tuple[str, str]]:
+    """The states of every plant node and the operator's command and obstacles."""
+    return {("state", p) for p in plan.plants} | {("command", "command"), ("obstacles", "obstacles")}
+
+
 def main(conf: zenoh.Config, node_args: dict, *, stale_periods: int = 5) -> int:
     scenario = node_args["scenario"]
     with zenoh.open(conf) as session:
@@ -113,30 +112,30 @@ def main(conf: zenoh.Config, node_args: dict, *, stale_periods: int = 5) -> int:
                       "obstacles": node.ring(node.keys.obstacles, MsgType.OBSTACLES)}
 
         def declare_state_rings(plan: RunPlan):
-            # Declared before 'go', so the plants know of these subscribers before their first state.
+            # Declared before 'start', so the plants' probes prove these subscriptions too.
             if inputs is not None:
                 inputs["states"] = {p: node.ring(node.keys.state(p), MsgType.STATE) for p in plan.plants}
 
-        tau = None
+        tau = _TauPublisher(node, np.array(scenario.usv_ids, dtype=np.uint32))
         node.declare_alive()
         try:
-            plan, hulls = coordinate_start(node, declare_state_rings)
+            plan, hulls = coordinate_start(node, expected_inputs, declare_state_rings)
             swarm = SwarmInputs(scenario.usv_ids, plan, hulls)
             controller = SwarmController(scenario.controller, swarm.hull_parameters, scenario.run.step_s)
-            tau = _TauPublisher(node, swarm.usv_ids)
             if node.mode == "lockstep":
                 stats = _run_lockstep(node, swarm, controller, tau)
             else:
                 stats = _run_realtime(node, swarm, controller, tau, inputs, stale_periods)
-        except RunEnded as exc:
-            node.log.error("%s", exc.reason)
+        except Exception as exc:
+            reason = exc.reason if isinstance(exc, RunEnded) else f"controller failed at step {node.step}: {exc!r}"
+            if isinstance(exc, RunEnded):
+                node.log.error("%s", reason)
             if node.plan is not None:
-                if tau is not None:
-                    tau.safe_stop(node.step)
-                node.event("abort", reason=exc.reason)
+                tau.safe_stop(node.step)
+            node.event("abort", reason=reason)
             node.close()
             raise
-        node.event("finished", stats={**stats, "dropped": sum(node.drops.values())})
+        node.announce_finished(stats)
         node.wait_for_finish_of(plan.names("recorder"), node.input_timeout_s)
         node.close()
     return 0
@@ -171,11 +170,10 @@ def _run_lockstep(node: Node, swarm: SwarmInputs, controller: SwarmController, t
                     recorded = int(item.data["step"])
                 continue
             if item.msg.step < k:
-                node.drop(item.source, f"{item.kind} for step {item.msg.step}, already past it")
+                node.drop(item.key, f"{item.kind} for step {item.msg.step}, already past it")
             elif item.kind == "state":
                 if item.source not in swarm.ids or not swarm.accepts(item.source, item.msg):
-                    node.drop(f"{node.keys.state(item.source)}", "STATE from a node or with USVs "
-                                                                  "not in the run's plan")
+                    node.drop(item.key, "STATE from a node or with USVs not in the run's plan")
                 else:
                     states.setdefault(item.msg.step, {})[item.source] = item.msg
             else:

@@ -4,27 +4,30 @@
 queryable (`usv/<swarm>/teleop`); from then on X_h is that command with zero
 rate. The reply says which step it applies from.
 
-lockstep: COMMAND and OBSTACLES run `LEAD` steps ahead of the controller's
-TAU, so the controller never waits for them; a teleop command therefore applies
-from LEAD + 1 steps after the step the controller was at.
+lockstep: COMMAND and OBSTACLES run `LEAD` steps ahead of the recorder's
+``progress``, which is more than the controller may run ahead of it, so the
+controller never waits for them and the operator needs no message per step. A
+teleop command applies from the first step not yet published (in lockstep up to
+LEAD steps later, which passes in well under a second of wall time).
 realtime: COMMAND k and OBSTACLES k are published at tick k.
 """
 
 from __future__ import annotations
 
 import json
-import math
+import os
 import time
 
 import numpy as np
 import zenoh
 
-from usv_swarm.nodes.common import Clock, InputTimeout, Node, RunEnded, await_start
+from usv_swarm.nodes.common import (OFF_CRITICAL_PATH_NICENESS, PROGRESS_EVERY, RECORDER_WINDOW, Clock, Node,
+                                    RunEnded, await_start)
 from usv_swarm.scenario import Scenario
 from usv_swarm.wire import COMMAND_DTYPE, OBSTACLE_DTYPE, MsgType, WireError, decode, encode
 
-#: Steps the operator's messages run ahead of the controller's TAU in lockstep.
-LEAD = 2
+#: Lockstep: steps the operator's messages run ahead of the recorder's ``progress``.
+LEAD = RECORDER_WINDOW + 2 * PROGRESS_EVERY
 
 
 class Teleop:
@@ -34,7 +37,7 @@ class Teleop:
         self._node = node
         #: (X_h (3,), the step it applies from) once a person took over.
         self.command: tuple[np.ndarray, int] | None = None
-        key = node.extra_keys.teleop
+        key = node.keys.teleop
         node._decl.append(node.session.declare_queryable(key, self._on_query))
 
     def _on_query(self, query: zenoh.Query):
@@ -49,12 +52,12 @@ class Teleop:
             if not np.all(np.isfinite(X_h)) or not X_h[2] > 0:
                 raise WireError(f"X_h must be finite with sigma > 0, got {X_h.tolist()}")
         except WireError as exc:
-            self._node.drop(self._node.extra_keys.teleop, str(exc))
+            self._node.drop(self._node.keys.teleop, str(exc))
             query.reply_err(json.dumps({"accepted": False, "reason": str(exc)}))
             return
-        applies_from = self._node.step + (LEAD + 1 if self._node.mode == "lockstep" else 1)
+        applies_from = self._node.step + 1
         self.command = (X_h, applies_from)
-        query.reply(self._node.extra_keys.teleop,
+        query.reply(self._node.keys.teleop,
                     json.dumps({"accepted": True, "node": self._node.name, "step": applies_from,
                                 "X_h": X_h.tolist()}))
 
@@ -64,8 +67,8 @@ class _Publisher:
         self._node = node
         self._scenario = scenario
         self._teleop = teleop
-        self._cmd_pub = node.publisher(node.keys.command)
-        self._obs_pub = node.publisher(node.keys.obstacles)
+        self._cmd_pub = node.publisher(node.keys.command, MsgType.COMMAND)
+        self._obs_pub = node.publisher(node.keys.obstacles, MsgType.OBSTACLES)
         self._command = np.zeros(1, dtype=COMMAND_DTYPE)
         self._obstacles = np.zeros(len(scenario.obstacles), dtype=OBSTACLE_DTYPE)
         self._obstacles["obstacle"] = [ob.id for ob in scenario.obstacles]
@@ -96,15 +99,15 @@ class _Publisher:
 
 def main(conf: zenoh.Config, node_args: dict) -> int:
     scenario = node_args["scenario"]
+    if node_args["mode"] == "lockstep":
+        os.nice(OFF_CRITICAL_PATH_NICENESS)
     with zenoh.open(conf) as session:
         node = Node(session, role="operator", **node_args)
         teleop = Teleop(node)
         publisher = _Publisher(node, scenario, teleop)
-        if node.mode == "lockstep":
-            node.subscribe(node.keys.tau, "tau")
         node.declare_alive()
         try:
-            plan = await_start(node)
+            plan = await_start(node, lambda plan: set())
             if node.mode == "lockstep":
                 stats = _run_lockstep(node, publisher)
             else:
@@ -115,7 +118,7 @@ def main(conf: zenoh.Config, node_args: dict) -> int:
                 node.event("abort", reason=exc.reason)
             node.close()
             raise
-        node.event("finished", stats={**stats, "dropped": sum(node.drops.values())})
+        node.announce_finished(stats)
         node.wait_for_finish_of(plan.names("recorder"), node.input_timeout_s)
         node.close()
     return 0
@@ -123,19 +126,20 @@ def main(conf: zenoh.Config, node_args: dict) -> int:
 
 def _run_lockstep(node: Node, publisher: _Publisher) -> dict:
     n_steps = node.plan.n_steps
-    for k in range(min(LEAD, n_steps) + 1):
-        publisher.publish(k)
-    while node.step < n_steps:
+    recorder = node.plan.names("recorder")[0]
+    node.step = -1
+    recorded = 0
+    while True:
+        for k in range(node.step + 1, min(recorded + LEAD, n_steps) + 1):
+            publisher.publish(k)
+            node.step = k
+        if node.step == n_steps:
+            return {}
+        # Silence is no fault here: whoever waits for a stuck node says so, and the abort comes here.
         item = node.next(node.input_timeout_s)
-        if item is None:
-            raise InputTimeout(f"no TAU for step {node.step} from controller '{node.plan.controller}' "
-                               f"within {node.input_timeout_s:g} s (connected but silent)")
-        if item.kind != "tau":
-            continue
-        node.step = item.msg.step
-        if node.step + LEAD + 1 <= n_steps:
-            publisher.publish(node.step + LEAD + 1)
-    return {}
+        if item is not None and item.kind == "event" and item.source == recorder \
+                and item.data["event"] == "progress":
+            recorded = item.data["step"]
 
 
 def _run_realtime(node: Node, publisher: _Publisher) -> dict:

@@ -18,26 +18,24 @@ import time
 import numpy as np
 import zenoh
 
-from plants import Plant
-from usv_swarm.nodes.common import (Clock, InputTimeout, Node, RunEnded, Stats, Terminated,
-                                    await_start)
-from usv_swarm.wire import STATE_DTYPE, MsgType, StateFlag, encode
+from plants import Plant, PlantError
+from usv_swarm.nodes.common import (Clock, InputTimeout, Node, RunAborted, RunEnded, Stats, Terminated,
+                                    await_start, float_view)
+from usv_swarm.wire import STATE_DTYPE, MsgType, StateFlag, TauFlag, encode
 
-_STATE_FIELDS = ("x", "y", "psi", "u", "v", "r")
 
 
 class _StatePublisher:
     def __init__(self, node: Node, plant: Plant):
         self._node = node
-        self._pub = node.publisher(node.keys.state(node.name))
+        self._pub = node.publisher(node.keys.state(node.name), MsgType.STATE)
         self._records = np.zeros(len(plant.vehicle_ids), dtype=STATE_DTYPE)
         self._records["usv"] = plant.vehicle_ids
+        self._states = float_view(MsgType.STATE, self._records)
         self._plant = plant
 
     def publish(self, step: int, flags: int = 0):
-        states = self._plant.state()
-        for j, name in enumerate(_STATE_FIELDS):
-            self._records[name] = states[:, j]
+        self._states[:] = self._plant.state()
         self._records["flags"] = flags
         plan = self._node.plan
         self._pub.put(encode(MsgType.STATE, self._records, epoch_ns=plan.epoch_ns, step=step,
@@ -72,7 +70,7 @@ def main(conf: zenoh.Config, node_args: dict, plant: Plant, *, stale_periods: in
         hull = plant.hull_parameters()
         reply = json.dumps({"node": node.name, "usv": list(plant.vehicle_ids),
                             "parameters": {role: [float(v) for v in vals] for role, vals in hull.items()}})
-        hull_key = node.extra_keys.hull(node.name)
+        hull_key = node.keys.hull(node.name)
         node._decl.append(session.declare_queryable(hull_key, lambda q: q.reply(hull_key, reply)))
         if node.mode == "lockstep":
             node.subscribe(node.keys.tau, "tau")
@@ -82,7 +80,7 @@ def main(conf: zenoh.Config, node_args: dict, plant: Plant, *, stale_periods: in
         states = _StatePublisher(node, plant)
         node.declare_alive()
         try:
-            plan = await_start(node)
+            plan = await_start(node, lambda plan: {("tau", "tau")})
             if node.mode == "lockstep":
                 stats = _run_lockstep(node, plant, states)
             else:
@@ -95,7 +93,13 @@ def main(conf: zenoh.Config, node_args: dict, plant: Plant, *, stale_periods: in
                 _hold_zero_thrust(node, plant, states, exc, 0.0 if isinstance(exc, Terminated) else hold_s)
             node.close()
             raise
-        node.event("finished", stats={**stats, "dropped": sum(node.drops.values())})
+        except PlantError as exc:
+            # The model cannot step any more: say why, and that this is the last state.
+            node.event("abort", reason=f"plant '{node.name}' failed: {exc}")
+            states.publish(node.step, StateFlag.ZERO_THRUST | StateFlag.STOPPED)
+            node.close()
+            raise
+        node.announce_finished(stats)
         node.wait_for_finish_of(plan.names("recorder"), node.input_timeout_s)
         node.close()
     return 0
@@ -117,6 +121,8 @@ def _run_lockstep(node: Node, plant: Plant, states: _StatePublisher) -> dict:
                                f"{node.input_timeout_s:g} s (connected but silent)")
         if item.kind != "tau":
             continue
+        if item.msg.records.size and item.msg.records["flags"][0] & TauFlag.SAFE_STOP:
+            raise RunAborted(f"controller '{controller}' commanded a safe stop at step {item.msg.step}")
         if item.msg.step != k:
             node.drop(node.keys.tau, f"TAU for step {item.msg.step} while at step {k}")
             continue
@@ -215,6 +221,5 @@ def _hold_zero_thrust(node: Node, plant: Plant, states: _StatePublisher, cause: 
                     raise
                 except RunEnded:
                     pass
-        states.publish(k, StateFlag.ZERO_THRUST | StateFlag.STOPPED)
-    except Terminated:
+    finally:
         states.publish(k, StateFlag.ZERO_THRUST | StateFlag.STOPPED)

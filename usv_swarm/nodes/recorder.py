@@ -14,6 +14,7 @@ own timing.
 
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 
@@ -21,17 +22,15 @@ import numpy as np
 import zenoh
 
 from controller import swarm_task_state, task_error
-from usv_swarm.nodes.common import InputTimeout, Node, RunEnded, Stats, Terminated, await_start
-from usv_swarm.nodes.controller import command_arrays, obstacle_arrays
+from usv_swarm.nodes.common import (OFF_CRITICAL_PATH_NICENESS, PROGRESS_EVERY, InputTimeout, Node, PeerLost,
+                                    RunEnded, Stats, Terminated, await_start, float_view)
+from usv_swarm.nodes.controller import command_arrays, expected_inputs, obstacle_arrays
 from usv_swarm.results import ResultsWriter
 from usv_swarm.scenario import scenario_to_dict
-from usv_swarm.wire import Message, TauFlag
+from usv_swarm.wire import Message, MsgType, TauFlag
 
-#: Recorded-step interval of the ``progress`` event (the controller's flow control) and progress lines.
-PROGRESS_EVERY = 100
 #: Realtime: how long after the producers' ``finished`` their last messages may still come in.
 _LAST_CALL_S = 0.5
-_STATE_FIELDS = ("x", "y", "psi", "u", "v", "r")
 
 
 class StepAssembler:
@@ -107,8 +106,7 @@ class StepAssembler:
     def assemble_states(self, states: dict[str, Message]) -> np.ndarray:
         out = np.empty((len(self.usv_ids), 6))
         for plant, msg in states.items():
-            for j, name in enumerate(_STATE_FIELDS):
-                out[self.rows[plant], j] = msg.records[name]
+            out[self.rows[plant]] = float_view(MsgType.STATE, msg.records)
         return out
 
     def missing(self) -> list[str]:
@@ -153,6 +151,7 @@ def _record(writer: ResultsWriter, usv_ids, dt: float, k: int, states: np.ndarra
 def main(conf: zenoh.Config, node_args: dict, out_dir: str | Path, *, stale_periods: int = 5,
          progress_lines: bool = False) -> int:
     scenario = node_args["scenario"]
+    os.nice(OFF_CRITICAL_PATH_NICENESS)
     with zenoh.open(conf) as session:
         node = Node(session, role="recorder", **node_args)
         for key, kind in ((node.keys.state_all, "state"), (node.keys.tau, "tau"),
@@ -160,7 +159,7 @@ def main(conf: zenoh.Config, node_args: dict, out_dir: str | Path, *, stale_peri
             node.subscribe(key, kind)
         node.declare_alive()
         try:
-            plan = await_start(node)
+            plan = await_start(node, lambda plan: expected_inputs(plan) | {("tau", "tau")})
         except RunEnded as exc:
             node.log.error("%s", exc.reason)
             node.close()
@@ -174,11 +173,14 @@ def main(conf: zenoh.Config, node_args: dict, out_dir: str | Path, *, stale_peri
                 for item in node.drain():
                     if item.msg is not None:
                         assembler.add(item.kind, item.source, item.msg)
+                reason = exc.reason
+                if isinstance(exc, PeerLost):
+                    reason = _all_lost_members(node, plan, exc)
                 _write_ready(node, assembler, writer, JitterMeter(plan.step_s), progress_lines)
-                node.log.error("%s; results so far kept in %s (incomplete)", exc.reason, out_dir)
+                node.log.error("%s; results so far kept in %s (incomplete)", reason, out_dir)
                 if not isinstance(exc, Terminated):
-                    node.event("abort", reason=exc.reason)
-                writer.abort(f"{exc.reason} (recorded {assembler.next_step} of {plan.n_steps + 1} steps)")
+                    node.event("abort", reason=reason)
+                writer.abort(f"{reason} (recorded {writer.metrics.steps} of {plan.n_steps + 1} steps)")
                 node.close()
                 raise
             metrics = writer.finish(**extra)
@@ -187,13 +189,29 @@ def main(conf: zenoh.Config, node_args: dict, out_dir: str | Path, *, stale_peri
     return 0
 
 
+#: After a member vanishes, how long the recorder waits for others that went with it [s].
+_LOSS_GATHER_S = 0.5
+
+
+def _all_lost_members(node: Node, plan, first: PeerLost) -> str:
+    """Every member gone shortly after `first`: when one node dies, those that stop because of it
+    can vanish from the recorder's view before it does, and the record must name the node that died."""
+    time.sleep(_LOSS_GATHER_S)
+    node.drain()
+    lost = [f"{role} node '{name}' vanished" for name, role in plan.members.items()
+            if name not in node.present and name not in node.finished and name != node.name]
+    if len(lost) <= 1:
+        return first.reason
+    return f"{'; '.join(lost)} (first noticed: {first.reason})"
+
+
 def _run(node: Node, assembler: StepAssembler, writer: ResultsWriter, progress_lines: bool) -> dict:
     plan = node.plan
     others = [n for n in plan.members if n != node.name]
     producers = plan.names("plant") + [plan.controller]
     jitter = JitterMeter(plan.step_s)
     last_call = None
-    started = time.perf_counter()
+    started = None
     while assembler.next_step <= plan.n_steps:
         wait = node.input_timeout_s if last_call is None else max(0.0, last_call - time.monotonic())
         item = node.next(wait)
@@ -205,21 +223,25 @@ def _run(node: Node, assembler: StepAssembler, writer: ResultsWriter, progress_l
         elif item.msg is not None:
             refused = assembler.add(item.kind, item.source, item.msg)
             if refused:
-                node.drop(item.source, refused)
+                node.drop(item.key, refused)
         elif (item.kind == "event" and not assembler.strict and item.data["event"] == "finished"
               and last_call is None and all(n in node.finished for n in producers)):
             # Realtime: the plants and the controller are done. Their last messages may still be
             # behind this event in the inbox (other subscribers), so give them a moment.
             last_call = time.monotonic() + _LAST_CALL_S
         _write_ready(node, assembler, writer, jitter, progress_lines)
+        if started is None and assembler.next_step > 0:
+            # From the first step written: a realtime run starts at its clock's t0, not at 'go'.
+            started = time.perf_counter()
     loop_wall = time.perf_counter() - started
     node.event("progress", step=assembler.next_step)
     node.wait_for_finish_of(others, node.input_timeout_s)
     nodes = {f"{plan.members[n]}/{n}": node.finished[n].get("stats", {})
              for n in others if n in node.finished}
+    nodes[f"recorder/{node.name}"] = node.own_stats()
     extra = {"mode": plan.mode, "plant_nodes": len(plan.plants), "loop_wall_time_s": loop_wall,
-             "nodes": nodes, "dropped_messages": sum(node.drops.values()) + sum(
-                 s.get("dropped", 0) for s in nodes.values())}
+             "nodes": nodes, "dropped_messages": sum(s.get("dropped", 0) for s in nodes.values()),
+             "peak_rss_mb_total": round(sum(s.get("peak_rss_mb", 0.0) for s in nodes.values()), 1)}
     if plan.mode == "realtime":
         extra.update(step_period_jitter=jitter.stats.as_dict(), steps_skipped=assembler.steps_skipped,
                      steps_with_held_tau=assembler.steps_with_held_tau,

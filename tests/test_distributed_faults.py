@@ -1,0 +1,224 @@
+"""Realtime runs and faults, with real node processes and a Zenoh session of the test's own watching them.
+
+Covered: a realtime run keeps its invariants and records jitter; killing the controller
+makes the plants hold zero thrust and the recorder close the results incomplete; a
+stuck controller (SIGSTOP) is caught by the age of its TAU; garbage and messages of
+another protocol version are dropped and logged; teleop takes over X_h mid-run.
+"""
+
+import argparse
+import json
+import os
+import queue
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from test_distributed_lockstep import write_scenario
+from usv_swarm.distributed import Cluster, run_distributed, start_run, supervise
+from usv_swarm.inprocess import run_inprocess
+from usv_swarm.wire import PROBE_STEP
+from usv_swarm.scenario import load_scenario
+from usv_swarm.wire import COMMAND_DTYPE, TAU_DTYPE, MsgType, StateFlag, decode, encode
+from usv_swarm.zenoh_config import make_config
+
+pytestmark = [pytest.mark.timeout(120), pytest.mark.slow]
+PROJECT = Path(__file__).resolve().parent.parent
+
+
+class Observer:
+    """A peer connected to every node: collects STATE messages (probes left out) and events.
+
+    Use as a context manager: a session left open keeps the test process from exiting.
+    """
+
+    def __init__(self, cluster: Cluster, swarm: str):
+        self.swarm = swarm
+        self.session = zenoh.open(make_config(listen=["tcp/127.0.0.1:0"],
+                                              connect=[n.endpoint for n in cluster.nodes]))
+        self.states: queue.SimpleQueue = queue.SimpleQueue()
+        self.events: queue.SimpleQueue = queue.SimpleQueue()
+        self.session.declare_subscriber(f"usv/{swarm}/state/*", self._on_state)
+        self.session.declare_subscriber(f"usv/{swarm}/event/*", lambda s: self.events.put(
+            json.loads(s.payload.to_bytes())))
+
+    def _on_state(self, sample: zenoh.Sample):
+        msg = decode(sample.payload.to_bytes())
+        if msg.step != PROBE_STEP:
+            self.states.put((time.monotonic(), msg))
+
+    def wait_event(self, predicate, timeout_s: float) -> dict:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            doc = self.events.get(timeout=max(0.0, deadline - time.monotonic()))
+            if predicate(doc):
+                return doc
+
+    def wait_progress(self, steps: int, timeout_s: float = 30.0) -> dict:
+        return self.wait_event(lambda d: d["event"] == "progress" and d["step"] >= steps, timeout_s)
+
+    def put(self, key: str, payload: bytes):
+        self.session.put(f"usv/{self.swarm}/{key}", payload)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.session.close()
+
+
+def test_realtime_run_keeps_invariants_and_records_jitter(tmp_path):
+    scenario = load_scenario(write_scenario(tmp_path, 2.0))
+    metrics = run_distributed(scenario, tmp_path / "rt", "realtime", argparse.Namespace(plant_nodes=2, quiet=True))
+    assert metrics["complete"] and metrics["mode"] == "realtime"
+    assert metrics["steps"] + metrics["steps_skipped"] == scenario.run.n_steps + 1
+    assert metrics["steps"] >= 0.95 * (scenario.run.n_steps + 1)
+    assert metrics["separation_violations"] == 0 and metrics["clearance_violations"] == 0
+    # A loaded machine may make a plant miss a few TAUs; the run must still be clean overall.
+    assert metrics["zero_thrust_steps"] <= 0.05 * scenario.run.n_steps
+    assert metrics["step_period_jitter"]["n"] > 0 and metrics["step_period_jitter"]["max_us"] >= 0
+    for name in ("plant/plant-1", "plant/plant-3", "controller/controller", "operator/operator"):
+        assert metrics["nodes"][name]["tick_lateness"]["n"] > 0, name
+    # Paced by the clock: the loop takes the scenario's duration, not less.
+    assert metrics["loop_wall_time_s"] == pytest.approx(scenario.run.duration_s, abs=0.5)
+
+
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+def test_killing_the_controller_holds_zero_thrust_and_keeps_results(tmp_path, mode):
+    duration = 20.0 if mode == "lockstep" else 4.0
+    scenario = load_scenario(write_scenario(tmp_path, duration))
+    out = tmp_path / "out"
+    with Cluster(scenario.source, mode, out / "logs") as cluster:
+        recorder = start_run(cluster, scenario, out, plant_nodes=2, progress=False)
+        with Observer(cluster, scenario.run.swarm) as watch:
+            progress = watch.wait_progress(100)["step"]
+            cluster.node("controller").proc.send_signal(signal.SIGKILL)
+            killed = time.monotonic()
+            first_zero, last_flags = {}, {}  # by plant node, named by its first USV
+            while len(first_zero) < 2 or not all(f & StateFlag.STOPPED for f in last_flags.values()):
+                arrived, msg = watch.states.get(timeout=10)
+                plant, flags = int(msg.records["usv"][0]), int(msg.records["flags"][0])
+                if plant in first_zero:
+                    assert flags & StateFlag.ZERO_THRUST, "thrust came back during the hold"
+                elif flags & StateFlag.ZERO_THRUST:
+                    first_zero[plant] = arrived
+                last_flags[plant] = flags
+            assert cluster.wait(20)
+    reaction = max(first_zero.values()) - killed
+    assert reaction < 10 * scenario.run.step_s + 0.2, f"zero thrust only {reaction:.3f} s after the kill"
+    assert recorder.proc.returncode == 3
+    assert all(n.proc.returncode == 3 for n in cluster.nodes if n.role != "controller")
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["complete"] is False
+    assert "controller node 'controller' vanished" in metrics["incomplete_reason"]
+    assert metrics["steps"] >= progress
+    rows = (out / "trajectory.csv").read_text().splitlines()
+    assert len(rows) == 1 + metrics["steps"] * len(scenario.usv_ids)
+    if mode == "lockstep":
+        run_inprocess(scenario, tmp_path / "inprocess", progress=False)
+        reference = (tmp_path / "inprocess" / "trajectory.csv").read_text().splitlines()
+        assert rows == reference[:len(rows)], "what was recorded before the kill differs from in-process"
+
+
+def test_stuck_controller_is_caught_by_the_age_of_its_tau(tmp_path):
+    scenario = load_scenario(write_scenario(tmp_path, 3.0))
+    out = tmp_path / "out"
+    with Cluster(scenario.source, "realtime", out / "logs", options=["--stale-periods", "5"]) as cluster:
+        recorder = start_run(cluster, scenario, out, progress=False)
+        with Observer(cluster, scenario.run.swarm) as watch:
+            watch.wait_progress(100)
+            controller = cluster.node("controller").proc
+            controller.send_signal(signal.SIGSTOP)
+            try:
+                zero = watch.wait_event(lambda d: d["event"] == "zero_thrust", 5)
+                assert "steps behind" in zero["reason"]
+            finally:
+                controller.send_signal(signal.SIGCONT)
+            restored = watch.wait_event(lambda d: d["event"] == "thrust_restored", 5)
+            assert restored["step"] > zero["step"]
+            failed = supervise(cluster, recorder, scenario.run.n_steps, progress=False)
+    assert failed == []
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["complete"] and metrics["zero_thrust_steps"] > 0
+    assert metrics["steps_with_held_tau"] > 0
+
+
+def _garbage(swarm_epoch_ns: int) -> list[tuple[str, bytes]]:
+    tau = np.zeros(1, dtype=TAU_DTYPE)
+    other_version = bytearray(encode(MsgType.TAU, tau, epoch_ns=swarm_epoch_ns, step=1, t_s=0.0, wall_ns=0))
+    other_version[2] = 2
+    command = encode(MsgType.COMMAND, np.zeros(1, dtype=COMMAND_DTYPE), epoch_ns=swarm_epoch_ns, step=5,
+                     t_s=0.0, wall_ns=0)
+    # Another version last on each key: a ring channel of size 1 only shows a node the newest one.
+    return [("tau", b"\x00garbage"), ("tau", command), ("tau", bytes(other_version)),
+            ("command", b"UV\x01\x03" + b"\xff" * 50), ("command", bytes(other_version)),
+            ("obstacles", b""), ("state/plant-1", b"not a state"), ("state/plant-1", bytes(other_version)),
+            ("event/intruder", b"{not json")]
+
+
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+def test_garbage_and_other_versions_are_dropped_and_logged(tmp_path, mode):
+    scenario = load_scenario(write_scenario(tmp_path, 20.0 if mode == "lockstep" else 3.0))
+    out = tmp_path / "out"
+    with Cluster(scenario.source, mode, out / "logs") as cluster:
+        recorder = start_run(cluster, scenario, out, progress=False)
+        with Observer(cluster, scenario.run.swarm) as watch:
+            epoch = watch.wait_progress(100)["epoch_ns"]
+            garbage = _garbage(epoch)
+            target = 1000 if mode == "lockstep" else 200
+            while True:  # keep injecting until the run is well past it
+                for key, payload in garbage:
+                    watch.put(key, payload)
+                try:
+                    watch.wait_progress(target, timeout_s=0.05)
+                    break
+                except queue.Empty:
+                    continue
+            reply = list(watch.session.get(f"usv/{scenario.run.swarm}/teleop", payload=b"junk", timeout=5))
+            assert reply and reply[0].err is not None
+            failed = supervise(cluster, recorder, scenario.run.n_steps, progress=False)
+    assert failed == []
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["complete"]
+    for name in ("plant/plant-1", "controller/controller", "recorder/recorder"):
+        assert metrics["nodes"][name]["dropped"] > 0, name
+    logs = {n.name: n.log_path.read_text() for n in cluster.nodes}
+    for name in ("plant-1", "controller", "recorder"):
+        assert "dropped a message" in logs[name] and "protocol version 2, this node speaks 1" in logs[name], name
+    assert "malformed" in logs["controller"] and "not a JSON event" in logs["recorder"]
+    assert f"dropped a message on usv/{scenario.run.swarm}/teleop" in logs["operator"]
+    if mode == "lockstep":
+        run_inprocess(scenario, tmp_path / "inprocess", progress=False)
+        for name in ("trajectory.csv", "task_errors.csv"):
+            assert (out / name).read_bytes() == (tmp_path / "inprocess" / name).read_bytes(), name
+
+
+def test_teleop_takes_over_the_target_mid_run(tmp_path):
+    scenario = load_scenario(write_scenario(tmp_path, 3.0, obstacles=False))
+    out = tmp_path / "out"
+    with Cluster(scenario.source, "realtime", out / "logs") as cluster:
+        recorder = start_run(cluster, scenario, out, progress=False)
+        with Observer(cluster, scenario.run.swarm) as watch:
+            watch.wait_progress(100)
+            teleop = subprocess.run(
+                [sys.executable, "-m", "usv_swarm.nodes", "teleop", "--swarm", scenario.run.swarm,
+                 "--connect", cluster.node("operator").endpoint, "--center", "90", "310", "--sigma", "60"],
+                capture_output=True, text=True, timeout=30, cwd=PROJECT,
+                env={**os.environ, "PYTHONPATH": str(PROJECT)})
+            assert teleop.returncode == 0, teleop.stderr
+            assert "takes X_h = [90.0, 310.0, 60.0] from step" in teleop.stdout
+            applied = watch.wait_event(lambda d: d["event"] == "teleop", 5)
+            failed = supervise(cluster, recorder, scenario.run.n_steps, progress=False)
+    assert failed == []
+    errors = np.genfromtxt(out / "task_errors.csv", delimiter=",", names=True)
+    after = errors["t"] >= applied["step"] * scenario.run.step_s - 1e-9
+    assert after.any() and (~after).any()
+    np.testing.assert_array_equal(errors["target_x"][after], 90.0)
+    np.testing.assert_array_equal(errors["target_y"][after], 310.0)
+    assert not np.any(errors["target_x"][~after] == 90.0)

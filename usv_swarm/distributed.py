@@ -1,0 +1,281 @@
+"""`usv-swarm run --mode lockstep|realtime`: every node as its own OS process on this host, over Zenoh.
+
+The nodes are peers on loopback: each listens on its own port and connects to
+the nodes started before it, so the mesh is complete without a router or
+multicast. The controller listens on 127.0.0.1:7447 when that port is free
+(where `usv-swarm teleop` looks by default). All nodes share one process group,
+which is terminated, then killed, when the run ends, fails or is interrupted;
+the nodes also die with this process (PR_SET_PDEATHSIG) if it is killed.
+Each node's log goes to ``<out>/logs/<node>.log``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import selectors
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Sequence
+
+import numpy as np
+
+from usv_swarm.scenario import Scenario
+
+#: Where `usv-swarm teleop` finds a local run by default.
+TELEOP_PORT = 7447
+_TERMINATE_WAIT_S = 5.0
+_KILL_WAIT_S = 2.0
+_PROJECT_ROOT = Path(__file__).resolve().parent.parent
+
+
+class DistributedRunError(RuntimeError):
+    """The run could not start or its nodes failed before recording anything; the message says why."""
+
+
+def free_port(preferred: int | None = None) -> int:
+    """`preferred` if it can be bound on 127.0.0.1, else a port the kernel picks."""
+    for port in ([preferred] if preferred else []) + [0]:
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return s.getsockname()[1]
+    raise OSError("no free TCP port on 127.0.0.1")
+
+
+@dataclass
+class NodeProcess:
+    role: str
+    name: str
+    endpoint: str
+    proc: subprocess.Popen
+    log_path: Path
+
+    def last_error(self) -> str:
+        """The node's last ERROR log line, which states why it stopped."""
+        try:
+            lines = self.log_path.read_text(encoding="utf-8", errors="replace").splitlines()
+        except OSError:
+            return ""
+        errors = [ln.split(" ERROR: ", 1)[1] for ln in lines if " ERROR: " in ln]
+        return errors[-1] if errors else (lines[-1] if lines else "")
+
+
+class Cluster:
+    """Node processes of one run on this host, started as a full mesh on loopback, stopped together.
+
+    Call order: `add` each node (the first added is connected to by all others),
+    then `supervise` or wait on the processes, then `stop` (also on errors).
+    """
+
+    def __init__(self, scenario_path: str | Path, mode: str, log_dir: str | Path, *,
+                 swarm: str | None = None, connect: Sequence[str] = (), listen: Sequence[str] = (),
+                 zenoh_config: str | None = None, options: Sequence[str] = ()):
+        self.scenario_path = str(scenario_path)
+        self.mode = mode
+        self.log_dir = Path(log_dir)
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.swarm = swarm
+        self.connect = list(connect)
+        self.listen = list(listen)
+        self.zenoh_config = zenoh_config
+        self.options = list(options)
+        self.nodes: list[NodeProcess] = []
+        self._pgid: int | None = None
+        self._env = dict(os.environ)
+        self._env["PYTHONPATH"] = os.pathsep.join(
+            [str(_PROJECT_ROOT)] + ([self._env["PYTHONPATH"]] if self._env.get("PYTHONPATH") else []))
+        self._env.setdefault("RUST_LOG", "error")
+
+    def add(self, role: str, name: str, *role_args: str, port: int | None = None,
+            stdout: int | IO | None = subprocess.DEVNULL, listen: str | None = None,
+            connect: Sequence[str] | None = None, prefix: Sequence[str] = ()) -> NodeProcess:
+        """Start one node; by default it listens on a free loopback port and connects to the earlier nodes.
+
+        `listen` and `connect` replace those endpoints; `prefix` goes before the command
+        (e.g. ``ip netns exec NS`` to run the node in another network namespace).
+        """
+        endpoint = listen or f"tcp/127.0.0.1:{port or free_port()}"
+        argv = [sys.executable, "-m", "usv_swarm.nodes", "node", role, "--scenario", self.scenario_path,
+                "--name", name, "--mode", self.mode, "--listen", endpoint,
+                "--exit-with-parent", str(os.getpid()), *self.options, *role_args]
+        if not self.nodes:
+            argv += [a for ep in self.listen for a in ("--listen", ep)]
+        peers = [n.endpoint for n in self.nodes] if connect is None else list(connect)
+        argv += [a for ep in peers + self.connect for a in ("--connect", ep)]
+        if self.swarm:
+            argv += ["--swarm", self.swarm]
+        if self.zenoh_config:
+            argv += ["--zenoh-config", self.zenoh_config]
+        return self._spawn(role, name, [*prefix, *argv], endpoint, stdout)
+
+    def add_router(self, name: str, listen: str, prefix: Sequence[str] = ()) -> NodeProcess:
+        """Start `usv-swarm router` listening on `listen` (nodes then connect to it)."""
+        argv = [sys.executable, "-m", "usv_swarm.nodes", "router", "--listen", listen]
+        return self._spawn("router", name, [*prefix, *argv], listen, subprocess.DEVNULL)
+
+    def _spawn(self, role: str, name: str, argv: list[str], endpoint: str, stdout) -> NodeProcess:
+        log_path = self.log_dir / f"{name}.log"
+        with open(log_path, "w", encoding="utf-8") as log:
+            proc = subprocess.Popen(argv, stdout=stdout, stderr=log, stdin=subprocess.DEVNULL,
+                                    env=self._env, process_group=self._pgid or 0)
+        if self._pgid is None:
+            self._pgid = proc.pid
+        node = NodeProcess(role, name, endpoint, proc, log_path)
+        self.nodes.append(node)
+        return node
+
+    def node(self, name: str) -> NodeProcess:
+        return next(n for n in self.nodes if n.name == name)
+
+    def running(self) -> list[NodeProcess]:
+        return [n for n in self.nodes if n.proc.poll() is None]
+
+    def wait(self, timeout_s: float) -> bool:
+        """Wait until every node has exited; False if some still run after `timeout_s`."""
+        deadline = time.monotonic() + timeout_s
+        for n in self.nodes:
+            try:
+                n.proc.wait(max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                return False
+        return True
+
+    def stop(self):
+        """Terminate the process group, then kill what is left; leaves no process behind."""
+        if self._pgid is None:
+            return
+        for sig, wait_s in ((signal.SIGTERM, _TERMINATE_WAIT_S), (signal.SIGKILL, _KILL_WAIT_S)):
+            if not self.running():
+                break
+            try:
+                os.killpg(self._pgid, sig)
+            except ProcessLookupError:
+                break
+            self.wait(wait_s)
+        for n in self.nodes:
+            if n.proc.stdout:
+                n.proc.stdout.close()
+        try:
+            os.killpg(self._pgid, signal.SIGKILL)  # stragglers outside the nodes we track
+        except ProcessLookupError:
+            pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.stop()
+
+
+def split_usvs(usv_ids: Sequence[int], plant_nodes: int) -> list[list[int]]:
+    """The USVs in `plant_nodes` contiguous groups of nearly equal size."""
+    if not 1 <= plant_nodes <= len(usv_ids):
+        raise ValueError(f"--plant-nodes must be between 1 and the number of USVs ({len(usv_ids)}), "
+                         f"got {plant_nodes}")
+    return [[int(u) for u in part] for part in np.array_split(np.array(usv_ids), plant_nodes)]
+
+
+def start_run(cluster: Cluster, scenario: Scenario, out_dir: Path, plant_nodes: int = 1,
+              progress: bool = True) -> NodeProcess:
+    """Add the run's nodes to `cluster`; return the recorder (its stdout carries progress lines)."""
+    cluster.add("controller", "controller", port=free_port(TELEOP_PORT))
+    cluster.add("operator", "operator")
+    recorder = cluster.add("recorder", "recorder", "--out", str(out_dir),
+                           *(["--progress"] if progress else []), stdout=subprocess.PIPE)
+    for ids in split_usvs(scenario.usv_ids, plant_nodes):
+        cluster.add("plant", f"plant-{ids[0]}", "--usv", ",".join(map(str, ids)))
+    return recorder
+
+
+def supervise(cluster: Cluster, recorder: NodeProcess, n_steps: int, *, progress: bool = True,
+              desc: str = "", grace_s: float = 10.0) -> list[NodeProcess]:
+    """Follow the run until every node exited; return the nodes that failed.
+
+    Progress comes from the recorder's ``progress <steps>`` lines. Once the recorder
+    or any node has exited, the others get `grace_s` to finish on their own.
+    """
+    from tqdm import tqdm
+
+    bar = tqdm(total=n_steps + 1, unit="step", disable=not progress, desc=desc, mininterval=0.5)
+    sel = selectors.DefaultSelector()
+    sel.register(recorder.proc.stdout, selectors.EVENT_READ)
+    done = 0
+    ending_since = None
+    try:
+        while cluster.running():
+            for key, _ in sel.select(timeout=0.25):
+                line = key.fileobj.readline()
+                if not line:
+                    sel.unregister(key.fileobj)
+                    continue
+                parts = line.split()
+                if len(parts) == 2 and parts[0] == b"progress":
+                    bar.update(int(parts[1]) - done)
+                    done = int(parts[1])
+            if ending_since is None and len(cluster.running()) < len(cluster.nodes):
+                ending_since = time.monotonic()
+            if ending_since is not None and time.monotonic() - ending_since > grace_s:
+                break
+    finally:
+        bar.close()
+        sel.close()
+    cluster.stop()
+    return [n for n in cluster.nodes if n.proc.returncode != 0]
+
+
+def run_distributed(scenario: Scenario, out_dir: str | Path, mode: str, args=None) -> dict:
+    """Run `scenario` with every node as its own process on this host; return the metrics document.
+
+    `args` is the `run` command's namespace; optional attributes: ``listen``, ``connect``,
+    ``zenoh_config``, ``plant_nodes`` (default 1), ``stale_periods``, ``start_timeout``,
+    ``input_timeout``, ``quiet``. A run that fails part way returns its metrics marked
+    incomplete; one that records nothing raises `DistributedRunError`.
+    """
+    out_dir = Path(out_dir)
+    quiet = bool(getattr(args, "quiet", False))
+    options = []
+    for attr in ("stale_periods", "start_timeout", "input_timeout"):
+        if getattr(args, attr, None) is not None:
+            options += [f"--{attr.replace('_', '-')}", str(getattr(args, attr))]
+    cluster = Cluster(scenario.source, mode, out_dir / "logs", connect=getattr(args, "connect", None) or (),
+                      listen=getattr(args, "listen", None) or (), zenoh_config=getattr(args, "zenoh_config", None),
+                      options=options)
+    with cluster:
+        recorder = start_run(cluster, scenario, out_dir, getattr(args, "plant_nodes", None) or 1,
+                             progress=not quiet)
+        if not quiet:
+            print(f"nodes: {', '.join(n.name for n in cluster.nodes)}; teleop endpoint "
+                  f"{cluster.nodes[0].endpoint}, logs in {cluster.log_dir}/", file=sys.stderr)
+        failed = supervise(cluster, recorder, scenario.run.n_steps, progress=not quiet,
+                           desc=f"{scenario.run.name} ({mode})")
+    return _collect(out_dir, failed)
+
+
+def _collect(out_dir: Path, failed: list[NodeProcess]) -> dict:
+    errors = {n.name: n.last_error() for n in failed}
+    # A node that only relays another's reason ("... ended the run: ...") is not the cause.
+    causes = [n for n in failed if "ended the run:" not in errors[n.name]] or failed
+    reasons = [f"{n.role} '{n.name}' (exit {n.proc.returncode}): {errors[n.name]}" for n in causes]
+    for reason in reasons:
+        print(f"usv-swarm: {reason}", file=sys.stderr)
+    metrics_path = out_dir / "metrics.json"
+    if not metrics_path.is_file():
+        raise DistributedRunError("the run did not start: " + ("; ".join(reasons) or "no node said why"))
+    metrics = json.loads(metrics_path.read_text(encoding="utf-8"))
+    if metrics.get("incomplete_reason") == "running":
+        # The recorder died without closing the results: say so in the folder itself.
+        metrics["incomplete_reason"] = "recorder stopped without closing the results: " + "; ".join(reasons)
+        tmp = metrics_path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(metrics, indent=2) + "\n", encoding="utf-8")
+        os.replace(tmp, metrics_path)
+    if not metrics.get("steps"):
+        raise DistributedRunError("the run recorded no step: " + metrics.get("incomplete_reason", "; ".join(reasons)))
+    return metrics
