@@ -58,7 +58,8 @@ def _cmd_plot(args) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     from bridge.node import add_bridge_arguments, add_export_arguments, run_export_from_args, run_from_args
-    from usv_swarm.nodes import register_commands
+    from usv_swarm.nodes import add_timing_arguments, register_commands
+    from usv_swarm.zenoh_config import add_zenoh_arguments
 
     parser = argparse.ArgumentParser(prog="usv-swarm", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -77,17 +78,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--plant-nodes", type=int, default=1, metavar="N",
                    help="lockstep/realtime: split the swarm across N plant nodes (default 1)")
-    p.add_argument("--stale-periods", type=int, default=5, metavar="N",
-                   help="realtime: tau older than N steps makes a plant apply zero thrust (default 5)")
-    p.add_argument("--start-timeout", type=float, default=10.0, metavar="S",
-                   help="how long the nodes wait for each other at the start [s] (default 10)")
-    p.add_argument("--input-timeout", type=float, default=5.0, metavar="S",
-                   help="an input silent this long ends the run safely [s] (default 5)")
-    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
-                   help="Zenoh endpoint the controller node listens on, e.g. tcp/0.0.0.0:7447 (repeatable)")
-    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                   help="Zenoh endpoint every node connects to, e.g. a router (repeatable)")
-    p.add_argument("--zenoh-config", metavar="FILE", help="a Zenoh JSON5 config file for every node")
+    add_timing_arguments(p)
+    add_zenoh_arguments(p, swarm=False)
     p.set_defaults(func=_cmd_run)
 
     p = sub.add_parser("plot", help="redraw the plots of a results folder")

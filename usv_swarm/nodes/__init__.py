@@ -26,6 +26,16 @@ EXIT_RUN_FAILED = 3
 _PR_SET_PDEATHSIG = 1
 
 
+def add_timing_arguments(parser: argparse.ArgumentParser) -> None:
+    """The start, silence and staleness limits, shared by every node and by ``usv-swarm run``."""
+    parser.add_argument("--start-timeout", type=float, default=10.0, metavar="S",
+                        help="how long to wait for the other nodes at the start [s] (default 10)")
+    parser.add_argument("--input-timeout", type=float, default=5.0, metavar="S",
+                        help="a connected member silent this long ends the run [s] (default 5)")
+    parser.add_argument("--stale-periods", type=int, default=5, metavar="N",
+                        help="realtime: TAU more than N steps old means zero thrust (default 5)")
+
+
 def register_commands(subparsers):
     """Add ``node``, ``teleop`` and ``router`` to the `usv-swarm` subcommands.
 
@@ -39,12 +49,7 @@ def register_commands(subparsers):
     common.add_argument("--name", help="node name, unique in the swarm (default: the role; plant-<first USV>)")
     common.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
                         help="lockstep (default): every step waits for every input; realtime: paced by the clock")
-    common.add_argument("--start-timeout", type=float, default=10.0, metavar="S",
-                        help="how long to wait for the other nodes at the start [s] (default 10)")
-    common.add_argument("--input-timeout", type=float, default=5.0, metavar="S",
-                        help="a connected member silent this long ends the run [s] (default 5)")
-    common.add_argument("--stale-periods", type=int, default=5, metavar="N",
-                        help="realtime: TAU more than N steps old means zero thrust (default 5)")
+    add_timing_arguments(common)
     common.add_argument("--exit-with-parent", type=int, metavar="PID", help=argparse.SUPPRESS)
     add_zenoh_arguments(common)
 
