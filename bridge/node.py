@@ -5,7 +5,11 @@
 ``usv-swarm export-mavlink DIR --profile P``. Exit codes: `EXIT_OK`, `EXIT_CONFIG`
 (bad configuration, key or profile), `EXIT_NO_HEARTBEAT` (a vehicle is silent),
 `EXIT_COMMAND` (a mode change, arming or HOLD was refused, unacknowledged or not
-confirmed), `EXIT_LINK` (a connection URL could not be opened).
+confirmed), `EXIT_LINK` (a connection URL could not be opened), `EXIT_RUN` (hardware in
+the loop: the run ended early, see `bridge.hil`).
+
+When the scenario has USVs with ``[[usv]] plant = "mavlink"``, the node is their plant
+node in a realtime distributed run (`bridge.hil`) and ends with the run.
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ import threading
 import time
 import tomllib
 from contextlib import ExitStack, contextmanager
+from dataclasses import replace
 from pathlib import Path
 
 import zenoh
@@ -26,6 +31,7 @@ import zenoh
 from bridge.clock import Clock, MonotonicClock, PeriodicTimer
 from bridge.config import BridgeConfig, BridgeConfigError, parse_bridge_config
 from bridge.export import ExportError, export_tlogs
+from bridge.hil import HilConfigError, hil_usv_ids, run_hil
 from bridge.link import HeartbeatPump, LinkError, LinkOpenError, MavlinkLink, ReceiveHub, StatusText
 from bridge.profiles import PROFILES, UnknownProfileError
 from bridge.signing import SigningKeyError, load_signing_key
@@ -40,6 +46,7 @@ EXIT_CONFIG = 2
 EXIT_NO_HEARTBEAT = 3
 EXIT_COMMAND = 4
 EXIT_LINK = 5
+EXIT_RUN = 6
 
 
 class BridgeShutdownError(LinkError):
@@ -83,7 +90,9 @@ def _stop_on_signals(stop: threading.Event):
 
 
 def main(zenoh_config: zenoh.Config, swarm: str, bridge_config: BridgeConfig, out_dir: Path | str, *,
-         name: str = "bridge", stop: threading.Event | None = None, clock: Clock | None = None) -> None:
+         name: str = "bridge", stop: threading.Event | None = None, clock: Clock | None = None,
+         scenario=None, mode: str = "realtime", start_timeout_s: float = 10.0,
+         input_timeout_s: float = 5.0) -> None:
     """Run the bridge node until `stop` is set (or, when `stop` is None, until SIGINT or SIGTERM).
 
     Opens every link and waits for its vehicle (`BridgeStartError` if any fails),
@@ -92,9 +101,17 @@ def main(zenoh_config: zenoh.Config, swarm: str, bridge_config: BridgeConfig, ou
     link (`BridgeShutdownError` if a vehicle is not confirmed in HOLD). Logs go to
     ``out_dir/mavlink/usv<N>.tlog``; events (streaming, hold, statustext) to
     ``keys.event(name)`` as JSON. Without `stop` it must run on the main thread.
+
+    With a `scenario` that has mavlink USVs (`[[usv]] plant = "mavlink"`) the node is
+    instead their plant node in the scenario's run (`bridge.hil.run_hil`, realtime
+    `mode` only) and returns once the run is done; a run ended early raises `RunEnded`.
     """
     keys = Keys(swarm)
     clock = clock or MonotonicClock()
+    hil_ids = hil_usv_ids(scenario, bridge_config)
+    if hil_ids and mode != "realtime":
+        raise HilConfigError(f"mavlink plants need --mode realtime, got {mode!r} "
+                             "(lockstep cannot wait on a real boat)")
     signing_key = load_signing_key(bridge_config.signing_key_file) if bridge_config.signing_key_file else None
     with ExitStack() as stack:
         if stop is None:
@@ -123,6 +140,19 @@ def main(zenoh_config: zenoh.Config, swarm: str, bridge_config: BridgeConfig, ou
         start_links(links, bridge_config)
 
         bridge = Bridge(bridge_config, links, clock.now_s(), on_event=publish_event)
+        if hil_ids:
+            logger.info("bridge %s: plant node of USV %s, %d links streaming %s", name,
+                        ", ".join(map(str, hil_ids)), len(links), bridge_config.profile)
+            try:
+                run_hil(session, keys, name, scenario, bridge, hil_ids, clock, stop, mode=mode,
+                        start_timeout_s=start_timeout_s, input_timeout_s=input_timeout_s)
+            finally:
+                errors = bridge.shutdown()
+                if errors:
+                    logger.error("%s", BridgeShutdownError(errors))
+            if errors:
+                raise BridgeShutdownError(errors)
+            return
         tau_inbox, state_inbox = _LatestByKey(clock), _LatestByKey(clock)
         stack.enter_context(session.declare_subscriber(keys.tau, tau_inbox.callback))
         stack.enter_context(session.declare_subscriber(keys.state_all, state_inbox.callback))
@@ -196,6 +226,17 @@ def read_bridge_table(path: Path | str) -> dict:
     return document["bridge"]
 
 
+def has_mavlink_plants(path: Path | str) -> bool:
+    """Whether the TOML file is a scenario with a `[[usv]]` whose ``plant = "mavlink"``."""
+    try:
+        with open(path, "rb") as f:
+            document = tomllib.load(f)
+    except (OSError, tomllib.TOMLDecodeError):
+        return False  # read_bridge_table says why
+    usvs = document.get("usv", [])
+    return isinstance(usvs, list) and any(isinstance(u, dict) and u.get("plant") == "mavlink" for u in usvs)
+
+
 def load_bridge_config(path: Path | str) -> BridgeConfig:
     """The validated `[bridge]` section of a TOML file."""
     return parse_bridge_config(read_bridge_table(path), str(path))
@@ -217,7 +258,8 @@ def zenoh_config(*, connect: list[str], listen: list[str], config_file: str | No
 def add_bridge_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Arguments of ``usv-swarm node bridge``."""
     parser.add_argument("config", type=Path, help="TOML file (the scenario) with the [bridge] section")
-    parser.add_argument("--swarm", default="default", help="swarm name of the Zenoh keys (default: %(default)s)")
+    parser.add_argument("--swarm", help="swarm name of the Zenoh keys (default: the scenario's [run] swarm "
+                                         "with mavlink plants, else 'default')")
     parser.add_argument("--name", default="bridge", help="node name (default: %(default)s)")
     parser.add_argument("--out", type=Path, default=Path("results"),
                         help="directory for mavlink/usv<N>.tlog (default: %(default)s)")
@@ -225,6 +267,13 @@ def add_bridge_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPa
     parser.add_argument("--signing-key", type=Path, metavar="FILE",
                         help="32-byte MAVLink 2 signing key; overrides [bridge] signing_key_file")
     parser.add_argument("--arm", action="store_true", help="arm every vehicle after the mode change")
+    parser.add_argument("--mode", choices=("lockstep", "realtime"), default="realtime",
+                        help="the run's mode, with mavlink plants; only realtime can serve them (default)")
+    parser.add_argument("--start-timeout", type=float, default=10.0, metavar="S",
+                        help="with mavlink plants: how long to wait for the run to start [s] (default 10)")
+    parser.add_argument("--input-timeout", type=float, default=5.0, metavar="S",
+                        help="with mavlink plants: how long to wait for the recorder at the end [s] (default 5)")
+    parser.add_argument("--exit-with-parent", type=int, metavar="PID", help=argparse.SUPPRESS)
     _add_zenoh_arguments(parser)
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     return parser
@@ -238,28 +287,48 @@ def _add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 config file")
 
 
-def _config_from_args(args: argparse.Namespace) -> BridgeConfig:
+def _config_from_args(args: argparse.Namespace, scenario=None) -> BridgeConfig:
     table = read_bridge_table(args.config)
     if args.profile:
         table = dict(table, profile=args.profile)
     if args.arm:
         table = dict(table, arm=True)
     config = parse_bridge_config(table, str(args.config))
+    if scenario is not None:  # a mavlink plant's link always has telemetry (as in the scenario)
+        ids = set(scenario.mavlink_usv_ids)
+        config = replace(config, links=tuple(replace(link, telemetry=True) if link.usv in ids else link
+                                             for link in config.links))
     # A key given on the command line is relative to the working directory, not to the scenario.
     return config.with_signing_key(args.signing_key) if args.signing_key else config
 
 
 def run_from_args(args: argparse.Namespace) -> int:
     """Run ``usv-swarm node bridge`` with parsed `args`; return the exit code."""
+    from usv_swarm.nodes.common import RunEnded, StartRefused
+    from usv_swarm.scenario import ScenarioError, load_scenario
+
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+                        format=f"%(asctime)s bridge '{args.name}' %(levelname)s: %(message)s")
+    if getattr(args, "exit_with_parent", None):
+        from usv_swarm.nodes import _exit_with_parent
+
+        _exit_with_parent(args.exit_with_parent)
     try:
-        config = _config_from_args(args)
+        scenario = load_scenario(args.config) if has_mavlink_plants(args.config) else None
+        config = _config_from_args(args, scenario)
+        swarm = args.swarm or (scenario.run.swarm if scenario is not None else "default")
         main(zenoh_config(connect=args.connect, listen=args.listen, config_file=args.zenoh_config),
-             args.swarm, config, args.out, name=args.name)
-    except (BridgeConfigError, SigningKeyError, UnknownProfileError) as exc:
+             swarm, config, args.out, name=args.name, scenario=scenario, mode=args.mode,
+             start_timeout_s=args.start_timeout, input_timeout_s=args.input_timeout)
+    except (BridgeConfigError, SigningKeyError, UnknownProfileError, ScenarioError, HilConfigError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_CONFIG
+    except StartRefused as exc:
+        print(f"error: {exc.reason}", file=sys.stderr)
+        return EXIT_CONFIG
+    except RunEnded as exc:
+        print(f"error: {exc.reason}", file=sys.stderr)
+        return EXIT_RUN
     except BridgeStartError as exc:
         print(f"error: {exc}", file=sys.stderr)
         if exc.open_failed:

@@ -6,7 +6,9 @@ multicast. The controller listens on 127.0.0.1:7447 when that port is free
 (where `usv-swarm teleop` looks by default). All nodes share one process group,
 which is terminated, then killed, when the run ends, fails or is interrupted;
 the nodes also die with this process (PR_SET_PDEATHSIG) if it is killed.
-Each node's log goes to ``<out>/logs/<node>.log``.
+Each node's log goes to ``<out>/logs/<node>.log``. USVs with ``[[usv]] plant = "mavlink"``
+are served by a MAVLink bridge node (``python -m bridge.node``, realtime only) instead of a
+plant node; see docs/mavlink.md.
 """
 
 from __future__ import annotations
@@ -116,6 +118,21 @@ class Cluster:
             argv += ["--zenoh-config", self.zenoh_config]
         return self._spawn(role, name, [*prefix, *argv], endpoint, stdout)
 
+    def add_bridge(self, name: str, *role_args: str, port: int | None = None,
+                   stdout: int | IO | None = subprocess.DEVNULL) -> NodeProcess:
+        """Start the MAVLink bridge node on the scenario (the plant node of its mavlink USVs), as `add` does."""
+        endpoint = f"tcp/127.0.0.1:{port or free_port()}"
+        options = [a for flag, value in zip(self.options[::2], self.options[1::2])
+                   if flag in ("--start-timeout", "--input-timeout") for a in (flag, value)]
+        argv = [sys.executable, "-m", "bridge.node", self.scenario_path, "--name", name, "--mode", self.mode,
+                "--listen", endpoint, "--exit-with-parent", str(os.getpid()), *options, *role_args]
+        argv += [a for ep in [n.endpoint for n in self.nodes] + self.connect for a in ("--connect", ep)]
+        if self.swarm:
+            argv += ["--swarm", self.swarm]
+        if self.zenoh_config:
+            argv += ["--zenoh-config", self.zenoh_config]
+        return self._spawn("bridge", name, argv, endpoint, stdout)
+
     def add_router(self, name: str, listen: str, prefix: Sequence[str] = ()) -> NodeProcess:
         """Start `usv-swarm router` listening on `listen` (nodes then connect to it)."""
         argv = [sys.executable, "-m", "usv_swarm.nodes", "router", "--listen", listen]
@@ -185,13 +202,24 @@ def split_usvs(usv_ids: Sequence[int], plant_nodes: int) -> list[list[int]]:
 
 def start_run(cluster: Cluster, scenario: Scenario, out_dir: Path, plant_nodes: int = 1,
               progress: bool = True) -> NodeProcess:
-    """Add the run's nodes to `cluster`; return the recorder (its stdout carries progress lines)."""
+    """Add the run's nodes to `cluster`; return the recorder (its stdout carries progress lines).
+
+    The FMU USVs are split across `plant_nodes` plant nodes; the mavlink USVs (if any) get
+    one bridge node writing its tlogs to ``out_dir/mavlink`` (`DistributedRunError` unless
+    the run is realtime: lockstep cannot wait on a real boat).
+    """
+    if scenario.mavlink_usv_ids and cluster.mode != "realtime":
+        raise DistributedRunError(f"USV {', '.join(map(str, scenario.mavlink_usv_ids))} have plant = \"mavlink\": "
+                                  f"a real autopilot needs --mode realtime, not {cluster.mode}")
     cluster.add("controller", "controller", port=free_port(TELEOP_PORT))
     cluster.add("operator", "operator")
     recorder = cluster.add("recorder", "recorder", "--out", str(out_dir),
                            *(["--progress"] if progress else []), stdout=subprocess.PIPE)
-    for ids in split_usvs(scenario.usv_ids, plant_nodes):
-        cluster.add("plant", f"plant-{ids[0]}", "--usv", ",".join(map(str, ids)))
+    if scenario.fmu_usv_ids:
+        for ids in split_usvs(scenario.fmu_usv_ids, plant_nodes):
+            cluster.add("plant", f"plant-{ids[0]}", "--usv", ",".join(map(str, ids)))
+    if scenario.mavlink_usv_ids:
+        cluster.add_bridge("bridge", "--out", str(out_dir))
     return recorder
 
 

@@ -82,6 +82,9 @@ class UsvSpec:
     id: int
     initial_state: tuple[float, float, float, float, float, float]
     hull: str = DEFAULT_HULL
+    #: What serves the vehicle in a distributed run: "fmu" (a plant node) or "mavlink" (the
+    #: MAVLink bridge, closing the loop on a real autopilot; realtime runs only).
+    plant: str = "fmu"
 
 
 @dataclass(frozen=True)
@@ -171,6 +174,16 @@ class Scenario:
     @property
     def usv_ids(self) -> tuple[int, ...]:
         return tuple(u.id for u in self.usvs)
+
+    @property
+    def mavlink_usv_ids(self) -> tuple[int, ...]:
+        """The USVs served by the MAVLink bridge (`[[usv]] plant = "mavlink"`), in scenario order."""
+        return tuple(u.id for u in self.usvs if u.plant == "mavlink")
+
+    @property
+    def fmu_usv_ids(self) -> tuple[int, ...]:
+        """The USVs simulated on an FMU by plant nodes, in scenario order."""
+        return tuple(u.id for u in self.usvs if u.plant != "mavlink")
 
     def hull_of(self, usv_id: int) -> HullSpec:
         """The hull USV `usv_id` runs on."""
@@ -304,7 +317,9 @@ _TOP_KEYS = {"run", "hull", "hulls", "controller", "operator", "usv", "obstacle"
 _RUN_KEYS = {"name", "swarm", "step_s", "duration_s", "seed", "snapshot_times_s"}
 _HULL_KEYS = {"fmu", "frame", "angle_unit", "variables", "scale", "parameters", "model"}
 _OPERATOR_KEYS = {"sigma_m2", "target"}
-_USV_KEYS = {"id", "x", "y", "psi", "u", "v", "r", "hull"}
+_USV_KEYS = {"id", "x", "y", "psi", "u", "v", "r", "hull", "plant"}
+#: `[[usv]] plant` values.
+PLANT_KINDS = ("fmu", "mavlink")
 _OBSTACLE_KEYS = {"id", "x", "y", "track", "radius_safe_m", "radius_avoid_m"}
 
 
@@ -503,7 +518,10 @@ def parse_scenario(raw: dict, source: str, base_dir: Path) -> Scenario:
         if hull and hull not in hull_names:
             rd.problem(f"{path}.hull", hull, f"no such hull (defined: {', '.join(sorted(hull_names))}; "
                                              "a named hull is a [hulls.<name>] section)")
-        usvs.append(UsvSpec(uid, state, hull or DEFAULT_HULL))
+        plant = rd.string(u_raw, "plant", path, default="fmu")
+        if plant not in PLANT_KINDS:
+            rd.problem(f"{path}.plant", plant, f"unknown plant kind; known: {', '.join(PLANT_KINDS)}")
+        usvs.append(UsvSpec(uid, state, hull or DEFAULT_HULL, plant))
 
     obstacles = []
     obstacle_list = raw.get("obstacle", [])
@@ -552,6 +570,7 @@ def parse_scenario(raw: dict, source: str, base_dir: Path) -> Scenario:
                            f"starts {d:.3g} m from obstacle {ob.id}, inside its safe radius "
                            f"{ob.radius_safe_m} m")
     bridge = None
+    bridge_failed = False
     if "bridge" in raw:
         from bridge.config import BridgeConfigError, parse_bridge_config
 
@@ -559,10 +578,21 @@ def parse_scenario(raw: dict, source: str, base_dir: Path) -> Scenario:
             bridge = parse_bridge_config(raw["bridge"], source)
         except BridgeConfigError as exc:
             rd.problems.extend(exc.problems)
+            bridge_failed = True
         else:
             unknown = sorted({link.usv for link in bridge.links} - {u.id for u in usvs})
             if unknown:
                 rd.problem("bridge.links", unknown, "links name USV ids that the scenario has no [[usv]] for")
+            # A mavlink plant's state is its vehicle's telemetry: its link always has it on.
+            mavlink_ids = {u.id for u in usvs if u.plant == "mavlink"}
+            bridge = dataclasses.replace(bridge, links=tuple(
+                dataclasses.replace(link, telemetry=True) if link.usv in mavlink_ids else link
+                for link in bridge.links))
+    linked = {link.usv for link in bridge.links} if bridge is not None else set()
+    for i, usv in enumerate(usvs):
+        if usv.plant == "mavlink" and usv.id not in linked and not bridge_failed:
+            rd.problem(f"usv[{i}].plant", usv.plant,
+                       f"needs a [[bridge.links]] entry with usv = {usv.id} (the link to its autopilot)")
     # The FMUs are opened last, after everything the file alone can tell, and only
     # for the hulls that run: a hull no USV uses costs no build and no validation.
     for name in sorted({u.hull for u in usvs} & set(hulls)):

@@ -56,7 +56,8 @@ def register_commands(subparsers):
     p = subparsers.add_parser("node", help="run one node of the distributed co-simulation")
     roles = p.add_subparsers(dest="role", required=True)
     r = roles.add_parser("plant", parents=[common], help="host hulls of the swarm (FMU plants)")
-    r.add_argument("--usv", type=_id_list, help="comma-separated USV ids to host (default: all)")
+    r.add_argument("--usv", type=_id_list,
+                   help="comma-separated USV ids to host (default: all but those with plant = \"mavlink\")")
     r.add_argument("--hold-s", type=float, default=1.0, metavar="S",
                    help="after a failure, hold zero thrust this long before stopping [s] (default 1)")
     roles.add_parser("controller", parents=[common], help="the swarm controller; coordinates the start")
@@ -138,11 +139,18 @@ def _cmd_node(args) -> int:
             from usv_swarm.inprocess import make_plant
             from usv_swarm.nodes import plant as plant_node
 
-            ids = args.usv or list(scenario.usv_ids)
+            ids = args.usv or list(scenario.fmu_usv_ids)
             unknown = sorted(set(ids) - set(scenario.usv_ids))
             if unknown:
                 raise ScenarioError(args.scenario, [f"--usv {unknown}: not USVs of the scenario "
                                                     f"(its USVs: {list(scenario.usv_ids)})"])
+            on_mavlink = sorted(set(ids) & set(scenario.mavlink_usv_ids))
+            if on_mavlink:
+                raise ScenarioError(args.scenario, [f"--usv {on_mavlink}: served by the MAVLink bridge "
+                                                    "([[usv]] plant = \"mavlink\"), not by a plant node"])
+            if not ids:
+                raise ScenarioError(args.scenario, ["no USV for a plant node: every USV has plant = \"mavlink\" "
+                                                    "(the bridge node serves them)"])
             plant = make_plant(scenario, ids)
             row = {u: i for i, u in enumerate(scenario.usv_ids)}
             plant.setup(scenario.initial_states()[[row[u] for u in ids]], start_time_s=0.0)
