@@ -7,6 +7,7 @@ value. The section is documented with an example in docs/mavlink.md.
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
@@ -14,6 +15,8 @@ from typing import Any, Callable
 
 from bridge.params import PAPER_HULL_13M, AutopilotParams, HullParams
 from bridge.profiles import PROFILES
+
+_log = logging.getLogger(__name__)
 
 #: ArduPilot drops a GUIDED target or an RC override 3 s after the last one
 #: (GUID_TIMEOUT, RC_OVERRIDE_TIME); a slower stream would stop the boat between messages.
@@ -304,6 +307,11 @@ def parse_bridge_config(table: dict, source: str) -> BridgeConfig:
     hull = PAPER_HULL_13M
     if top.has("hull"):
         hull = _read_hull(_Table(top.take("hull", "table"), "bridge.hull", problems))
+    else:
+        # The profiles turn forces into speeds through this model: a real boat that is not the
+        # paper's hull gets wrong setpoints, so the fallback is said out loud, never silent.
+        _log.warning("%s: no [bridge.hull]; tau is mapped through the paper's 13 m hull "
+                     "(m11 = 120e3 kg ... dr = 802e4 kg.m2/s); give the boats' own model there", source)
 
     links: list[LinkConfig] = []
     raw_links = top.take("links", "array")

@@ -142,3 +142,19 @@ def test_the_documented_example_parses():
     block = text.split("```toml\n", 1)[1].split("```", 1)[0]
     config = parse_bridge_config(tomllib.loads(block)["bridge"], str(DOCS_EXAMPLE))
     assert config.profile == "ardupilot-guided" and len(config.links) == 3
+
+
+def test_missing_hull_model_is_said_out_loud(caplog):
+    from bridge.config import parse_bridge_config
+
+    table = {"profile": "ardupilot-guided",
+             "links": [{"usv": 1, "url": "udpout:127.0.0.1:14550", "target_system": 1}]}
+    with caplog.at_level("WARNING", logger="bridge.config"):
+        config = parse_bridge_config(table, "fleet.toml")
+    assert "fleet.toml: no [bridge.hull]; tau is mapped through the paper's 13 m hull" in caplog.text
+    assert config.hull.m11 == 120e3
+    caplog.clear()
+    table["hull"] = dict(m11=1.0, m22=1.0, m33=1.0, du=1.0, dv=1.0, dr=1.0, tau_u_max_n=1.0, tau_r_max_n_m=1.0)
+    with caplog.at_level("WARNING", logger="bridge.config"):
+        parse_bridge_config(table, "fleet.toml")
+    assert "no [bridge.hull]" not in caplog.text
