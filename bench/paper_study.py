@@ -36,6 +36,7 @@ VARIANTS = {
     "feedforward+boundary_layer": dict(virtual_control="feedforward", yaw_switching="boundary_layer",
                                        inside_safe_radius="clamp", task_speed_limit_mps=None),
     "default": {},
+    "default, k2 = 10": dict(k2=10.0),
 }
 SETTLED_KEY = "tracking_error_rms_after_20s_m"
 
