@@ -175,7 +175,7 @@ def main() -> None:
         for name, send_us in bench_send(sink_port, out_dir, args.calls):
             print(f"{name:<38}{send_us:>8.1f}")
 
-        print(f"\nOne tick, every link due (ardupilot-guided, tlog on) [us per USV]")
+        print("\nOne tick, every link due (ardupilot-guided, tlog on) [us per USV]")
         print(f"{'USVs':>6}{'plain':>9}{'signed':>9}{'USVs at 10 Hz on one core (plain/signed)':>44}")
         for count in args.usvs:
             plain_us = bench_tick(count, sink_port, out_dir, signed=False, ticks=30)

@@ -101,7 +101,7 @@ def run_hil(session: zenoh.Session, keys: Keys, name: str, scenario: Scenario, b
     state_pub = node.publisher(keys.state(name), MsgType.STATE)
     node.declare_alive()
     try:
-        plan = await_start(node, lambda plan: {("tau", "tau")})
+        await_start(node, lambda plan: {("tau", "tau")})
         stats = _loop(node, bridge, usv_ids, tau_input, state_pub, clock, stop)
     except RunEnded as exc:
         node.log.error("%s", exc.reason)
@@ -109,9 +109,7 @@ def run_hil(session: zenoh.Session, keys: Keys, name: str, scenario: Scenario, b
             node.event("abort", reason=exc.reason)
         node.close()
         raise
-    node.announce_finished(stats)
-    node.wait_for_finish_of(plan.names("recorder"), node.input_timeout_s)
-    node.close()
+    node.finish_run(stats)
     return stats
 
 

@@ -211,7 +211,7 @@ def test_peer_decodes_each_profile_with_the_mapped_fields(fake, open_link, name)
 def test_udpin_and_tcp_transports(open_link):
     port = free_port()
     link = open_link(f"udpin:127.0.0.1:{port}")
-    with FakeAutopilot(f"udpout:127.0.0.1:{port}", heartbeat_period_s=0.1) as dialing:
+    with FakeAutopilot(f"udpout:127.0.0.1:{port}", heartbeat_period_s=0.1):
         assert link.wait_heartbeat(2.0).count >= 1
         assert link.set_mode(RoverMode.HOLD, **COMMANDS).custom_mode == RoverMode.HOLD
     with FakeAutopilot("tcpin:127.0.0.1:0", heartbeat_period_s=0.1) as listening:

@@ -361,6 +361,15 @@ class Node:
         """Tell the others this node's part is done (its disappearance is then no failure)."""
         self.event("finished", stats={**stats, **self.own_stats()})
 
+    def finish_run(self, stats: dict):
+        """End a member's part of a run that went through: announce it, let the recorder finish, close.
+
+        The wait keeps this node's data paths open until the recorder has written the last step.
+        """
+        self.announce_finished(stats)
+        self.wait_for_finish_of(self.plan.names("recorder"), self.input_timeout_s)
+        self.close()
+
     # -- the inbox -------------------------------------------------------------------
 
     def drop(self, key: str, why: str):

@@ -135,9 +135,7 @@ def main(conf: zenoh.Config, node_args: dict, *, stale_periods: int = 5) -> int:
             node.event("abort", reason=reason)
             node.close()
             raise
-        node.announce_finished(stats)
-        node.wait_for_finish_of(plan.names("recorder"), node.input_timeout_s)
-        node.close()
+        node.finish_run(stats)
     return 0
 
 

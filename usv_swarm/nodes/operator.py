@@ -107,7 +107,7 @@ def main(conf: zenoh.Config, node_args: dict) -> int:
         publisher = _Publisher(node, scenario, teleop)
         node.declare_alive()
         try:
-            plan = await_start(node, lambda plan: set())
+            await_start(node, lambda plan: set())
             if node.mode == "lockstep":
                 stats = _run_lockstep(node, publisher)
             else:
@@ -118,9 +118,7 @@ def main(conf: zenoh.Config, node_args: dict) -> int:
                 node.event("abort", reason=exc.reason)
             node.close()
             raise
-        node.announce_finished(stats)
-        node.wait_for_finish_of(plan.names("recorder"), node.input_timeout_s)
-        node.close()
+        node.finish_run(stats)
     return 0
 
 

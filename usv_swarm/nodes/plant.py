@@ -80,7 +80,7 @@ def main(conf: zenoh.Config, node_args: dict, plant: Plant, *, stale_periods: in
         states = _StatePublisher(node, plant)
         node.declare_alive()
         try:
-            plan = await_start(node, lambda plan: {("tau", "tau")})
+            await_start(node, lambda plan: {("tau", "tau")})
             if node.mode == "lockstep":
                 stats = _run_lockstep(node, plant, states)
             else:
@@ -99,9 +99,7 @@ def main(conf: zenoh.Config, node_args: dict, plant: Plant, *, stale_periods: in
             states.publish(node.step, StateFlag.ZERO_THRUST | StateFlag.STOPPED)
             node.close()
             raise
-        node.announce_finished(stats)
-        node.wait_for_finish_of(plan.names("recorder"), node.input_timeout_s)
-        node.close()
+        node.finish_run(stats)
     return 0
 
 
