@@ -37,7 +37,8 @@ from bridge.profiles import PROFILES, UnknownProfileError
 from bridge.signing import SigningKeyError, load_signing_key
 from bridge.stream import Bridge, BridgeStartError, start_links
 from bridge.tlog import TlogWriter, tlog_path
-from usv_swarm.wire import MsgType, WireError, Keys, decode, encode
+from usv_swarm.wire import DEFAULT_RUN_ID, MsgType, WireError, Keys, decode, encode
+from usv_swarm.zenoh_config import make_config, run_auth_from_environment
 
 logger = logging.getLogger(__name__)
 
@@ -92,7 +93,7 @@ def _stop_on_signals(stop: threading.Event):
 def main(zenoh_config: zenoh.Config, swarm: str, bridge_config: BridgeConfig, out_dir: Path | str, *,
          name: str = "bridge", stop: threading.Event | None = None, clock: Clock | None = None,
          scenario=None, mode: str = "realtime", start_timeout_s: float = 10.0,
-         input_timeout_s: float = 5.0) -> None:
+         input_timeout_s: float = 5.0, run_id: str = DEFAULT_RUN_ID) -> None:
     """Run the bridge node until `stop` is set (or, when `stop` is None, until SIGINT or SIGTERM).
 
     Opens every link and waits for its vehicle (`BridgeStartError` if any fails),
@@ -100,13 +101,13 @@ def main(zenoh_config: zenoh.Config, swarm: str, bridge_config: BridgeConfig, ou
     USV's latest tau until stopped, and finally sends zero setpoints and HOLD on every
     link (`BridgeShutdownError` if a vehicle is not confirmed in HOLD). Logs go to
     ``out_dir/mavlink/usv<N>.tlog``; events (streaming, hold, statustext) to
-    ``keys.event(name)`` as JSON. Without `stop` it must run on the main thread.
+    ``keys.event("bridge", name)`` as JSON. Without `stop` it must run on the main thread.
 
     With a `scenario` that has mavlink USVs (`[[usv]] plant = "mavlink"`) the node is
     instead their plant node in the scenario's run (`bridge.hil.run_hil`, realtime
     `mode` only) and returns once the run is done; a run ended early raises `RunEnded`.
     """
-    keys = Keys(swarm)
+    keys = Keys(swarm, run_id)
     clock = clock or MonotonicClock()
     hil_ids = hil_usv_ids(scenario, bridge_config)
     if hil_ids and mode != "realtime":
@@ -120,7 +121,7 @@ def main(zenoh_config: zenoh.Config, swarm: str, bridge_config: BridgeConfig, ou
         session = stack.enter_context(zenoh.open(zenoh_config))
 
         def publish_event(event: dict) -> None:
-            session.put(keys.event(name), json.dumps(event))
+            session.put(keys.event("bridge", name), json.dumps(event))
 
         def on_statustext(usv: int, status: StatusText) -> None:
             publish_event({"event": "statustext", "usv": usv, "severity": status.severity, "text": status.text})
@@ -243,16 +244,9 @@ def load_bridge_config(path: Path | str) -> BridgeConfig:
 
 
 def zenoh_config(*, connect: list[str], listen: list[str], config_file: str | None) -> zenoh.Config:
-    """A Zenoh config from a file, or a peer with explicit endpoints and multicast scouting off."""
-    conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
-    if connect or listen:
-        conf.insert_json5("mode", '"peer"')
-        conf.insert_json5("scouting/multicast/enabled", "false")
-    if connect:
-        conf.insert_json5("connect/endpoints", json.dumps(connect))
-    if listen:
-        conf.insert_json5("listen/endpoints", json.dumps(listen))
-    return conf
+    """The node's Zenoh config, as every node makes it: multicast scouting off unless a config file turns
+    it on, and the local run's secret when `usv-swarm run` started this node."""
+    return make_config(listen, connect, config_file, auth=run_auth_from_environment())
 
 
 def add_bridge_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
@@ -285,6 +279,8 @@ def _add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
                         help="Zenoh endpoint to listen on (repeatable)")
     parser.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 config file")
+    parser.add_argument("--run-id", default=DEFAULT_RUN_ID, metavar="ID",
+                        help="run id, the third chunk of every key (default: %(default)s)")
 
 
 def _config_from_args(args: argparse.Namespace, scenario=None) -> BridgeConfig:
@@ -319,7 +315,7 @@ def run_from_args(args: argparse.Namespace) -> int:
         swarm = args.swarm or (scenario.run.swarm if scenario is not None else "default")
         main(zenoh_config(connect=args.connect, listen=args.listen, config_file=args.zenoh_config),
              swarm, config, args.out, name=args.name, scenario=scenario, mode=args.mode,
-             start_timeout_s=args.start_timeout, input_timeout_s=args.input_timeout)
+             start_timeout_s=args.start_timeout, input_timeout_s=args.input_timeout, run_id=args.run_id)
     except (BridgeConfigError, SigningKeyError, UnknownProfileError, ScenarioError, HilConfigError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_CONFIG

@@ -48,7 +48,7 @@ def test_node_streams_mapped_tau_publishes_telemetry_and_holds_when_tau_stops(tm
     events, states, alive = [], [], threading.Event()
     with FakeAutopilot(heartbeat_period_s=0.1, telemetry_state=boat) as autopilot, \
             zenoh.open(zenoh_config(connect=[], listen=[f"tcp/127.0.0.1:{port}"], config_file=None)) as session:
-        session.declare_subscriber(KEYS.event("bridge"), lambda s: events.append(json.loads(s.payload.to_bytes())))
+        session.declare_subscriber(KEYS.event("bridge", "bridge"), lambda s: events.append(json.loads(s.payload.to_bytes())))
         session.declare_subscriber(KEYS.state("bridge"), lambda s: states.append(decode(s.payload.to_bytes())))
         session.liveliness().declare_subscriber(KEYS.alive("bridge", "bridge"), lambda s: alive.set())
         config = parse_bridge_config({

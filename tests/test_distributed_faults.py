@@ -25,7 +25,7 @@ from usv_swarm.distributed import Cluster, run_distributed, start_run, supervise
 from usv_swarm.inprocess import run_inprocess
 from usv_swarm.wire import PROBE_STEP
 from usv_swarm.scenario import load_scenario
-from usv_swarm.wire import COMMAND_DTYPE, TAU_DTYPE, MsgType, StateFlag, decode, encode
+from usv_swarm.wire import COMMAND_DTYPE, TAU_DTYPE, Keys, MsgType, StateFlag, decode, encode
 from usv_swarm.zenoh_config import make_config
 
 pytestmark = [pytest.mark.timeout(120), pytest.mark.slow]
@@ -33,19 +33,20 @@ PROJECT = Path(__file__).resolve().parent.parent
 
 
 class Observer:
-    """A peer connected to every node: collects STATE messages (probes left out) and events.
+    """An insider holding the run's secret, connected to every node: collects STATE messages
+    (probes left out) and events, and can inject what a broken member would send.
 
     Use as a context manager: a session left open keeps the test process from exiting.
     """
 
     def __init__(self, cluster: Cluster, swarm: str):
-        self.swarm = swarm
-        self.session = zenoh.open(make_config(listen=["tcp/127.0.0.1:0"],
-                                              connect=[n.endpoint for n in cluster.nodes]))
+        self.keys = Keys(swarm, cluster.run_id)
+        self.session = zenoh.open(make_config(connect=[n.endpoint for n in cluster.nodes],
+                                              auth=cluster.local_run.auth))
         self.states: queue.SimpleQueue = queue.SimpleQueue()
         self.events: queue.SimpleQueue = queue.SimpleQueue()
-        self.session.declare_subscriber(f"usv/{swarm}/state/*", self._on_state)
-        self.session.declare_subscriber(f"usv/{swarm}/event/*", lambda s: self.events.put(
+        self.session.declare_subscriber(self.keys.state_all, self._on_state)
+        self.session.declare_subscriber(self.keys.events_all, lambda s: self.events.put(
             json.loads(s.payload.to_bytes())))
 
     def _on_state(self, sample: zenoh.Sample):
@@ -64,7 +65,7 @@ class Observer:
         return self.wait_event(lambda d: d["event"] == "progress" and d["step"] >= steps, timeout_s)
 
     def put(self, key: str, payload: bytes):
-        self.session.put(f"usv/{self.swarm}/{key}", payload)
+        self.session.put(f"{self.keys.root}/{key}", payload)
 
     def __enter__(self):
         return self
@@ -159,7 +160,7 @@ def _garbage(swarm_epoch_ns: int) -> list[tuple[str, bytes]]:
     return [("tau", b"\x00garbage"), ("tau", command), ("tau", bytes(other_version)),
             ("command", b"UV\x01\x03" + b"\xff" * 50), ("command", bytes(other_version)),
             ("obstacles", b""), ("state/plant-1", b"not a state"), ("state/plant-1", bytes(other_version)),
-            ("event/intruder", b"{not json")]
+            ("event/operator/intruder", b"{not json")]
 
 
 @pytest.mark.parametrize("mode", ["lockstep", "realtime"])
@@ -180,7 +181,7 @@ def test_garbage_and_other_versions_are_dropped_and_logged(tmp_path, mode):
                     break
                 except queue.Empty:
                     continue
-            reply = list(watch.session.get(f"usv/{scenario.run.swarm}/teleop", payload=b"junk", timeout=5))
+            reply = list(watch.session.get(watch.keys.teleop, payload=b"junk", timeout=5))
             assert reply and reply[0].err is not None
             failed = supervise(cluster, recorder, scenario.run.n_steps, progress=False)
     assert failed == []
@@ -192,7 +193,7 @@ def test_garbage_and_other_versions_are_dropped_and_logged(tmp_path, mode):
     for name in ("plant-1", "controller", "recorder"):
         assert "dropped a message" in logs[name] and "protocol version 2, this node speaks 1" in logs[name], name
     assert "malformed" in logs["controller"] and "not a JSON event" in logs["recorder"]
-    assert f"dropped a message on usv/{scenario.run.swarm}/teleop" in logs["operator"]
+    assert f"dropped a message on usv/{scenario.run.swarm}/{cluster.run_id}/teleop" in logs["operator"]
     if mode == "lockstep":
         run_inprocess(scenario, tmp_path / "inprocess", progress=False)
         for name in ("trajectory.csv", "task_errors.csv"):
@@ -207,8 +208,8 @@ def test_teleop_takes_over_the_target_mid_run(tmp_path):
         with Observer(cluster, scenario.run.swarm) as watch:
             watch.wait_progress(100)
             teleop = subprocess.run(
-                [sys.executable, "-m", "usv_swarm.nodes", "teleop", "--swarm", scenario.run.swarm,
-                 "--connect", cluster.node("operator").endpoint, "--center", "90", "310", "--sigma", "60"],
+                [sys.executable, "-m", "usv_swarm.nodes", "teleop", "--run-id", cluster.run_id,
+                 "--center", "90", "310", "--sigma", "60"],
                 capture_output=True, text=True, timeout=30, cwd=PROJECT,
                 env={**os.environ, "PYTHONPATH": str(PROJECT)})
             assert teleop.returncode == 0, teleop.stderr

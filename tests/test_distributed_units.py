@@ -32,11 +32,26 @@ def test_split_usvs_contiguous_and_checked():
         split_usvs([1, 2], 3)
 
 
-def test_alive_keys_parse_only_known_roles():
-    keys = Keys("s1")
-    assert parse_alive_key(keys, "usv/s1/alive/plant/plant-1") == ("plant", "plant-1")
-    assert parse_alive_key(keys, "usv/s1/alive/pilot/x") is None
-    assert parse_alive_key(keys, "usv/s2/alive/plant/x") is None
+def test_alive_keys_parse_only_known_roles_of_this_run():
+    keys = Keys("s1", "r1")
+    assert parse_alive_key(keys, "usv/s1/r1/alive/plant/plant-1") == ("plant", "plant-1")
+    assert parse_alive_key(keys, "usv/s1/r1/alive/pilot/x") is None
+    assert parse_alive_key(keys, "usv/s2/r1/alive/plant/x") is None
+    assert parse_alive_key(keys, "usv/s1/r2/alive/plant/x") is None
+    assert parse_alive_key(keys, "usv/s1/r1/alive/plant/x/y") is None
+
+
+def test_every_key_carries_swarm_and_run_id():
+    keys = Keys("s1", "r1")
+    for key in (keys.tau, keys.command, keys.obstacles, keys.teleop, keys.state_all, keys.alive_all,
+                keys.events_all, keys.state("p"), keys.event("plant", "p"), keys.hull("p")):
+        assert key.startswith("usv/s1/r1/"), key
+    assert keys.role_and_name(keys.event("controller", "c"), "event") == ("controller", "c")
+    for bad in ("", "a/b", "a*", "$x", "a b", "é", "x" * 65):
+        with pytest.raises(ValueError, match="must be 1-64"):
+            Keys("s1", bad)
+        with pytest.raises(ValueError, match="must be 1-64"):
+            Keys(bad, "r1")
 
 
 def _msg(msg_type, step, records):

@@ -7,9 +7,11 @@ import json
 import sys
 from pathlib import Path
 
-#: Exit codes: bad input (scenario, arguments) and a failure while running.
+#: Exit codes: bad input (scenario, arguments), a failure while running, and a realtime run that went
+#: to its end but not cleanly (skipped, zero-thrust or held-TAU steps: metrics.json "degraded").
 EXIT_BAD_INPUT = 2
 EXIT_RUN_FAILED = 3
+EXIT_DEGRADED = 4
 
 
 def _cmd_build_fmu(args) -> int:
@@ -38,14 +40,21 @@ def _cmd_run(args) -> int:
 
         plot_results(out)
     _print_summary(out, metrics)
-    return 0 if metrics.get("complete", True) else EXIT_RUN_FAILED
+    if not metrics.get("complete", True):
+        return EXIT_RUN_FAILED
+    return EXIT_DEGRADED if metrics.get("degraded") else 0
 
 
 def _print_summary(out: Path, metrics: dict):
     keys = ("complete", "steps", "wall_time_s", "min_separation_m", "separation_violations",
-            "min_obstacle_clearance_m", "clearance_violations", "tracking_error_rms_after_20s_m")
+            "min_obstacle_clearance_m", "clearance_violations", "tracking_error_rms_after_20s_m", "degraded")
     print(f"results in {out}/")
     print(json.dumps({k: metrics[k] for k in keys if k in metrics}, indent=2))
+    if metrics.get("degraded"):
+        from usv_swarm.nodes.recorder import DEGRADATIONS
+
+        print("not a clean run: " + "; ".join(f"{n} {DEGRADATIONS[k]}" for k, n in metrics["degraded"].items()),
+              file=sys.stderr)
 
 
 def _cmd_plot(args) -> int:
@@ -79,7 +88,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plant-nodes", type=int, default=1, metavar="N",
                    help="lockstep/realtime: split the swarm across N plant nodes (default 1)")
     add_timing_arguments(p)
-    add_zenoh_arguments(p, swarm=False)
+    # The nodes of a local run link over their own private sockets; only a secure multi-host
+    # configuration may replace that, never a bare endpoint (docs/security.md).
+    add_zenoh_arguments(p, swarm=False, endpoints=False)
     p.set_defaults(func=_cmd_run)
 
     p = sub.add_parser("plot", help="redraw the plots of a results folder")

@@ -1,9 +1,12 @@
 """`usv-swarm run --mode lockstep|realtime`: every node as its own OS process on this host, over Zenoh.
 
-The nodes are peers on loopback: each listens on its own port and connects to
-the nodes started before it, so the mesh is complete without a router or
-multicast. The controller listens on 127.0.0.1:7447 when that port is free
-(where `usv-swarm teleop` looks by default). All nodes share one process group,
+By default the run is closed to every other process (`usv_swarm.localrun`): each node
+listens only on a Unix socket in the run's private folder, connects to the nodes started
+before it (a full mesh without a router or multicast), and authenticates with the run's
+secret; every key carries the run's fresh id. `usv-swarm teleop` finds the run in this
+user's registry of live runs. With `--zenoh-config` (the multi-host secure configuration,
+docs/security.md) the nodes instead use that file alone: no listener of their own.
+All nodes share one process group,
 which is terminated, then killed, when the run ends, fails or is interrupted;
 the nodes also die with this process (PR_SET_PDEATHSIG) if it is killed.
 Each node's log goes to ``<out>/logs/<node>.log``. USVs with ``[[usv]] plant = "mavlink"``
@@ -15,9 +18,9 @@ from __future__ import annotations
 
 import json
 import os
+import secrets
 import selectors
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -27,10 +30,9 @@ from typing import IO, Sequence
 
 import numpy as np
 
-from usv_swarm.scenario import Scenario
+from usv_swarm.localrun import RUN_DIR_ENV, LocalRun
+from usv_swarm.scenario import Scenario, load_scenario
 
-#: Where `usv-swarm teleop` finds a local run by default.
-TELEOP_PORT = 7447
 _TERMINATE_WAIT_S = 5.0
 _KILL_WAIT_S = 2.0
 _PROJECT_ROOT = Path(__file__).resolve().parent.parent
@@ -38,18 +40,6 @@ _PROJECT_ROOT = Path(__file__).resolve().parent.parent
 
 class DistributedRunError(RuntimeError):
     """The run could not start or its nodes failed before recording anything; the message says why."""
-
-
-def free_port(preferred: int | None = None) -> int:
-    """`preferred` if it can be bound on 127.0.0.1, else a port the kernel picks."""
-    for port in ([preferred] if preferred else []) + [0]:
-        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-            try:
-                s.bind(("127.0.0.1", port))
-            except OSError:
-                continue
-            return s.getsockname()[1]
-    raise OSError("no free TCP port on 127.0.0.1")
 
 
 @dataclass
@@ -71,72 +61,88 @@ class NodeProcess:
 
 
 class Cluster:
-    """Node processes of one run on this host, started as a full mesh on loopback, stopped together.
+    """Node processes of one run on this host, linked over the run's private sockets, stopped together.
 
-    Call order: `add` each node (the first added is connected to by all others),
-    then `supervise` or wait on the processes, then `stop` (also on errors).
+    Call order: `add` each node (each connects to the nodes added before it), then
+    `publish` (teleop can find the run from then on), then `supervise` or wait on the
+    processes, then `stop` (also on errors). With `zenoh_config` the nodes take their
+    endpoints and credentials from that file; with ``local=False`` every `add` names
+    its endpoints (nodes in other network namespaces, a router).
     """
 
     def __init__(self, scenario_path: str | Path, mode: str, log_dir: str | Path, *,
-                 swarm: str | None = None, connect: Sequence[str] = (), listen: Sequence[str] = (),
-                 zenoh_config: str | None = None, options: Sequence[str] = ()):
+                 swarm: str | None = None, zenoh_config: str | None = None, options: Sequence[str] = (),
+                 local: bool | None = None, out_dir: str | Path | None = None):
         self.scenario_path = str(scenario_path)
         self.mode = mode
         self.log_dir = Path(log_dir)
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.swarm = swarm
-        self.connect = list(connect)
-        self.listen = list(listen)
         self.zenoh_config = zenoh_config
         self.options = list(options)
         self.nodes: list[NodeProcess] = []
         self._pgid: int | None = None
         self._env = dict(os.environ)
+        self._env.pop(RUN_DIR_ENV, None)
         self._env["PYTHONPATH"] = os.pathsep.join(
             [str(_PROJECT_ROOT)] + ([self._env["PYTHONPATH"]] if self._env.get("PYTHONPATH") else []))
         self._env.setdefault("RUST_LOG", "error")
+        self.local_run: LocalRun | None = None
+        if local if local is not None else zenoh_config is None:
+            self.local_run = LocalRun(swarm or load_scenario(self.scenario_path).run.swarm, self.scenario_path,
+                                      out_dir or self.log_dir.parent)
+            self._env.update(self.local_run.environment())
+            self.run_id = self.local_run.run_id
+        else:
+            self.run_id = f"r{secrets.token_hex(6)}"
 
-    def add(self, role: str, name: str, *role_args: str, port: int | None = None,
-            stdout: int | IO | None = subprocess.DEVNULL, listen: str | None = None,
-            connect: Sequence[str] | None = None, prefix: Sequence[str] = ()) -> NodeProcess:
-        """Start one node; by default it listens on a free loopback port and connects to the earlier nodes.
+    def add(self, role: str, name: str, *role_args: str, stdout: int | IO | None = subprocess.DEVNULL,
+            listen: str | None = None, connect: Sequence[str] | None = None,
+            prefix: Sequence[str] = ()) -> NodeProcess:
+        """Start one node; locally it listens on its own socket and connects to the earlier nodes.
 
         `listen` and `connect` replace those endpoints; `prefix` goes before the command
         (e.g. ``ip netns exec NS`` to run the node in another network namespace).
         """
-        endpoint = listen or f"tcp/127.0.0.1:{port or free_port()}"
         argv = [sys.executable, "-m", "usv_swarm.nodes", "node", role, "--scenario", self.scenario_path,
-                "--name", name, "--mode", self.mode, "--listen", endpoint,
-                "--exit-with-parent", str(os.getpid()), *self.options, *role_args]
-        if not self.nodes:
-            argv += [a for ep in self.listen for a in ("--listen", ep)]
-        peers = [n.endpoint for n in self.nodes] if connect is None else list(connect)
-        argv += [a for ep in peers + self.connect for a in ("--connect", ep)]
-        if self.swarm:
-            argv += ["--swarm", self.swarm]
-        if self.zenoh_config:
-            argv += ["--zenoh-config", self.zenoh_config]
-        return self._spawn(role, name, [*prefix, *argv], endpoint, stdout)
+                "--name", name, "--mode", self.mode, "--exit-with-parent", str(os.getpid()), *self.options,
+                *role_args]
+        endpoint, links = self._links(name, listen, connect)
+        return self._spawn(role, name, [*prefix, *argv, *links], endpoint, stdout)
 
-    def add_bridge(self, name: str, *role_args: str, port: int | None = None,
-                   stdout: int | IO | None = subprocess.DEVNULL) -> NodeProcess:
+    def add_bridge(self, name: str, *role_args: str, stdout: int | IO | None = subprocess.DEVNULL) -> NodeProcess:
         """Start the MAVLink bridge node on the scenario (the plant node of its mavlink USVs), as `add` does."""
-        endpoint = f"tcp/127.0.0.1:{port or free_port()}"
         options = [a for flag, value in zip(self.options[::2], self.options[1::2])
                    if flag in ("--start-timeout", "--input-timeout") for a in (flag, value)]
         argv = [sys.executable, "-m", "bridge.node", self.scenario_path, "--name", name, "--mode", self.mode,
-                "--listen", endpoint, "--exit-with-parent", str(os.getpid()), *options, *role_args]
-        argv += [a for ep in [n.endpoint for n in self.nodes] + self.connect for a in ("--connect", ep)]
-        if self.swarm:
-            argv += ["--swarm", self.swarm]
-        if self.zenoh_config:
-            argv += ["--zenoh-config", self.zenoh_config]
-        return self._spawn("bridge", name, argv, endpoint, stdout)
+                "--exit-with-parent", str(os.getpid()), *options, *role_args]
+        endpoint, links = self._links(name, None, None)
+        return self._spawn("bridge", name, argv + links, endpoint, stdout)
 
     def add_router(self, name: str, listen: str, prefix: Sequence[str] = ()) -> NodeProcess:
         """Start `usv-swarm router` listening on `listen` (nodes then connect to it)."""
         argv = [sys.executable, "-m", "usv_swarm.nodes", "router", "--listen", listen]
         return self._spawn("router", name, [*prefix, *argv], listen, subprocess.DEVNULL)
+
+    def _links(self, name: str, listen: str | None, connect: Sequence[str] | None) -> tuple[str, list[str]]:
+        """(this node's endpoint, its Zenoh and run-id arguments)."""
+        if listen is None and self.local_run is not None:
+            listen = self.local_run.endpoint(name)
+        if connect is None and self.local_run is not None:
+            connect = [n.endpoint for n in self.nodes if n.role != "router"]
+        args = ["--run-id", self.run_id]
+        args += ["--listen", listen] if listen else []
+        args += [a for ep in connect or () for a in ("--connect", ep)]
+        if self.swarm:
+            args += ["--swarm", self.swarm]
+        if self.zenoh_config:
+            args += ["--zenoh-config", self.zenoh_config]
+        return listen or "", args
+
+    def publish(self):
+        """Let `usv-swarm teleop` find this run (a local run only)."""
+        if self.local_run is not None:
+            self.local_run.publish({n.name: n.endpoint for n in self.nodes})
 
     def _spawn(self, role: str, name: str, argv: list[str], endpoint: str, stdout) -> NodeProcess:
         log_path = self.log_dir / f"{name}.log"
@@ -166,8 +172,9 @@ class Cluster:
         return True
 
     def stop(self):
-        """Terminate the process group, then kill what is left; leaves no process behind."""
+        """Terminate the process group, then kill what is left; leaves no process behind, removes the run folder."""
         if self._pgid is None:
+            self._close_local_run()
             return
         for sig, wait_s in ((signal.SIGTERM, _TERMINATE_WAIT_S), (signal.SIGKILL, _KILL_WAIT_S)):
             if not self.running():
@@ -184,6 +191,11 @@ class Cluster:
             os.killpg(self._pgid, signal.SIGKILL)  # stragglers outside the nodes we track
         except ProcessLookupError:
             pass
+        self._close_local_run()
+
+    def _close_local_run(self):
+        if self.local_run is not None:
+            self.local_run.close()
 
     def __enter__(self):
         return self
@@ -211,7 +223,7 @@ def start_run(cluster: Cluster, scenario: Scenario, out_dir: Path, plant_nodes: 
     if scenario.mavlink_usv_ids and cluster.mode != "realtime":
         raise DistributedRunError(f"USV {', '.join(map(str, scenario.mavlink_usv_ids))} have plant = \"mavlink\": "
                                   f"a real autopilot needs --mode realtime, not {cluster.mode}")
-    cluster.add("controller", "controller", port=free_port(TELEOP_PORT))
+    cluster.add("controller", "controller")
     cluster.add("operator", "operator")
     recorder = cluster.add("recorder", "recorder", "--out", str(out_dir),
                            *(["--progress"] if progress else []), stdout=subprocess.PIPE)
@@ -220,6 +232,7 @@ def start_run(cluster: Cluster, scenario: Scenario, out_dir: Path, plant_nodes: 
             cluster.add("plant", f"plant-{ids[0]}", "--usv", ",".join(map(str, ids)))
     if scenario.mavlink_usv_ids:
         cluster.add_bridge("bridge", "--out", str(out_dir))
+    cluster.publish()
     return recorder
 
 
@@ -262,7 +275,7 @@ def supervise(cluster: Cluster, recorder: NodeProcess, n_steps: int, *, progress
 def run_distributed(scenario: Scenario, out_dir: str | Path, mode: str, args=None) -> dict:
     """Run `scenario` with every node as its own process on this host; return the metrics document.
 
-    `args` is the `run` command's namespace; optional attributes: ``listen``, ``connect``,
+    `args` is the `run` command's namespace; optional attributes:
     ``zenoh_config``, ``plant_nodes`` (default 1), ``stale_periods``, ``start_timeout``,
     ``input_timeout``, ``quiet``. A run that fails part way returns its metrics marked
     incomplete; one that records nothing raises `DistributedRunError`.
@@ -273,15 +286,14 @@ def run_distributed(scenario: Scenario, out_dir: str | Path, mode: str, args=Non
     for attr in ("stale_periods", "start_timeout", "input_timeout"):
         if getattr(args, attr, None) is not None:
             options += [f"--{attr.replace('_', '-')}", str(getattr(args, attr))]
-    cluster = Cluster(scenario.source, mode, out_dir / "logs", connect=getattr(args, "connect", None) or (),
-                      listen=getattr(args, "listen", None) or (), zenoh_config=getattr(args, "zenoh_config", None),
-                      options=options)
+    cluster = Cluster(scenario.source, mode, out_dir / "logs", swarm=scenario.run.swarm,
+                      zenoh_config=getattr(args, "zenoh_config", None), options=options, out_dir=out_dir)
     with cluster:
         recorder = start_run(cluster, scenario, out_dir, getattr(args, "plant_nodes", None) or 1,
                              progress=not quiet)
         if not quiet:
-            print(f"nodes: {', '.join(n.name for n in cluster.nodes)}; teleop endpoint "
-                  f"{cluster.nodes[0].endpoint}, logs in {cluster.log_dir}/", file=sys.stderr)
+            print(f"run {cluster.run_id}: nodes {', '.join(n.name for n in cluster.nodes)}; "
+                  f"logs in {cluster.log_dir}/", file=sys.stderr)
         failed = supervise(cluster, recorder, scenario.run.n_steps, progress=not quiet,
                            desc=f"{scenario.run.name} ({mode})")
     return _collect(out_dir, failed)

@@ -141,14 +141,30 @@ def decode(payload: bytes | bytearray | memoryview) -> Message:
     return Message(msg_type, epoch_ns, step, t_s, wall_ns, records)
 
 
-class Keys:
-    """Zenoh key expressions of one swarm; `swarm` must be a single key chunk (no '/', '*', '$')."""
+#: The run id of nodes started without one (``--run-id``); `usv-swarm run` makes a fresh one per run.
+DEFAULT_RUN_ID = "default"
 
-    def __init__(self, swarm: str):
-        if not swarm or any(ch in swarm for ch in "/*$?#"):
-            raise ValueError(f"swarm name {swarm!r} must be one non-empty key chunk without / * $ ? #")
-        self.swarm = swarm
-        root = f"usv/{swarm}"
+
+def check_key_chunk(what: str, text: str) -> str:
+    """`text` if it is one key chunk of letters, digits, '-' and '_' (1-64 characters); else ValueError."""
+    if not (0 < len(text) <= 64 and text.replace("-", "").replace("_", "").isalnum() and text.isascii()):
+        raise ValueError(f"{what} {text!r} must be 1-64 ASCII letters, digits, '-' or '_'")
+    return text
+
+
+class Keys:
+    """Zenoh key expressions of one run of one swarm: every key starts ``usv/<swarm>/<run id>/``.
+
+    The run id keeps two runs of one swarm apart even on one router: a node only
+    declares and subscribes under its own run's prefix. Keys that name a node carry
+    its role first (``event/<role>/<name>``), so access control can grant each role
+    only its own keys (docs/security.md).
+    """
+
+    def __init__(self, swarm: str, run_id: str = DEFAULT_RUN_ID):
+        self.swarm = check_key_chunk("swarm name", swarm)
+        self.run_id = check_key_chunk("run id", run_id)
+        root = self.root = f"usv/{swarm}/{run_id}"
         #: Batched STATE from plant node <node>; subscribe to `state_all` for every plant node.
         self.state_all = f"{root}/state/*"
         #: Batched TAU for the whole swarm, from the controller.
@@ -157,22 +173,30 @@ class Keys:
         self.command = f"{root}/command"
         #: OBSTACLES as the operator sees them.
         self.obstacles = f"{root}/obstacles"
-        #: Liveliness tokens: usv/<swarm>/alive/<role>/<name>.
+        #: Liveliness tokens: <root>/alive/<role>/<name>.
         self.alive_all = f"{root}/alive/**"
-        #: Human-readable events (JSON): faults, safe stops, end of run.
-        self.events_all = f"{root}/event/*"
+        #: Human-readable events (JSON): <root>/event/<role>/<name>.
+        self.events_all = f"{root}/event/**"
         #: Queryable on the operator: a person's COMMAND; the reply (JSON) acknowledges it.
         self.teleop = f"{root}/teleop"
 
     def state(self, node: str) -> str:
-        return f"usv/{self.swarm}/state/{node}"
+        return f"{self.root}/state/{node}"
 
     def alive(self, role: str, name: str) -> str:
-        return f"usv/{self.swarm}/alive/{role}/{name}"
+        return f"{self.root}/alive/{role}/{name}"
 
-    def event(self, node: str) -> str:
-        return f"usv/{self.swarm}/event/{node}"
+    def event(self, role: str, name: str) -> str:
+        return f"{self.root}/event/{role}/{name}"
 
     def hull(self, node: str) -> str:
         """Queryable on each plant node: its USVs and their hull parameters, JSON."""
-        return f"usv/{self.swarm}/hull/{node}"
+        return f"{self.root}/hull/{node}"
+
+    def role_and_name(self, key: str, kind: str) -> tuple[str, str] | None:
+        """(role, name) of a key ``<root>/<kind>/<role>/<name>`` of this run, None if it is not one."""
+        prefix = f"{self.root}/{kind}/"
+        if not key.startswith(prefix):
+            return None
+        parts = key[len(prefix):].split("/")
+        return (parts[0], parts[1]) if len(parts) == 2 else None

@@ -18,8 +18,6 @@ import signal
 import sys
 import threading
 
-#: Where teleop looks for the swarm when given no endpoint: the controller `usv-swarm run` starts listens here.
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 #: Exit codes (as `usv_swarm.cli`): bad input or set-up, and a run that failed or was cut short.
 EXIT_BAD_INPUT = 2
 EXIT_RUN_FAILED = 3
@@ -73,7 +71,9 @@ def register_commands(subparsers):
                    help="swarm centre, north and east [m]")
     p.add_argument("--sigma", type=float, required=True, metavar="S",
                    help="distance variance sigma_d [m^2] (> 0)")
-    p.add_argument("--scenario", help="take the swarm name from this scenario (or give --swarm)")
+    p.add_argument("--scenario", help="take the swarm name from this scenario (or give --swarm); "
+                                      "without --connect/--zenoh-config: steer this user's one live local run "
+                                      "(of this swarm, or --run-id)")
     p.add_argument("--timeout", type=float, default=5.0, metavar="S",
                    help="how long to wait for the operator [s] (default 5)")
     add_zenoh_arguments(p)
@@ -112,8 +112,9 @@ def _raise_terminated(signum, _frame):
 def _cmd_node(args) -> int:
     from plants import PlantError
     from usv_swarm.nodes.common import RunEnded, StartRefused
+    from usv_swarm.localrun import LocalRunError
     from usv_swarm.scenario import ScenarioError, load_scenario
-    from usv_swarm.wire import Keys
+    from usv_swarm.wire import DEFAULT_RUN_ID, Keys
     from usv_swarm.zenoh_config import config_from_args
 
     if args.exit_with_parent:
@@ -127,11 +128,12 @@ def _cmd_node(args) -> int:
     plant = None
     try:
         scenario = load_scenario(args.scenario)
-        node_args = dict(keys=Keys(args.swarm or scenario.run.swarm), name=name, mode=args.mode,
+        node_args = dict(keys=Keys(args.swarm or scenario.run.swarm, args.run_id or DEFAULT_RUN_ID),
+                         name=name, mode=args.mode,
                          scenario=scenario, log=log, start_timeout_s=args.start_timeout,
                          input_timeout_s=args.input_timeout)
         conf = config_from_args(args)
-    except (ScenarioError, ValueError) as exc:
+    except (ScenarioError, LocalRunError, ValueError) as exc:
         log.error("%s", exc)
         return EXIT_BAD_INPUT
     try:
@@ -190,33 +192,53 @@ def _cmd_teleop(args) -> int:
     import numpy as np
     import zenoh
 
-    from usv_swarm.wire import COMMAND_DTYPE, Keys, MsgType, encode
+    from usv_swarm.localrun import LocalRunError, RunAuth, find_run
+    from usv_swarm.wire import COMMAND_DTYPE, DEFAULT_RUN_ID, Keys, MsgType, encode
     from usv_swarm.zenoh_config import make_config
 
-    if args.swarm is None and args.scenario is None:
-        print("usv-swarm teleop: give --swarm NAME or --scenario FILE", file=sys.stderr)
-        return EXIT_BAD_INPUT
-    if args.swarm is None:
-        from usv_swarm.scenario import load_scenario
-
-        args.swarm = load_scenario(args.scenario).run.swarm
     if not args.sigma > 0:
         print(f"usv-swarm teleop: --sigma must be > 0 m^2, got {args.sigma}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    keys = Keys(args.swarm)
-    connect = args.connect or ([] if args.zenoh_config else [DEFAULT_ENDPOINT])
+    swarm = args.swarm
+    if swarm is None and args.scenario is not None:
+        from usv_swarm.scenario import ScenarioError, load_scenario
+
+        try:
+            swarm = load_scenario(args.scenario).run.swarm
+        except ScenarioError as exc:
+            print(f"usv-swarm teleop: {exc}", file=sys.stderr)
+            return EXIT_BAD_INPUT
+    if args.connect or args.zenoh_config:
+        # A deployment the user configured: the run is the one its nodes were given.
+        if swarm is None:
+            print("usv-swarm teleop: give --swarm NAME or --scenario FILE", file=sys.stderr)
+            return EXIT_BAD_INPUT
+        keys = Keys(swarm, args.run_id or DEFAULT_RUN_ID)
+        conf = make_config(args.listen, args.connect, args.zenoh_config, mode="client" if args.connect else "peer")
+        where = ", ".join(args.connect) or args.zenoh_config
+    else:
+        # A local run: exactly one of this user's live runs, joined with its own secret.
+        try:
+            run = find_run(args.run_id, swarm)
+            auth = RunAuth.from_run_dir(run.dir)
+        except LocalRunError as exc:
+            print(f"usv-swarm teleop: {exc}", file=sys.stderr)
+            return EXIT_RUN_FAILED
+        operators = [ep for name, ep in run.endpoints.items() if name == "operator"] or list(run.endpoints.values())
+        keys = Keys(run.swarm, run.run_id)
+        conf = make_config(connect=operators, mode="client", auth=auth)
+        where = run.describe()
     record = np.zeros(1, dtype=COMMAND_DTYPE)
     record["x"], record["y"], record["sigma"] = args.center[0], args.center[1], args.sigma
     payload = encode(MsgType.COMMAND, record, epoch_ns=0, step=-1, t_s=0.0, wall_ns=0)
-    with zenoh.open(make_config(args.listen, connect, args.zenoh_config)) as session:
+    with zenoh.open(conf) as session:
         seen = threading.Event()
         session.liveliness().declare_subscriber(
             keys.alive("operator", "*"), lambda s: seen.set() if s.kind == zenoh.SampleKind.PUT else None,
             history=True)
         if not seen.wait(args.timeout):
-            print(f"usv-swarm teleop: no operator node of swarm '{args.swarm}' within {args.timeout:g} s "
-                  f"(no token on {keys.alive('operator', '*')}; connected to {', '.join(connect) or 'config'})",
-                  file=sys.stderr)
+            print(f"usv-swarm teleop: no operator node within {args.timeout:g} s "
+                  f"(no token on {keys.alive('operator', '*')}; {where})", file=sys.stderr)
             return EXIT_RUN_FAILED
         replies = queue.SimpleQueue()
         session.get(keys.teleop, replies.put, payload=payload, timeout=args.timeout)
@@ -229,7 +251,7 @@ def _cmd_teleop(args) -> int:
             print(f"usv-swarm teleop: refused: {reply.err.payload.to_string()}", file=sys.stderr)
             return EXIT_RUN_FAILED
         ack = json.loads(reply.ok.payload.to_bytes())
-        print(f"operator '{ack['node']}' takes X_h = {ack['X_h']} from step {ack['step']}")
+        print(f"run {keys.run_id}: operator '{ack['node']}' takes X_h = {ack['X_h']} from step {ack['step']}")
     return 0
 
 

@@ -53,6 +53,13 @@ PROGRESS_EVERY = 100
 #: Lockstep: steps the controller may run ahead of the recorder's last ``progress``, so a slow
 #: disk bounds the run's speed instead of growing queues.
 RECORDER_WINDOW = 1000
+#: Lockstep: steps the operator's messages run ahead of the recorder's ``progress``; also how far
+#: ahead of its own step any lockstep node accepts a message (further ones are dropped, so a
+#: forged or broken header cannot make a node store without bound).
+OPERATOR_LEAD = RECORDER_WINDOW + 2 * PROGRESS_EVERY
+#: Realtime: how far ahead of its own clock a node accepts a message [s]; covers the clock
+#: offsets of hosts kept in step by NTP. Later steps are dropped and counted.
+REALTIME_AHEAD_S = 0.5
 #: Scheduling niceness of nodes no step waits for (the recorder; the operator in lockstep). On a
 #: host with few cores they then yield to the plants and the controller, whose alternation is
 #: the run's critical path (sim 1 lockstep on 2 cores: about 15 % faster).
@@ -104,14 +111,9 @@ def scenario_digest(scenario: Scenario) -> str:
 
 
 def parse_alive_key(keys: Keys, key: str) -> tuple[str, str] | None:
-    """(role, name) of a liveliness key usv/<swarm>/alive/<role>/<name>, None if it is not one."""
-    prefix = f"usv/{keys.swarm}/alive/"
-    if not key.startswith(prefix):
-        return None
-    parts = key[len(prefix):].split("/")
-    if len(parts) != 2 or parts[0] not in ROLES:
-        return None
-    return parts[0], parts[1]
+    """(role, name) of a liveliness key <root>/alive/<role>/<name> of this run, None if it is not one."""
+    parsed = keys.role_and_name(key, "alive")
+    return parsed if parsed is not None and parsed[0] in ROLES else None
 
 
 def last_chunk(key: str) -> str:
@@ -168,6 +170,10 @@ class Clock:
     def deadline(self, k: int) -> float:
         return self.t0 + (k + self.phase) * self.dt
 
+    def latest_acceptable_step(self) -> int:
+        """The last step a message may carry now: this tick, plus `REALTIME_AHEAD_S` and one step."""
+        return int((time.monotonic() - self.t0) / self.dt) + 1 + math.ceil(REALTIME_AHEAD_S / self.dt)
+
     def late_ticks(self, k: int) -> int:
         """Ticks after k whose deadline has passed too; the caller skips them."""
         behind = (time.monotonic() - self.deadline(k)) / self.dt
@@ -208,6 +214,8 @@ class Item:
     key: str = ""
     msg: Message | None = None
     data: dict | None = None
+    #: The sender's role, from its event key (events only).
+    role: str = ""
 
 
 #: Fields the handshake and flow control read from events, and their JSON types.
@@ -301,7 +309,7 @@ class Node:
         congestion = zenoh.CongestionControl.BLOCK if self.mode == "lockstep" else zenoh.CongestionControl.DROP
         self._congestion = congestion
         self._event_pub = self.session.declare_publisher(
-            self.keys.event(self.name), congestion_control=zenoh.CongestionControl.BLOCK)
+            self.keys.event(self.role, self.name), congestion_control=zenoh.CongestionControl.BLOCK)
         self.subscribe(self.keys.events_all, "event")
 
     # -- declarations ----------------------------------------------------------------
@@ -431,6 +439,16 @@ class Node:
                            f"{self.keys.alive(role, name)} is gone)")
 
     def _on_event(self, key: str, payload: bytes) -> Item | None:
+        """Decode an event; the sender is the node its key names, which only that node may publish on.
+
+        ``start`` and ``go`` count only from a controller, ``abort`` and ``finished`` only
+        from a member of the run (before the plan: an ``abort`` from a controller).
+        """
+        sender = self.keys.role_and_name(key, "event")
+        if sender is None:
+            self.drop(key, "event on a key that names no role and node")
+            return None
+        role, source = sender
         try:
             doc = json.loads(payload)
             kind = doc["event"]
@@ -438,24 +456,31 @@ class Node:
             for name, json_type in _EVENT_FIELDS.get(kind, ()):
                 if not isinstance(doc[name], json_type):
                     raise TypeError(f"{name} = {doc[name]!r}")
-        except (ValueError, KeyError, TypeError) as exc:
+        except (ValueError, KeyError, TypeError, RecursionError) as exc:
             self.drop(key, f"not a JSON event: {exc!r}")
             return None
-        source = last_chunk(key)
-        if source == self.name:
+        if not isinstance(doc, dict) or doc.get("node", source) != source or doc.get("role", role) != role:
+            self.drop(key, f"event whose node or role is not its key's ({role} '{source}')")
+            return None
+        if source == self.name and role == self.role:
             return None
         if self.plan is not None and kind != "start" and epoch not in (0, self.plan.epoch_ns):
             self.drop(key, f"event of another run (epoch {epoch})")
             return None
-        if self.plan is not None and source in self.plan.members:
-            if kind == "finished":
-                self.finished[source] = doc
-            elif kind == "abort":
-                raise RunAborted(f"{doc.get('role', '?')} node '{source}' ended the run: "
-                                 f"{doc.get('reason', '(no reason given)')}")
-        elif kind == "abort" and doc.get("role") == "controller":
-            raise RunAborted(f"controller node '{source}' ended the run: {doc.get('reason')}")
-        return Item("event", source, key=key, data=doc)
+        if kind in ("start", "go") and role != "controller":
+            self.drop(key, f"'{kind}' from {role} '{source}': only the controller starts a run")
+            return None
+        member = self.plan is not None and self.plan.members.get(source) == role
+        if kind in ("abort", "finished") and not member:
+            if kind == "abort" and self.plan is None and role == "controller":
+                raise RunAborted(f"controller node '{source}' ended the run: {doc.get('reason')}")
+            self.drop(key, f"'{kind}' from {role} '{source}', not a member of this run")
+            return None
+        if kind == "finished":
+            self.finished[source] = doc
+        elif kind == "abort":
+            raise RunAborted(f"{role} node '{source}' ended the run: {doc.get('reason', '(no reason given)')}")
+        return Item("event", source, key=key, data=doc, role=role)
 
     def _decode(self, kind: str, key: str, payload: bytes) -> Item | None:
         try:
@@ -519,12 +544,17 @@ class Latest:
         node.rings.append(self)
         self.value: Message | None = None
 
-    def pull(self) -> Message | None:
+    def pull(self, latest_step: int | None = None) -> Message | None:
+        """The newest valid message; one for a step after `latest_step` is dropped (and counted)."""
         sample = self._sub.try_recv()
         if sample is not None:
             kind = next(k for k, t in DATA_KINDS.items() if t is self._type)
-            item = self._node._decode(kind, str(sample.key_expr), sample.payload.to_bytes())
-            if item is not None:
+            key = str(sample.key_expr)
+            item = self._node._decode(kind, key, sample.payload.to_bytes())
+            if item is not None and latest_step is not None and item.msg.step > latest_step:
+                self._node.drop(key, f"{kind} for step {item.msg.step}, beyond step {latest_step} "
+                                     "(ahead of this node's clock)")
+            elif item is not None:
                 self.value = item.msg
         return self.value
 
@@ -592,7 +622,7 @@ def await_start(node: Node, expected) -> RunPlan:
             raise StartTimeout(_follower_timeout_reason(node, expected))
         wait = min(deadline, next_probe) - now if node.plan is not None else deadline - now
         item = _next_in_handshake(node, min(wait, _START_REPEAT_S))
-        if item is None or item.kind != "event" or item.data.get("role") != "controller":
+        if item is None or item.kind != "event" or item.role != "controller":
             continue
         doc = item.data
         if doc["event"] == "start" and (node.plan is None or doc["epoch_ns"] != node.plan.epoch_ns):
@@ -683,7 +713,8 @@ def coordinate_start(node: Node, expected, before_start=None) -> tuple[RunPlan, 
             node.send_probes()
             next_probe = now + _PROBE_PERIOD_S
         item = _next_in_handshake(node, min(deadline, next_start, next_probe) - now)
-        if item is not None and item.kind == "event" and item.data["event"] == "ready":
+        if item is not None and item.kind == "event" and item.data["event"] == "ready" \
+                and plan.members.get(item.source) == item.role:
             ready.add(item.source)
     plan.t0_wall_ns = time.time_ns() + int(0.2e9)
     node.backlog.extend(node.held)

@@ -22,8 +22,8 @@ import zenoh
 
 from plants import HULL_PARAMETER_ROLES
 from usv_swarm.loop import SwarmController
-from usv_swarm.nodes.common import (RECORDER_WINDOW, Clock, InputTimeout, Node, RunEnded, RunPlan, Stats,
-                                    StartRefused, coordinate_start, float_view)
+from usv_swarm.nodes.common import (OPERATOR_LEAD, RECORDER_WINDOW, Clock, InputTimeout, Node, RunEnded, RunPlan,
+                                    Stats, StartRefused, coordinate_start, float_view)
 from usv_swarm.wire import TAU_DTYPE, Message, MsgType, TauFlag, encode
 
 
@@ -169,6 +169,12 @@ def _run_lockstep(node: Node, swarm: SwarmInputs, controller: SwarmController, t
                 continue
             if item.msg.step < k:
                 node.drop(item.key, f"{item.kind} for step {item.msg.step}, already past it")
+            elif item.kind == "state" and item.msg.step != k:
+                # A plant sends STATE k+1 only after TAU k: a later one is forged or broken.
+                node.drop(item.key, f"STATE for step {item.msg.step} while at step {k}")
+            elif item.msg.step > k + OPERATOR_LEAD:
+                node.drop(item.key, f"{item.kind} for step {item.msg.step}, more than {OPERATOR_LEAD} "
+                                    f"steps ahead of step {k}")
             elif item.kind == "state":
                 if item.source not in swarm.ids or not swarm.accepts(item.source, item.msg):
                     node.drop(item.key, "STATE from a node or with USVs not in the run's plan")
@@ -200,8 +206,9 @@ def _run_realtime(node: Node, swarm: SwarmInputs, controller: SwarmController, t
         while (remaining := clock.deadline(k) - time.monotonic()) > 0:
             node.next(remaining)
         clock.lateness.add(-remaining * 1e6)
-        latest = {p: ring.pull() for p, ring in inputs["states"].items()}
-        command, obstacles = inputs["command"].pull(), inputs["obstacles"].pull()
+        horizon = clock.latest_acceptable_step()
+        latest = {p: ring.pull(horizon) for p, ring in inputs["states"].items()}
+        command, obstacles = inputs["command"].pull(horizon), inputs["obstacles"].pull(horizon)
         fresh = [m for m in latest.values() if m is not None]
         step = min(m.step for m in fresh) if len(fresh) == len(latest) else -1
         if step > answered and command is not None and obstacles is not None:

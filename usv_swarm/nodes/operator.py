@@ -4,11 +4,11 @@
 queryable (`usv/<swarm>/teleop`); from then on X_h is that command with zero
 rate. The reply says which step it applies from.
 
-lockstep: COMMAND and OBSTACLES run `LEAD` steps ahead of the recorder's
+lockstep: COMMAND and OBSTACLES run `OPERATOR_LEAD` steps ahead of the recorder's
 ``progress``, which is more than the controller may run ahead of it, so the
 controller never waits for them and the operator needs no message per step. A
 teleop command applies from the first step not yet published (in lockstep up to
-LEAD steps later, which passes in well under a second of wall time).
+OPERATOR_LEAD steps later, which passes in well under a second of wall time).
 realtime: COMMAND k and OBSTACLES k are published at tick k.
 """
 
@@ -21,14 +21,9 @@ import time
 import numpy as np
 import zenoh
 
-from usv_swarm.nodes.common import (OFF_CRITICAL_PATH_NICENESS, PROGRESS_EVERY, RECORDER_WINDOW, Clock, Node,
-                                    RunEnded, await_start)
+from usv_swarm.nodes.common import OFF_CRITICAL_PATH_NICENESS, OPERATOR_LEAD, Clock, Node, RunEnded, await_start
 from usv_swarm.scenario import Scenario
 from usv_swarm.wire import COMMAND_DTYPE, OBSTACLE_DTYPE, MsgType, WireError, decode, encode
-
-#: Lockstep: steps the operator's messages run ahead of the recorder's ``progress``.
-LEAD = RECORDER_WINDOW + 2 * PROGRESS_EVERY
-
 
 class Teleop:
     """The latest command a person sent, set from the queryable's callback and read by the step loop."""
@@ -128,7 +123,7 @@ def _run_lockstep(node: Node, publisher: _Publisher) -> dict:
     node.step = -1
     recorded = 0
     while True:
-        for k in range(node.step + 1, min(recorded + LEAD, n_steps) + 1):
+        for k in range(node.step + 1, min(recorded + OPERATOR_LEAD, n_steps) + 1):
             publisher.publish(k)
             node.step = k
         if node.step == n_steps:

@@ -143,7 +143,7 @@ def _run_realtime(node: Node, plant: Plant, states: _StatePublisher, tau_input, 
     clock = Clock(plan.t0_wall_ns, plan.step_s)
     rows = _TauRows(plant.vehicle_ids)
     zero = np.zeros((len(plant.vehicle_ids), 2))
-    zero_steps = 0
+    zero_steps = held_steps = 0
     zeroed = False
     _sleep_until(node, clock.deadline(0))
     states.publish(0)
@@ -151,30 +151,32 @@ def _run_realtime(node: Node, plant: Plant, states: _StatePublisher, tau_input, 
     while k < plan.n_steps:
         _sleep_until(node, clock.deadline(k + 1))
         clock.lateness.add((time.monotonic() - clock.deadline(k + 1)) * 1e6)
-        latest = tau_input.pull()
-        age = k - latest.step if latest is not None else k + 1
-        if age > stale_periods:
-            tau = None
-        elif latest is None:
-            tau = zero  # the first TAU is not due yet: not a fault
-        else:
-            tau = rows(latest.records)
-        if (tau is None) != zeroed:
-            zeroed = tau is None
-            _report_thrust_change(node, k, latest, age, zeroed)
-        tau = zero if zeroed else tau
-        # Physics keeps pace with the wall clock: ticks missed by a late wake-up are
-        # stepped with the same tau, and only the state they end in is published.
+        latest = tau_input.pull(clock.latest_acceptable_step())
+        # Physics keeps pace with the wall clock: ticks missed by a late wake-up (a stall, a
+        # loaded host) are stepped too, and only the state they end in is published. Each of
+        # them is judged by the TAU's age at its own step, so after a stall the hull never
+        # integrates with a TAU older than `stale_periods`.
         n_sub = 1 + min(clock.late_ticks(k + 1), plan.n_steps - k - 1)
-        for _ in range(n_sub):
-            plant.step(tau, plan.step_s)
+        for j in range(n_sub):
+            age = k + j - latest.step if latest is not None else k + j + 1
+            if age > stale_periods:
+                tau = None
+            elif latest is None:
+                tau = zero  # the first TAU is not due yet: not a fault
+            else:
+                tau = rows(latest.records)
+            if (tau is None) != zeroed:
+                zeroed = tau is None
+                _report_thrust_change(node, k + j, latest, age, zeroed)
+            plant.step(zero if zeroed else tau, plan.step_s)
+            zero_steps += zeroed
+            held_steps += not zeroed and latest is not None and age > 0
         clock.skipped += n_sub - 1
-        zero_steps += n_sub if zeroed else 0
         k += n_sub
         node.step = k
         states.publish(k, StateFlag.ZERO_THRUST if zeroed else 0)
     return {"tick_lateness": clock.lateness.as_dict(), "ticks_skipped": clock.skipped,
-            "zero_thrust_steps": zero_steps}
+            "zero_thrust_steps": zero_steps, "held_tau_steps": held_steps}
 
 
 def _report_thrust_change(node: Node, k: int, latest, age: int, zeroed: bool):

@@ -22,8 +22,8 @@ import numpy as np
 import zenoh
 
 from controller import swarm_task_state, task_error
-from usv_swarm.nodes.common import (OFF_CRITICAL_PATH_NICENESS, PROGRESS_EVERY, InputTimeout, Node, PeerLost,
-                                    RunEnded, Stats, Terminated, await_start, float_view)
+from usv_swarm.nodes.common import (OFF_CRITICAL_PATH_NICENESS, OPERATOR_LEAD, PROGRESS_EVERY, Clock, InputTimeout,
+                                    Node, PeerLost, RunEnded, Stats, Terminated, await_start, float_view)
 from usv_swarm.nodes.controller import command_arrays, expected_inputs, obstacle_arrays
 from usv_swarm.results import ResultsWriter
 from usv_swarm.scenario import scenario_to_dict
@@ -36,8 +36,11 @@ _LAST_CALL_S = 0.5
 class StepAssembler:
     """Collects the pieces of each step and hands out complete steps in order."""
 
-    def __init__(self, usv_ids, plants: dict[str, list[int]], n_steps: int, strict: bool, grace: int):
+    def __init__(self, usv_ids, plants: dict[str, list[int]], n_steps: int, strict: bool, grace: int,
+                 horizon=None):
         self.usv_ids = tuple(usv_ids)
+        #: () -> the last step a message may be for now, or None for no limit.
+        self.horizon = horizon
         row_of = {int(u): i for i, u in enumerate(usv_ids)}
         self.rows = {p: np.array([row_of[u] for u in ids]) for p, ids in plants.items()}
         self.ids = {p: np.array(ids, dtype=np.uint32) for p, ids in plants.items()}
@@ -57,9 +60,16 @@ class StepAssembler:
         self.steps_skipped = 0
 
     def add(self, kind: str, source: str, msg: Message) -> str | None:
-        """Store one message; return why it is refused, or None."""
+        """Store one message; return why it is refused, or None.
+
+        A message for a step after `horizon()` (the furthest any producer can be ahead) is
+        refused, so the messages held stay bounded whatever their headers say.
+        """
         if msg.step < self.next_step:
             return f"{kind} for step {msg.step}, already recorded"
+        latest_step = self.horizon() if self.horizon is not None else None
+        if latest_step is not None and msg.step > latest_step:
+            return f"{kind} for step {msg.step}, beyond step {latest_step} (no producer can be there yet)"
         if kind == "state":
             if source not in self.ids or not np.array_equal(msg.records["usv"], self.ids[source]):
                 return "STATE from a node or with USVs not in the run's plan"
@@ -164,8 +174,11 @@ def main(conf: zenoh.Config, node_args: dict, out_dir: str | Path, *, stale_peri
             node.log.error("%s", exc.reason)
             node.close()
             raise
-        assembler = StepAssembler(scenario.usv_ids, plan.plants, plan.n_steps,
-                                  strict=plan.mode == "lockstep", grace=stale_periods)
+        strict = plan.mode == "lockstep"
+        clock = None if strict else Clock(plan.t0_wall_ns, plan.step_s)
+        assembler = StepAssembler(
+            scenario.usv_ids, plan.plants, plan.n_steps, strict=strict, grace=stale_periods,
+            horizon=clock.latest_acceptable_step if clock else lambda: assembler.next_step + OPERATOR_LEAD + PROGRESS_EVERY)
         with ResultsWriter(out_dir, scenario_to_dict(scenario), scenario.controller.usv_safe_radius_m) as writer:
             try:
                 extra = _run(node, assembler, writer, progress_lines)
@@ -243,14 +256,33 @@ def _run(node: Node, assembler: StepAssembler, writer: ResultsWriter, progress_l
              "nodes": nodes, "dropped_messages": sum(s.get("dropped", 0) for s in nodes.values()),
              "peak_rss_mb_total": round(sum(s.get("peak_rss_mb", 0.0) for s in nodes.values()), 1)}
     if plan.mode == "realtime":
+        plants = [nodes[f"plant/{n}"] for n in plan.names("plant") if f"plant/{n}" in nodes]
         extra.update(step_period_jitter=jitter.stats.as_dict(), steps_skipped=assembler.steps_skipped,
                      steps_with_held_tau=assembler.steps_with_held_tau,
-                     zero_thrust_steps=sum(s.get("zero_thrust_steps", 0) for s in nodes.values()))
+                     zero_thrust_steps=sum(s.get("zero_thrust_steps", 0) for s in nodes.values()),
+                     plant_steps_unpublished=sum(s.get("ticks_skipped", 0) for s in plants),
+                     plant_steps_with_held_tau=sum(s.get("held_tau_steps", 0) for s in plants))
+        extra["degraded"] = degradation(extra)
     else:
         trips = [s["round_trip"] for s in nodes.values() if s.get("round_trip", {}).get("n")]
         if trips:
             extra["round_trip_mean_us"] = max(t["mean_us"] for t in trips)
     return extra
+
+
+#: Realtime counts that make a run that went to its end a degraded one, and what each means.
+DEGRADATIONS = {
+    "steps_skipped": "steps not recorded (their states did not all arrive)",
+    "steps_with_held_tau": "steps recorded with the previous TAU (the step's own came too late)",
+    "zero_thrust_steps": "plant steps at zero thrust (TAU missing or older than --stale-periods)",
+    "plant_steps_unpublished": "plant steps integrated in a catch-up after a late tick, state not published",
+    "plant_steps_with_held_tau": "plant steps integrated with a TAU computed for an earlier step",
+}
+
+
+def degradation(metrics: dict) -> dict:
+    """The non-zero `DEGRADATIONS` counts of a realtime run: empty for a clean run."""
+    return {k: metrics[k] for k in DEGRADATIONS if metrics.get(k)}
 
 
 def _write_ready(node: Node, assembler: StepAssembler, writer: ResultsWriter, jitter: JitterMeter,
