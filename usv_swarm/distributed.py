@@ -296,15 +296,16 @@ def run_distributed(scenario: Scenario, out_dir: str | Path, mode: str, args=Non
                   f"logs in {cluster.log_dir}/", file=sys.stderr)
         failed = supervise(cluster, recorder, scenario.run.n_steps, progress=not quiet,
                            desc=f"{scenario.run.name} ({mode})")
-    return _collect(out_dir, failed)
+    return collect_results(out_dir, failed)
 
 
-def _collect(out_dir: Path, failed: list[NodeProcess]) -> dict:
+def collect_results(out_dir: Path, failed: list[NodeProcess], quiet: bool = False) -> dict:
+    """The metrics of a finished run, its reason completed from the failed nodes' logs if the recorder died."""
     errors = {n.name: n.last_error() for n in failed}
     # A node that only relays another's reason ("... ended the run: ...") is not the cause.
     causes = [n for n in failed if "ended the run:" not in errors[n.name]] or failed
     reasons = [f"{n.role} '{n.name}' (exit {n.proc.returncode}): {errors[n.name]}" for n in causes]
-    for reason in reasons:
+    for reason in reasons if not quiet else ():
         print(f"usv-swarm: {reason}", file=sys.stderr)
     metrics_path = out_dir / "metrics.json"
     if not metrics_path.is_file():
