@@ -55,6 +55,7 @@ class Watch:
 
     def __init__(self, cluster: Cluster, swarm: str):
         keys = Keys(swarm, cluster.run_id)
+        cluster.wait_listening()
         self.session = zenoh.open(make_config(connect=[n.endpoint for n in cluster.nodes],
                                               auth=cluster.local_run.auth))
         self.events: queue.SimpleQueue = queue.SimpleQueue()

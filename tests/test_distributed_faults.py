@@ -41,6 +41,7 @@ class Observer:
 
     def __init__(self, cluster: Cluster, swarm: str):
         self.keys = Keys(swarm, cluster.run_id)
+        assert cluster.wait_listening(), "the nodes did not open their sockets"
         self.session = zenoh.open(make_config(connect=[n.endpoint for n in cluster.nodes],
                                               auth=cluster.local_run.auth))
         self.states: queue.SimpleQueue = queue.SimpleQueue()
@@ -223,3 +224,28 @@ def test_teleop_takes_over_the_target_mid_run(tmp_path):
     np.testing.assert_array_equal(errors["target_x"][after], 90.0)
     np.testing.assert_array_equal(errors["target_y"][after], 310.0)
     assert not np.any(errors["target_x"][~after] == 90.0)
+
+
+def test_silent_controller_in_lockstep_times_out_naming_it(tmp_path):
+    """A connected but silent member (SIGSTOP) is caught by --input-timeout; the plants stop safely."""
+    scenario = load_scenario(write_scenario(tmp_path, 60.0))
+    out = tmp_path / "out"
+    with Cluster(scenario.source, "lockstep", out / "logs", options=["--input-timeout", "1"]) as cluster:
+        recorder = start_run(cluster, scenario, out, progress=False)
+        with Observer(cluster, scenario.run.swarm) as watch:
+            watch.wait_progress(100)
+            controller = cluster.node("controller").proc
+            controller.send_signal(signal.SIGSTOP)
+            stopped = time.monotonic()
+            try:
+                zero = watch.wait_event(lambda d: d["event"] == "zero_thrust", 20)
+                waited = time.monotonic() - stopped
+            finally:
+                controller.send_signal(signal.SIGCONT)
+            supervise(cluster, recorder, scenario.run.n_steps, progress=False)
+    assert waited >= 1.0
+    assert "no TAU for step" in zero["reason"] and "connected but silent" in zero["reason"]
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["complete"] is False
+    assert "from controller 'controller' within 1 s" in metrics["incomplete_reason"] or \
+        "waiting for TAU from the controller" in metrics["incomplete_reason"]

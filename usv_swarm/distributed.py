@@ -139,6 +139,20 @@ class Cluster:
             args += ["--zenoh-config", self.zenoh_config]
         return listen or "", args
 
+    def wait_listening(self, timeout_s: float = 30.0) -> bool:
+        """Wait until every node of a local run listens on its socket; False on timeout.
+
+        A session that connects before a socket exists retries only after Zenoh's back-off
+        (1 s and more), by when a short lockstep run may be over.
+        """
+        deadline = time.monotonic() + timeout_s
+        sockets = [Path(n.endpoint.split("/", 1)[1]) for n in self.nodes if n.endpoint.startswith("unixsock-stream/")]
+        while not all(path.exists() for path in sockets):
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(0.01)
+        return True
+
     def publish(self):
         """Let `usv-swarm teleop` find this run (a local run only)."""
         if self.local_run is not None:
