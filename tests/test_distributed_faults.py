@@ -247,5 +247,4 @@ def test_silent_controller_in_lockstep_times_out_naming_it(tmp_path):
     assert "no TAU for step" in zero["reason"] and "connected but silent" in zero["reason"]
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["complete"] is False
-    assert "from controller 'controller' within 1 s" in metrics["incomplete_reason"] or \
-        "waiting for TAU from the controller" in metrics["incomplete_reason"]
+    assert "from controller 'controller' within 1 s (connected but silent)" in metrics["incomplete_reason"]
