@@ -16,6 +16,7 @@ Signing is not applied: the export is a record, not something to replay to a veh
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import replace
 from pathlib import Path
@@ -29,6 +30,8 @@ from bridge.params import PAPER_HULL_13M, RoverMode, VesselState
 from bridge.profiles import Profile, get_profile
 from bridge.telemetry import telemetry_messages, vehicle_heartbeat
 from bridge.tlog import TlogWriter, tlog_path
+
+logger = logging.getLogger(__name__)
 
 #: Wall-clock time given to t = 0 of an exported run [us since the Unix epoch]: 2020-01-01T00:00:00Z.
 EXPORT_EPOCH_US = 1_577_836_800_000_000
@@ -88,7 +91,8 @@ def _default_link(usv: int) -> LinkConfig:
 
 
 def _export_usv(rows: np.ndarray, link: LinkConfig, profile: Profile, config: BridgeConfig,
-                out: TlogWriter) -> None:
+                out: TlogWriter) -> int:
+    """Write one USV's tlog; return how many setpoints were replaced by the zero setpoint."""
     frames: list[tuple[int, int, bytes]] = []
     bridge = _Frames(link.own_system, link.own_component, frames)
     vehicle = _Frames(link.target_system, link.target_component, frames)
@@ -105,6 +109,7 @@ def _export_usv(rows: np.ndarray, link: LinkConfig, profile: Profile, config: Br
         mode = profile.vehicle_mode if time_us <= stop_us else RoverMode.HOLD
         vehicle.add(time_us, vehicle_heartbeat(mode, armed=True))
     times_s = rows[:, 0]
+    refused = 0
     for tick in range(last_tick + 1):
         t_s = tick / rate_hz
         time_us = round(tick * 1e6 / rate_hz)
@@ -112,8 +117,12 @@ def _export_usv(rows: np.ndarray, link: LinkConfig, profile: Profile, config: Br
         state = VesselState(*(float(value) for value in row[2:8]))
         for msg in telemetry_messages(state, time_boot_ms=round(t_s * 1000)):
             vehicle.add(time_us, msg)
-        bridge.add(time_us, profile.setpoint(float(row[8]), float(row[9]), state, config.hull, link.autopilot,
-                                             time_boot_ms=round(t_s * 1000), **targets))
+        setpoint, refusal = profile.checked_setpoint(float(row[8]), float(row[9]), state, config.hull,
+                                                     link.autopilot, time_boot_ms=round(t_s * 1000), **targets)
+        bridge.add(time_us, setpoint)
+        refused += refusal is not None
+        if refusal is not None and refused <= 3:
+            logger.warning("USV %d, t = %.3f s: zero setpoint exported instead: %s", link.usv, t_s, refusal)
     bridge.add(stop_us, profile.zero_setpoint(config.hull, link.autopilot,
                                               time_boot_ms=round(stop_us / 1000), **targets))
     bridge.add(stop_us, mavlink2.MAVLink_command_long_message(
@@ -121,6 +130,9 @@ def _export_usv(rows: np.ndarray, link: LinkConfig, profile: Profile, config: Br
         mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, RoverMode.HOLD, 0, 0, 0, 0, 0))
     for time_us, _, frame in sorted(frames):
         out.write(EXPORT_EPOCH_US + time_us, frame)
+    if refused:
+        logger.warning("USV %d: %d exported setpoint(s) replaced by the zero setpoint", link.usv, refused)
+    return refused
 
 
 def export_tlogs(results_dir: Path | str, profile: str, config: BridgeConfig | None = None) -> list[Path]:

@@ -13,7 +13,8 @@ positive steering use the same sense, so no sign flips are needed.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import astuple, dataclass
 from typing import Protocol
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
@@ -31,6 +32,10 @@ STICK_UNUSED = 32767
 #: RC_CHANNELS_OVERRIDE: "leave this channel as it is".
 RC_CHANNEL_UNUSED = 65535
 _IDENTITY_QUATERNION = (1.0, 0.0, 0.0, 0.0)
+#: A tau beyond this many times the hull's saturation is refused, not clipped: the controller
+#: saturates at the hull's limits, so such a value is a unit error or a corrupt message, and
+#: clipping it would send full effort in a direction nobody chose.
+IMPLAUSIBLE_TAU_FACTOR = 10.0
 
 
 class SetpointFunction(Protocol):
@@ -156,6 +161,37 @@ class Profile:
         """The "stop" setpoint: zero tau at rest, i.e. zero speed and turn rate, neutral sticks."""
         return self.setpoint(0.0, 0.0, AT_REST, hull, autopilot, target_system=target_system,
                              target_component=target_component, time_boot_ms=time_boot_ms)
+
+    def checked_setpoint(self, tau_u_n: float, tau_r_n_m: float, state: VesselState, hull: HullParams,
+                         autopilot: AutopilotParams, **targets) -> tuple[mavlink2.MAVLink_message, str | None]:
+        """The setpoint for this tau, or the zero setpoint and why, when no vehicle may get it.
+
+        Every path into a vehicle (the live streams, HIL, the tlog export) goes through here:
+        a non-finite or implausible tau, a non-finite vessel state, or a setpoint that would
+        carry a non-finite field never leaves the bridge.
+        """
+        reason = implausible_tau(tau_u_n, tau_r_n_m, hull)
+        if reason is None and not all(math.isfinite(v) for v in astuple(state)):
+            reason = f"vessel state has non-finite values {state}"
+        if reason is None:
+            message = self.setpoint(tau_u_n, tau_r_n_m, state, hull, autopilot, **targets)
+            bad = [name for name in message.get_fieldnames()
+                   if isinstance(getattr(message, name), float) and not math.isfinite(getattr(message, name))]
+            if not bad:
+                return message, None
+            reason = f"{self.message_type} field(s) {', '.join(bad)} would not be finite"
+        return self.zero_setpoint(hull, autopilot, **targets), reason
+
+
+def implausible_tau(tau_u_n: float, tau_r_n_m: float, hull: HullParams) -> str | None:
+    """Why no vehicle may be given this tau (non-finite, or beyond `IMPLAUSIBLE_TAU_FACTOR` x saturation), or None."""
+    if not (math.isfinite(tau_u_n) and math.isfinite(tau_r_n_m)):
+        return f"tau ({tau_u_n}, {tau_r_n_m}) is not finite"
+    for name, value, limit in (("tau_u", tau_u_n, hull.tau_u_max_n), ("tau_r", tau_r_n_m, hull.tau_r_max_n_m)):
+        if abs(value) > IMPLAUSIBLE_TAU_FACTOR * limit:
+            return (f"{name} = {value:g} is more than {IMPLAUSIBLE_TAU_FACTOR:g} x its saturation {limit:g} "
+                    "(a unit error or a corrupt message)")
+    return None
 
 
 PROFILES: dict[str, Profile] = {profile.name: profile for profile in (

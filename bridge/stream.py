@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import enum
 import logging
+import math
 from concurrent.futures import Future, wait
 from dataclasses import dataclass
 from typing import Callable, Sequence
@@ -99,6 +100,8 @@ class LinkStreamer:
         self.phase = Phase.WAITING
         self.hold: Future | None = None
         self.timer = PeriodicTimer(1.0 / link.config.stream_rate_hz, start_s)
+        #: Setpoints replaced by the zero setpoint because the tau or the state was unusable.
+        self.refused = 0
         self._profile = profile
         self._config = config
         self._on_event = on_event
@@ -121,8 +124,11 @@ class LinkStreamer:
             self.phase = Phase.STREAMING
             self._on_event({"event": "streaming", "usv": self.usv})
         if self.phase is Phase.STREAMING and fresh:
-            self.link.send(self._profile.setpoint(tau.tau_u_n, tau.tau_r_n_m, state, self._config.hull,
-                                                  self.link.config.autopilot, **self._targets()))
+            message, refusal = self._profile.checked_setpoint(tau.tau_u_n, tau.tau_r_n_m, state, self._config.hull,
+                                                              self.link.config.autopilot, **self._targets())
+            self.link.send(message)
+            if refusal is not None:
+                self._refused(refusal)
             return
         self.send_zero()
         if self.phase is Phase.STREAMING:
@@ -131,6 +137,12 @@ class LinkStreamer:
             else:
                 reason = f"tau is {now_s - tau.received_s:.2f} s old"
             self.request_hold(reason)
+
+    def _refused(self, reason: str) -> None:
+        self.refused += 1
+        if self.refused <= 3 or math.log10(self.refused).is_integer():
+            logger.error("USV %d: zero setpoint sent instead (%d so far): %s", self.usv, self.refused, reason)
+            self._on_event({"event": "setpoint_refused", "usv": self.usv, "count": self.refused, "reason": reason})
 
     def request_hold(self, reason: str) -> Future:
         """Ask for HOLD on the link's command thread (after the zero setpoint the caller sent)."""

@@ -150,3 +150,51 @@ def test_cli_export(tmp_path, capsys):
         [str(tmp_path), "--profile", "ardupilot-manual"])
     assert run_export_from_args(args) == EXIT_OK
     assert capsys.readouterr().out.strip() == str(tmp_path / "mavlink" / "usv2.tlog")
+
+
+ZERO_FIELDS = {"ardupilot-guided": ("SET_ATTITUDE_TARGET", {"thrust": 0.0, "body_yaw_rate": 0.0}),
+               "ardupilot-manual": ("MANUAL_CONTROL", {"y": 0, "z": 0}),
+               "differential-thrust": ("RC_CHANNELS_OVERRIDE", {"chan1_raw": 1500, "chan3_raw": 1500})}
+
+
+@pytest.mark.parametrize("profile", sorted(ZERO_FIELDS))
+def test_node_sends_the_zero_setpoint_for_a_nan_tau(tmp_path, profile):
+    """Issue 10: a NaN tau on the standalone node used to go out as full thrust and full turn rate."""
+    port = free_tcp_port()
+    events = []
+    message_type, zero = ZERO_FIELDS[profile]
+    with FakeAutopilot(heartbeat_period_s=0.1) as autopilot, \
+            zenoh.open(zenoh_config(connect=[], listen=[f"tcp/127.0.0.1:{port}"], config_file=None)) as session:
+        session.declare_subscriber(KEYS.event("bridge", "bridge"), lambda s: events.append(json.loads(s.payload.to_bytes())))
+        alive = threading.Event()
+        session.liveliness().declare_subscriber(KEYS.alive("bridge", "bridge"), lambda s: alive.set())
+        config = parse_bridge_config({
+            "profile": profile, "staleness_timeout_s": 5.0, "autopilot": {"thruster_spacing_m": 4.0,
+                                                                          "thruster_max_force_n": 5e4},
+            "links": [{"usv": 7, "url": autopilot.url, "target_system": 1}]}, "test.toml")
+        stop, failures = threading.Event(), []
+
+        def run_bridge():
+            try:
+                main(zenoh_config(connect=[f"tcp/127.0.0.1:{port}"], listen=[], config_file=None), SWARM, config,
+                     tmp_path, stop=stop)
+            except Exception as exc:  # reported by the test thread
+                failures.append(exc)
+
+        bridge = threading.Thread(target=run_bridge)
+        bridge.start()
+        try:
+            assert alive.wait(10.0), f"bridge never became alive: {failures}"
+            deadline = time.monotonic() + 10.0
+            while not any(e["event"] == "setpoint_refused" for e in events) and time.monotonic() < deadline:
+                session.put(KEYS.tau, tau_payload(0, 7, float("nan"), 4.01e6))
+                time.sleep(0.05)
+            wait_until(lambda: len(autopilot.messages(message_type)) >= 3, 5.0, "setpoints")
+        finally:
+            stop.set()
+            bridge.join(20.0)
+        assert not bridge.is_alive() and failures == []
+    refused = [e for e in events if e["event"] == "setpoint_refused"]
+    assert refused and refused[0]["usv"] == 7 and "not finite" in refused[0]["reason"]
+    sent = [r.msg for r in autopilot.messages(message_type)]
+    assert sent and all({k: getattr(m, k) for k in zero} == zero for m in sent)

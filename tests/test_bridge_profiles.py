@@ -173,3 +173,36 @@ def test_heartbeat_pump_driven_by_an_injected_clock():
     due = [pump.pump(t) for t in (100.0, 100.5, 101.0, 104.7)]
     assert due == [101.0, 101.0, 102.0, 105.0]
     assert [link.heartbeats for link in links] == [3, 3]
+
+
+NAN = float("nan")
+INF = float("inf")
+
+
+@pytest.mark.parametrize("name", sorted(PROFILES))
+@pytest.mark.parametrize("tau_u, tau_r, state, why", [
+    (NAN, 0.0, VesselState(), "not finite"),
+    (0.0, NAN, VesselState(), "not finite"),
+    (INF, 0.0, VesselState(), "not finite"),
+    (0.0, -INF, VesselState(), "not finite"),
+    (11 * HULL.tau_u_max_n, 0.0, VesselState(), "more than 10 x its saturation"),
+    (0.0, -11 * HULL.tau_r_max_n_m, VesselState(), "more than 10 x its saturation"),
+    (1e4, 1e5, VesselState(u=NAN), "vessel state has non-finite values"),
+])
+def test_no_bad_setpoint_reaches_a_vehicle(name, tau_u, tau_r, state, why):
+    """A NaN tau used to be clipped to +limit: full thrust and full turn rate on a real boat."""
+    profile = PROFILES[name]
+    message, refusal = profile.checked_setpoint(tau_u, tau_r, state, HULL, TWIN, **TARGETS)
+    assert refusal is not None and why in refusal
+    assert message.pack(mavlink2.MAVLink(None)) == profile.zero_setpoint(HULL, TWIN, **TARGETS).pack(
+        mavlink2.MAVLink(None))
+
+
+@pytest.mark.parametrize("name", sorted(PROFILES))
+def test_a_saturated_tau_is_still_sent_clipped(name):
+    profile = PROFILES[name]
+    message, refusal = profile.checked_setpoint(2 * HULL.tau_u_max_n, -2 * HULL.tau_r_max_n_m, VesselState(),
+                                                HULL, TWIN, **TARGETS)
+    assert refusal is None
+    expected = profile.setpoint(HULL.tau_u_max_n, -HULL.tau_r_max_n_m, VesselState(), HULL, TWIN, **TARGETS)
+    assert message.pack(mavlink2.MAVLink(None)) == expected.pack(mavlink2.MAVLink(None))
