@@ -198,3 +198,13 @@ def test_node_sends_the_zero_setpoint_for_a_nan_tau(tmp_path, profile):
     assert refused and refused[0]["usv"] == 7 and "not finite" in refused[0]["reason"]
     sent = [r.msg for r in autopilot.messages(message_type)]
     assert sent and all({k: getattr(m, k) for k in zero} == zero for m in sent)
+
+
+def test_node_config_has_no_multicast_scouting_unless_a_file_asks(tmp_path):
+    """Issue 10: with no endpoints the standalone bridge used to keep Zenoh's multicast scouting on."""
+    conf = zenoh_config(connect=[], listen=[], config_file=None)
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+    asked = tmp_path / "z.json5"
+    asked.write_text('{ mode: "peer", scouting: { multicast: { enabled: true } } }')
+    assert json.loads(zenoh_config(connect=[], listen=[], config_file=str(asked)).get_json(
+        "scouting/multicast/enabled")) is True
