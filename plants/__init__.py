@@ -9,7 +9,8 @@ A *plant* hosts one or more vehicles and offers one call order:
 from plants.base import Plant, PlantError, STATE_FIELDS
 from plants.hull import (HULL_PARAMETER_ROLES, INITIAL_STATE_ROLES, STATE_ROLES, HullInterface,
                          USV3DOF_INTERFACE)
-from plants.fmu import FmuPlant, HullFmuProblem, check_hull_fmu
+from plants.fmu import FmuPlant
+from plants.fmu_check import HullFmuProblem, check_hull_fmu
 from plants.composite import CompositePlant
 from plants.conformance import check_plant_conformance
 

@@ -14,3 +14,11 @@ def usv3dof_fmu() -> Path:
     from fmu_build import ensure_fmu
 
     return ensure_fmu("usv3dof")
+
+
+@pytest.fixture(scope="session")
+def faulty_fmu(tmp_path_factory) -> Path:
+    """The test-only hull FMU that fails on demand (tests/faulty_fmu/), built once per session."""
+    from faulty_fmu.build import build_faulty_fmu
+
+    return build_faulty_fmu(tmp_path_factory.mktemp("faulty_fmu"))

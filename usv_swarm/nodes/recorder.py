@@ -23,7 +23,7 @@ import zenoh
 
 from controller import swarm_task_state, task_error
 from usv_swarm.nodes.common import (OFF_CRITICAL_PATH_NICENESS, PROGRESS_EVERY, InputTimeout, Node, PeerLost,
-                                    RunEnded, Stats, Terminated, await_start, float_view)
+                                    RunAborted, RunEnded, Stats, Terminated, await_start, float_view)
 from usv_swarm.nodes.controller import command_arrays, expected_inputs, obstacle_arrays
 from usv_swarm.results import ResultsWriter
 from usv_swarm.scenario import scenario_to_dict
@@ -170,12 +170,13 @@ def main(conf: zenoh.Config, node_args: dict, out_dir: str | Path, *, stale_peri
             try:
                 extra = _run(node, assembler, writer, progress_lines)
             except RunEnded as exc:
-                for item in node.drain():
+                items, aborted = _drain(node)
+                for item in items:
                     if item.msg is not None:
                         assembler.add(item.kind, item.source, item.msg)
                 reason = exc.reason
                 if isinstance(exc, PeerLost):
-                    reason = _all_lost_members(node, plan, exc)
+                    reason = _all_lost_members(node, plan, exc, aborted)
                 _write_ready(node, assembler, writer, JitterMeter(plan.step_s), progress_lines)
                 node.log.error("%s; results so far kept in %s (incomplete)", reason, out_dir)
                 if not isinstance(exc, Terminated):
@@ -193,11 +194,32 @@ def main(conf: zenoh.Config, node_args: dict, out_dir: str | Path, *, stale_peri
 _LOSS_GATHER_S = 0.5
 
 
-def _all_lost_members(node: Node, plan, first: PeerLost) -> str:
-    """Every member gone shortly after `first`: when one node dies, those that stop because of it
-    can vanish from the recorder's view before it does, and the record must name the node that died."""
+def _drain(node: Node) -> tuple[list, RunAborted | None]:
+    """`Node.drain`, but keeping the first ``abort`` event met instead of dropping it."""
+    items, aborted, node.watching = [], None, False
+    while True:
+        try:
+            item = node.next(0.0)
+        except RunAborted as exc:
+            aborted = aborted or exc
+            continue
+        except RunEnded:
+            continue
+        if item is None:
+            return items, aborted
+        items.append(item)
+
+
+def _all_lost_members(node: Node, plan, first: PeerLost, aborted: RunAborted | None) -> str:
+    """Why the run ended, when `first` vanished: a member's ``abort`` met meanwhile, else every member
+    gone shortly after `first`. When one node fails or dies, those that stop because of it can vanish
+    from the recorder's view before its abort event or its own disappearance arrives (events and
+    liveliness travel separately), and the record must name the node that failed."""
     time.sleep(_LOSS_GATHER_S)
-    node.drain()
+    aborted = aborted or _drain(node)[1]
+    # An abort that only relays `first`'s loss ("... ended the run: <first> vanished") is no cause.
+    if aborted is not None and first.reason.split(" (", 1)[0] not in aborted.reason:
+        return aborted.reason
     lost = [f"{role} node '{name}' vanished" for name, role in plan.members.items()
             if name not in node.present and name not in node.finished and name != node.name]
     if len(lost) <= 1:
