@@ -51,7 +51,8 @@ def _model_dir(model: str, source_root: Path) -> Path:
     model_dir = source_root / model
     if not (model_dir / TABLE).is_file():
         known = sorted(p.parent.name for p in source_root.glob(f"*/{TABLE}"))
-        raise FmuBuildError(f"no model {model!r}: {model_dir / TABLE} does not exist; known models: {known}")
+        raise FmuBuildError(f"no model {model!r}: {model_dir / TABLE} does not exist; "
+                            f"available models: {', '.join(known)}")
     return model_dir
 
 

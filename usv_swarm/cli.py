@@ -3,49 +3,74 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
-#: Exit codes: bad input (scenario, arguments) and a failure while running.
+#: Exit codes: bad input (scenario, arguments, results folder, a run refused before it
+#: starts) and a failure while running (a plant, a node, writing the results).
 EXIT_BAD_INPUT = 2
 EXIT_RUN_FAILED = 3
 
 
 def _cmd_build_fmu(args) -> int:
-    from fmu_build import build_fmu
+    from fmu_build import FmuBuildError, build_fmu
 
-    path = build_fmu(args.model, Path(args.out) if args.out else None)
+    try:
+        path = build_fmu(args.model, Path(args.out) if args.out else None)
+    except FmuBuildError as exc:
+        print(f"usv-swarm build-fmu: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except OSError as exc:
+        print(f"usv-swarm build-fmu: cannot write {exc.filename or args.out}: {exc.strerror or exc}",
+              file=sys.stderr)
+        return EXIT_BAD_INPUT
     print(path)
     return 0
 
 
 def _cmd_run(args) -> int:
+    from usv_swarm.preflight import OutputFolder, check_plant_nodes, check_run_length
     from usv_swarm.scenario import load_scenario
 
     scenario = load_scenario(args.scenario)
-    out = Path(args.out) if args.out else Path("results") / scenario.run.name
+    if args.mode != "inprocess":
+        check_plant_nodes(scenario, args.plant_nodes)
+    check_run_length(scenario, args.mode, args.long_run)
+    folder = OutputFolder(Path(args.out) if args.out else Path("results") / scenario.run.name, args.overwrite)
+    plotted = True
+    try:
+        metrics = _run(args, scenario, folder.path)
+        if not args.no_plots:
+            from usv_swarm.plots import plot_results
+
+            try:
+                plot_results(folder.path)
+            except OSError as exc:  # the results are written; only the figures are missing
+                print(f"usv-swarm: plots not drawn: {exc.strerror or exc} ({exc.filename})", file=sys.stderr)
+                plotted = False
+    finally:
+        folder.close()
+    _print_summary(folder.target, metrics)
+    return 0 if metrics.get("complete", True) and plotted else EXIT_RUN_FAILED
+
+
+def _run(args, scenario, out: Path) -> dict:
     if args.mode == "inprocess":
         from usv_swarm.inprocess import run_inprocess
 
-        metrics = run_inprocess(scenario, out, progress=not args.quiet)
-    else:
-        from usv_swarm.distributed import run_distributed
+        return run_inprocess(scenario, out, progress=not args.quiet)
+    from usv_swarm.distributed import run_distributed
 
-        metrics = run_distributed(scenario, out, mode=args.mode, args=args)
-    if not args.no_plots:
-        from usv_swarm.plots import plot_results
-
-        plot_results(out)
-    _print_summary(out, metrics)
-    return 0 if metrics.get("complete", True) else EXIT_RUN_FAILED
+    return run_distributed(scenario, out, mode=args.mode, args=args)
 
 
 def _print_summary(out: Path, metrics: dict):
+    from usv_swarm.results import metrics_json
+
     keys = ("complete", "steps", "wall_time_s", "min_separation_m", "separation_violations",
             "min_obstacle_clearance_m", "clearance_violations", "tracking_error_rms_after_20s_m")
     print(f"results in {out}/")
-    print(json.dumps({k: metrics[k] for k in keys if k in metrics}, indent=2))
+    print(metrics_json({k: metrics[k] for k in keys if k in metrics}), end="")
 
 
 def _cmd_plot(args) -> int:
@@ -57,6 +82,7 @@ def _cmd_plot(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from usv_swarm.preflight import MAX_RESULT_BYTES, MAX_STEPS
     from bridge.node import add_bridge_arguments, add_export_arguments, run_export_from_args, run_from_args
     from usv_swarm.nodes import add_timing_arguments, register_commands
     from usv_swarm.zenoh_config import add_zenoh_arguments
@@ -78,6 +104,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--plant-nodes", type=int, default=1, metavar="N",
                    help="lockstep/realtime: split the swarm across N plant nodes (default 1)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace a results folder that holds an earlier run, once the new run has recorded a step")
+    p.add_argument("--long-run", action="store_true",
+                   help=f"confirm a run of more than {MAX_STEPS:,} steps or {MAX_RESULT_BYTES // 10**9} GB of results")
     add_timing_arguments(p)
     add_zenoh_arguments(p, swarm=False)
     p.set_defaults(func=_cmd_run)
@@ -101,18 +131,20 @@ def main(argv: list[str] | None = None) -> int:
     from plants import PlantError
     from usv_swarm.distributed import DistributedRunError
     from usv_swarm.plots import ResultsFolderError
+    from usv_swarm.preflight import RunRefused
+    from usv_swarm.results import ResultsWriteError
     from usv_swarm.scenario import ScenarioError
 
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ScenarioError, ResultsFolderError) as exc:
+    except (ScenarioError, ResultsFolderError, RunRefused) as exc:
         print(f"usv-swarm: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except PlantError as exc:
         print(f"usv-swarm: plant failed: {exc}", file=sys.stderr)
         return EXIT_RUN_FAILED
-    except DistributedRunError as exc:
+    except (DistributedRunError, ResultsWriteError) as exc:
         print(f"usv-swarm: {exc}", file=sys.stderr)
         return EXIT_RUN_FAILED
     except KeyboardInterrupt:

@@ -13,7 +13,6 @@ plant node; see docs/mavlink.md.
 
 from __future__ import annotations
 
-import json
 import os
 import selectors
 import signal
@@ -27,6 +26,7 @@ from typing import IO, Sequence
 
 import numpy as np
 
+from usv_swarm.results import close_abandoned
 from usv_swarm.scenario import Scenario
 
 #: Where `usv-swarm teleop` finds a local run by default.
@@ -294,16 +294,11 @@ def _collect(out_dir: Path, failed: list[NodeProcess]) -> dict:
     reasons = [f"{n.role} '{n.name}' (exit {n.proc.returncode}): {errors[n.name]}" for n in causes]
     for reason in reasons:
         print(f"usv-swarm: {reason}", file=sys.stderr)
-    metrics_path = out_dir / "metrics.json"
-    if not metrics_path.is_file():
+    # A recorder that died without closing the results: cut them back to the last flush and
+    # say so in the folder itself.
+    metrics = close_abandoned(out_dir, "recorder stopped without closing the results: " + "; ".join(reasons))
+    if metrics is None:
         raise DistributedRunError("the run did not start: " + ("; ".join(reasons) or "no node said why"))
-    metrics = json.loads(metrics_path.read_text(encoding="utf-8"))
-    if metrics.get("incomplete_reason") == "running":
-        # The recorder died without closing the results: say so in the folder itself.
-        metrics["incomplete_reason"] = "recorder stopped without closing the results: " + "; ".join(reasons)
-        tmp = metrics_path.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(metrics, indent=2) + "\n", encoding="utf-8")
-        os.replace(tmp, metrics_path)
     if not metrics.get("steps"):
         raise DistributedRunError("the run recorded no step: " + metrics.get("incomplete_reason", "; ".join(reasons)))
     return metrics

@@ -3,8 +3,17 @@
 One recorder serves the in-process run and the recorder node, so both write the
 same files. Rows are streamed to disk (memory stays flat over a run's length) and
 flushed about once a second; `metrics.json` is written first with
-``"complete": false`` and rewritten at the end, so a run that dies leaves what it
-recorded, marked incomplete.
+``"complete": false, "incomplete_reason": "running"`` and rewritten after every
+flush, with ``file_bytes``, the size of each CSV file it describes. So a run that
+dies leaves a consistent result: its CSV files cut to ``file_bytes`` hold exactly
+the ``steps`` of metrics.json (`close_abandoned` does the cut and names the reason).
+
+A write that fails (a full disk, a quota, an I/O error) ends the run with
+`ResultsWriteError`: the CSV files are cut back to the last flush and metrics.json
+says so in ``incomplete_reason``. A reserve file (``.reserve``, `RESERVE_BYTES`),
+written first and deleted before the last metrics.json is written, leaves room
+for that on a full disk. metrics.json is strict JSON (RFC 8259): a figure that is
+not finite is ``null``, and its key is listed in ``non_finite``.
 
 Files (SI units, NED, rad):
 
@@ -28,6 +37,16 @@ from pathlib import Path
 import numpy as np
 import tomli_w
 from scipy.spatial import cKDTree
+
+#: Room kept free in the results folder during a run, so that a full disk still leaves
+#: space for the final metrics.json (which, with the nodes' statistics, stays below 16 KiB).
+RESERVE_BYTES = 64 * 1024
+_RESERVE = ".reserve"
+CSV_FILES = ("trajectory.csv", "obstacles.csv", "task_errors.csv")
+
+
+class ResultsWriteError(RuntimeError):
+    """The results folder cannot be written; the message names the folder, the file and the OS error."""
 
 TRAJECTORY_COLUMNS = ("t", "usv", "x", "y", "psi", "u", "v", "r", "tau_u", "tau_r", "psi_err")
 OBSTACLE_COLUMNS = ("t", "obstacle", "x", "y", "radius_safe_m", "radius_avoid_m")
@@ -115,6 +134,59 @@ class RunMetrics:
         }
 
 
+def _finite_or_none(value, path: str, found: list[str]):
+    if isinstance(value, float) and not math.isfinite(value):
+        found.append(path)
+        return None
+    if isinstance(value, dict):
+        return {k: _finite_or_none(v, f"{path}.{k}" if path else str(k), found) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite_or_none(v, f"{path}[{i}]", found) for i, v in enumerate(value)]
+    return value
+
+
+def metrics_json(doc: dict) -> str:
+    """`doc` as strict JSON: non-finite figures become null, their key paths listed in ``non_finite``."""
+    found: list[str] = []
+    clean = _finite_or_none(doc, "", found)
+    if found:
+        clean["non_finite"] = found
+    return json.dumps(clean, indent=2, allow_nan=False) + "\n"
+
+
+def write_metrics(out_dir: Path, doc: dict):
+    """Replace ``out_dir/metrics.json`` atomically (a reader never sees half a file)."""
+    tmp = out_dir / "metrics.json.tmp"
+    try:
+        tmp.write_text(metrics_json(doc), encoding="utf-8")
+        os.replace(tmp, out_dir / "metrics.json")
+    except OSError:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def close_abandoned(out_dir: Path, reason: str) -> dict | None:
+    """Close the results of a writer that died while running (metrics.json still says "running").
+
+    Cuts the CSV files back to the ``file_bytes`` metrics.json gives, so they hold
+    exactly its ``steps``, and records `reason`. Returns the metrics document (None
+    without metrics.json); a folder that was closed properly is left as it is.
+    """
+    path = out_dir / "metrics.json"
+    if not path.is_file():
+        return None
+    doc = json.loads(path.read_text(encoding="utf-8"))
+    if doc.get("incomplete_reason") != "running":
+        return doc
+    for name, size in doc.get("file_bytes", {}).items():
+        if name in CSV_FILES and (out_dir / name).is_file():
+            os.truncate(out_dir / name, size)
+    doc["incomplete_reason"] = reason
+    (out_dir / _RESERVE).unlink(missing_ok=True)
+    write_metrics(out_dir, doc)
+    return doc
+
+
 class MetricsOnly:
     """The `ResultsWriter` interface without files: for studies that run many scenarios."""
 
@@ -144,38 +216,61 @@ class ResultsWriter:
 
     Call `record` once per step, in step order, then `finish`. Leaving the
     context without `finish` (an exception, a lost node) closes the files and
-    marks the run incomplete with the reason.
+    marks the run incomplete with the reason. Any call that cannot write raises
+    `ResultsWriteError` after cutting the files back to the last flush (see the
+    module's docstring); a writer that could not even start leaves nothing.
     """
 
     def __init__(self, out_dir: str | Path, scenario_document: dict, usv_safe_radius_m: float):
         self.out_dir = Path(out_dir)
-        self.out_dir.mkdir(parents=True, exist_ok=True)
-        (self.out_dir / "scenario.toml").write_text(tomli_w.dumps(scenario_document), encoding="utf-8")
         self.metrics = RunMetrics(usv_safe_radius_m=usv_safe_radius_m)
         self._started = time.perf_counter()
         self._last_flush = self._started
         self._finished = False
         self._files = {}
-        for name, cols in (("trajectory.csv", TRAJECTORY_COLUMNS), ("obstacles.csv", OBSTACLE_COLUMNS),
-                           ("task_errors.csv", TASK_ERROR_COLUMNS)):
-            f = open(self.out_dir / name, "w", encoding="utf-8", buffering=1 << 20)
-            f.write(",".join(cols) + "\n")
-            self._files[name] = f
-        self._write_metrics(complete=False, reason="running")
+        self._t = None
+        created = []
+        try:
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+            for name in (_RESERVE, "scenario.toml", *CSV_FILES):
+                created.append(self.out_dir / name)
+            with open(self.out_dir / _RESERVE, "wb") as f:
+                f.write(bytes(RESERVE_BYTES))
+            (self.out_dir / "scenario.toml").write_text(tomli_w.dumps(scenario_document), encoding="utf-8")
+            for name, cols in zip(CSV_FILES, (TRAJECTORY_COLUMNS, OBSTACLE_COLUMNS, TASK_ERROR_COLUMNS)):
+                f = open(self.out_dir / name, "w", encoding="utf-8", buffering=1 << 20)
+                self._files[name] = f
+                f.write(",".join(cols) + "\n")
+            for f in self._files.values():
+                f.flush()
+            self._committed = {"file_bytes": {name: f.tell() for name, f in self._files.items()},
+                               "metrics": self.metrics.as_dict()}
+            created.append(self.out_dir / "metrics.json")
+            write_metrics(self.out_dir, self._document(False, "running"))
+        except OSError as exc:
+            self._close_files()
+            for path in created:
+                path.unlink(missing_ok=True)
+            raise ResultsWriteError(f"cannot write the results folder {self.out_dir}: {exc} "
+                                    "(nothing written)") from None
 
     def record(self, t: float, usv_ids, states: np.ndarray, tau: np.ndarray, psi_err: np.ndarray,
                obstacle_ids, obstacle_positions: np.ndarray, obstacle_safe_radius_m: np.ndarray,
                obstacle_avoid_radius_m: np.ndarray, e_h: np.ndarray, target: np.ndarray,
                saturated_u: np.ndarray, saturated_r: np.ndarray):
         """Append one step: states (n, 6), tau (n, 2), psi_err (n,), obstacles (m, 2), e_h (3,)."""
-        traj = self._files["trajectory.csv"]
-        for i, uid in enumerate(usv_ids):
-            traj.write(f"{t!r},{int(uid)},{_fmt(states[i])},{_fmt(tau[i])},{float(psi_err[i])!r}\n")
-        obs = self._files["obstacles.csv"]
-        for j, oid in enumerate(obstacle_ids):
-            obs.write(f"{t!r},{int(oid)},{_fmt(obstacle_positions[j])},"
-                      f"{float(obstacle_safe_radius_m[j])!r},{float(obstacle_avoid_radius_m[j])!r}\n")
-        self._files["task_errors.csv"].write(f"{t!r},{_fmt(e_h)},{_fmt(target)}\n")
+        self._t = t
+        try:
+            traj = self._files["trajectory.csv"]
+            for i, uid in enumerate(usv_ids):
+                traj.write(f"{t!r},{int(uid)},{_fmt(states[i])},{_fmt(tau[i])},{float(psi_err[i])!r}\n")
+            obs = self._files["obstacles.csv"]
+            for j, oid in enumerate(obstacle_ids):
+                obs.write(f"{t!r},{int(oid)},{_fmt(obstacle_positions[j])},"
+                          f"{float(obstacle_safe_radius_m[j])!r},{float(obstacle_avoid_radius_m[j])!r}\n")
+            self._files["task_errors.csv"].write(f"{t!r},{_fmt(e_h)},{_fmt(target)}\n")
+        except OSError as exc:
+            self._write_failed(exc)
         self.metrics.add(t, states[:, :2], obstacle_positions, obstacle_safe_radius_m, e_h, target,
                          saturated_u, saturated_r)
         now = time.perf_counter()
@@ -184,17 +279,12 @@ class ResultsWriter:
             self._last_flush = now
 
     def flush(self):
-        for f in self._files.values():
-            f.flush()
-        self._write_metrics(complete=False, reason="running")
-
-    def _write_metrics(self, complete: bool, reason: str | None):
-        doc = {"complete": complete, **({"incomplete_reason": reason} if not complete else {}),
-               "wall_time_s": time.perf_counter() - self._started, **self.metrics.as_dict()}
-        tmp = self.out_dir / "metrics.json.tmp"
-        tmp.write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
-        os.replace(tmp, self.out_dir / "metrics.json")
-        return doc
+        """Write out every row recorded so far and a metrics.json describing exactly them."""
+        self._commit()
+        try:
+            write_metrics(self.out_dir, self._document(False, "running"))
+        except OSError as exc:
+            self._write_failed(exc)
 
     def finish(self, **extra) -> dict:
         """Close the files, write the final metrics with `extra` entries as complete, return them."""
@@ -205,13 +295,64 @@ class ResultsWriter:
         """Close the files and mark the run incomplete, keeping everything recorded so far."""
         self._close(complete=False, reason=reason)
 
+    # -- internals --------------------------------------------------------------------
+
+    def _commit(self):
+        """Flush the CSV files; keep their sizes and the metrics, which now describe each other."""
+        try:
+            for f in self._files.values():
+                f.flush()
+        except OSError as exc:
+            self._write_failed(exc)
+        self._committed = {"file_bytes": {name: f.tell() for name, f in self._files.items()},
+                           "metrics": self.metrics.as_dict()}
+
+    def _document(self, complete: bool, reason: str | None) -> dict:
+        return {"complete": complete, **({"incomplete_reason": reason} if not complete else {}),
+                "wall_time_s": time.perf_counter() - self._started, **self._committed["metrics"],
+                "file_bytes": self._committed["file_bytes"]}
+
+    def _close_files(self):
+        for f in self._files.values():
+            try:
+                f.close()
+            except OSError:
+                pass  # its rows past the last flush are cut off anyway
+        self._files = {}
+
     def _close(self, complete: bool, reason: str | None) -> dict | None:
         if self._finished:
             return None
+        self._commit()
+        self._close_files()
         self._finished = True
-        for f in self._files.values():
-            f.close()
-        return self._write_metrics(complete=complete, reason=reason)
+        doc = self._document(complete, reason)
+        try:
+            (self.out_dir / _RESERVE).unlink(missing_ok=True)
+            write_metrics(self.out_dir, doc)
+        except OSError as exc:
+            self._write_failed(exc)
+        return doc
+
+    def _write_failed(self, exc: OSError):
+        """Cut the files back to the last flush, say why in metrics.json, raise `ResultsWriteError`."""
+        self._finished = True
+        self._close_files()
+        (self.out_dir / _RESERVE).unlink(missing_ok=True)
+        when = "at the start" if self._t is None else f"at t = {self._t:.6g} s"
+        file = f" ({exc.filename})" if exc.filename else ""
+        steps = self._committed["metrics"]["steps"]
+        reason = (f"writing the results failed {when}: {exc.strerror or exc}{file}; the files hold the "
+                  f"{steps} steps written before, up to the sizes in file_bytes")
+        try:
+            for name, size in self._committed["file_bytes"].items():
+                os.truncate(self.out_dir / name, size)
+            write_metrics(self.out_dir, self._document(False, reason))
+        except OSError as again:
+            # metrics.json of the last flush stays: it describes the files as cut, or says
+            # "running" with their sizes if the cut itself failed.
+            reason += f"; marking the results incomplete failed too: {again}"
+        raise ResultsWriteError(f"{self.out_dir}: {reason}") from None
 
     def __enter__(self):
         return self

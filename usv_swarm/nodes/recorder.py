@@ -22,10 +22,11 @@ import numpy as np
 import zenoh
 
 from controller import swarm_task_state, task_error
+from usv_swarm.nodes import EXIT_RUN_FAILED
 from usv_swarm.nodes.common import (OFF_CRITICAL_PATH_NICENESS, PROGRESS_EVERY, InputTimeout, Node, PeerLost,
                                     RunAborted, RunEnded, Stats, Terminated, await_start, float_view)
 from usv_swarm.nodes.controller import command_arrays, expected_inputs, obstacle_arrays
-from usv_swarm.results import ResultsWriter
+from usv_swarm.results import ResultsWriteError, ResultsWriter
 from usv_swarm.scenario import scenario_to_dict
 from usv_swarm.wire import Message, MsgType, TauFlag
 
@@ -166,27 +167,34 @@ def main(conf: zenoh.Config, node_args: dict, out_dir: str | Path, *, stale_peri
             raise
         assembler = StepAssembler(scenario.usv_ids, plan.plants, plan.n_steps,
                                   strict=plan.mode == "lockstep", grace=stale_periods)
-        with ResultsWriter(out_dir, scenario_to_dict(scenario), scenario.controller.usv_safe_radius_m) as writer:
-            try:
-                extra = _run(node, assembler, writer, progress_lines)
-            except RunEnded as exc:
-                items, aborted = _drain(node)
-                for item in items:
-                    if item.msg is not None:
-                        assembler.add(item.kind, item.source, item.msg)
-                reason = exc.reason
-                if isinstance(exc, PeerLost):
-                    reason = _all_lost_members(node, plan, exc, aborted)
-                _write_ready(node, assembler, writer, JitterMeter(plan.step_s), progress_lines)
-                node.log.error("%s; results so far kept in %s (incomplete)", reason, out_dir)
-                if not isinstance(exc, Terminated):
-                    node.event("abort", reason=reason)
-                writer.abort(f"{reason} (recorded {writer.metrics.steps} of {plan.n_steps + 1} steps)")
-                node.close()
-                raise
-            metrics = writer.finish(**extra)
-        node.event("finished", stats={"steps": metrics["steps"]})
-        node.close()
+        try:
+            with ResultsWriter(out_dir, scenario_to_dict(scenario), scenario.controller.usv_safe_radius_m) as writer:
+                try:
+                    extra = _run(node, assembler, writer, progress_lines)
+                except RunEnded as exc:
+                    items, aborted = _drain(node)
+                    for item in items:
+                        if item.msg is not None:
+                            assembler.add(item.kind, item.source, item.msg)
+                    reason = exc.reason
+                    if isinstance(exc, PeerLost):
+                        reason = _all_lost_members(node, plan, exc, aborted)
+                    _write_ready(node, assembler, writer, JitterMeter(plan.step_s), progress_lines)
+                    node.log.error("%s; results so far kept in %s (incomplete)", reason, out_dir)
+                    if not isinstance(exc, Terminated):
+                        node.event("abort", reason=reason)
+                    writer.abort(f"{reason} (recorded {writer.metrics.steps} of {plan.n_steps + 1} steps)")
+                    node.close()
+                    raise
+                metrics = writer.finish(**extra)
+            node.event("finished", stats={"steps": metrics["steps"]})
+            node.close()
+        except ResultsWriteError as exc:
+            # A full disk or a lost folder: the writer kept what it could; the others must stop.
+            node.log.error("%s", exc)
+            node.event("abort", reason=str(exc))
+            node.close()
+            return EXIT_RUN_FAILED
     return 0
 
 
