@@ -54,6 +54,10 @@ TASK_ERROR_COLUMNS = ("t", "e1", "e2", "e3", "target_x", "target_y")
 #: Centre-tracking statistics are also given after this time, once the swarm has gathered.
 SETTLED_AFTER_S = 20.0
 _FLUSH_PERIOD_S = 1.0
+#: Also flushed after this many bytes, well below the files' buffers: so the buffers never
+#: write to disk on their own, and every byte on disk belongs to a flush metrics.json counts.
+_FLUSH_BYTES = 256 * 1024
+_BUFFER_BYTES = 1 << 20
 
 
 def _fmt(values) -> str:
@@ -229,6 +233,7 @@ class ResultsWriter:
         self._finished = False
         self._files = {}
         self._t = None
+        self._pending = 0
         created = []
         try:
             self.out_dir.mkdir(parents=True, exist_ok=True)
@@ -238,7 +243,7 @@ class ResultsWriter:
                 f.write(bytes(RESERVE_BYTES))
             (self.out_dir / "scenario.toml").write_text(tomli_w.dumps(scenario_document), encoding="utf-8")
             for name, cols in zip(CSV_FILES, (TRAJECTORY_COLUMNS, OBSTACLE_COLUMNS, TASK_ERROR_COLUMNS)):
-                f = open(self.out_dir / name, "w", encoding="utf-8", buffering=1 << 20)
+                f = open(self.out_dir / name, "w", encoding="utf-8", buffering=_BUFFER_BYTES)
                 self._files[name] = f
                 f.write(",".join(cols) + "\n")
             for f in self._files.values():
@@ -260,21 +265,23 @@ class ResultsWriter:
                saturated_u: np.ndarray, saturated_r: np.ndarray):
         """Append one step: states (n, 6), tau (n, 2), psi_err (n,), obstacles (m, 2), e_h (3,)."""
         self._t = t
+        traj = "".join(f"{t!r},{int(uid)},{_fmt(states[i])},{_fmt(tau[i])},{float(psi_err[i])!r}\n"
+                       for i, uid in enumerate(usv_ids))
+        obs = "".join(f"{t!r},{int(oid)},{_fmt(obstacle_positions[j])},"
+                      f"{float(obstacle_safe_radius_m[j])!r},{float(obstacle_avoid_radius_m[j])!r}\n"
+                      for j, oid in enumerate(obstacle_ids))
+        errors = f"{t!r},{_fmt(e_h)},{_fmt(target)}\n"
         try:
-            traj = self._files["trajectory.csv"]
-            for i, uid in enumerate(usv_ids):
-                traj.write(f"{t!r},{int(uid)},{_fmt(states[i])},{_fmt(tau[i])},{float(psi_err[i])!r}\n")
-            obs = self._files["obstacles.csv"]
-            for j, oid in enumerate(obstacle_ids):
-                obs.write(f"{t!r},{int(oid)},{_fmt(obstacle_positions[j])},"
-                          f"{float(obstacle_safe_radius_m[j])!r},{float(obstacle_avoid_radius_m[j])!r}\n")
-            self._files["task_errors.csv"].write(f"{t!r},{_fmt(e_h)},{_fmt(target)}\n")
+            self._files["trajectory.csv"].write(traj)
+            self._files["obstacles.csv"].write(obs)
+            self._files["task_errors.csv"].write(errors)
         except OSError as exc:
             self._write_failed(exc)
+        self._pending += len(traj) + len(obs) + len(errors)
         self.metrics.add(t, states[:, :2], obstacle_positions, obstacle_safe_radius_m, e_h, target,
                          saturated_u, saturated_r)
         now = time.perf_counter()
-        if now - self._last_flush > _FLUSH_PERIOD_S:
+        if now - self._last_flush > _FLUSH_PERIOD_S or self._pending > _FLUSH_BYTES:
             self.flush()
             self._last_flush = now
 
@@ -306,6 +313,7 @@ class ResultsWriter:
             self._write_failed(exc)
         self._committed = {"file_bytes": {name: f.tell() for name, f in self._files.items()},
                            "metrics": self.metrics.as_dict()}
+        self._pending = 0
 
     def _document(self, complete: bool, reason: str | None) -> dict:
         return {"complete": complete, **({"incomplete_reason": reason} if not complete else {}),
