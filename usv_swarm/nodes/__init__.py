@@ -27,12 +27,17 @@ _PR_SET_PDEATHSIG = 1
 
 
 def add_timing_arguments(parser: argparse.ArgumentParser) -> None:
-    """The start, silence and staleness limits, shared by every node and by ``usv-swarm run``."""
-    parser.add_argument("--start-timeout", type=float, default=10.0, metavar="S",
+    """The start, silence and staleness limits, shared by every node and by ``usv-swarm run``.
+
+    Each must be finite and > 0 (a whole number >= 1 for --stale-periods): argparse refuses others.
+    """
+    from usv_swarm.validation import positive_count, positive_seconds
+
+    parser.add_argument("--start-timeout", type=positive_seconds, default=10.0, metavar="S",
                         help="how long to wait for the other nodes at the start [s] (default 10)")
-    parser.add_argument("--input-timeout", type=float, default=5.0, metavar="S",
+    parser.add_argument("--input-timeout", type=positive_seconds, default=5.0, metavar="S",
                         help="a connected member silent this long ends the run [s] (default 5)")
-    parser.add_argument("--stale-periods", type=int, default=5, metavar="N",
+    parser.add_argument("--stale-periods", type=positive_count, default=5, metavar="N",
                         help="realtime: TAU more than N steps old means zero thrust (default 5)")
 
 

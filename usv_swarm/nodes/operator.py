@@ -24,6 +24,7 @@ import zenoh
 from usv_swarm.nodes.common import (OFF_CRITICAL_PATH_NICENESS, PROGRESS_EVERY, RECORDER_WINDOW, Clock, Node,
                                     RunEnded, await_start)
 from usv_swarm.scenario import Scenario
+from usv_swarm.validation import check_teleop_command
 from usv_swarm.wire import COMMAND_DTYPE, OBSTACLE_DTYPE, MsgType, WireError, decode, encode
 
 #: Lockstep: steps the operator's messages run ahead of the recorder's ``progress``.
@@ -48,10 +49,8 @@ class Teleop:
             if msg.type is not MsgType.COMMAND or len(msg.records) != 1:
                 raise WireError(f"expected one COMMAND record, got {len(msg.records)} {msg.type.name}")
             c = msg.records[0]
-            X_h = np.array([c["x"], c["y"], c["sigma"]], dtype=float)
-            if not np.all(np.isfinite(X_h)) or not X_h[2] > 0:
-                raise WireError(f"X_h must be finite with sigma > 0, got {X_h.tolist()}")
-        except WireError as exc:
+            X_h = np.array(check_teleop_command(float(c["x"]), float(c["y"]), float(c["sigma"])))
+        except (WireError, ValueError) as exc:
             self._node.drop(self._node.keys.teleop, str(exc))
             query.reply_err(json.dumps({"accepted": False, "reason": str(exc)}))
             return
