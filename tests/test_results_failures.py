@@ -15,7 +15,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import PROJECT_ROOT
 from test_cli import run_cli
 from test_distributed_lockstep import write_scenario
 from usv_swarm.results import CSV_FILES, ResultsWriter, close_abandoned, metrics_json

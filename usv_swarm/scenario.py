@@ -482,7 +482,10 @@ def parse_scenario(raw: dict, source: str, base_dir: Path) -> Scenario:
         rd.problem("run.swarm", run.swarm, "must be one Zenoh key chunk, without / * $ ? # or spaces")
     if run.step_s > 0 and run.duration_s > 0:
         ratio = run.duration_s / run.step_s
-        if abs(ratio - round(ratio)) > 1e-6 * max(1.0, ratio):
+        if not math.isfinite(ratio):
+            rd.problem("run.step_s", run.step_s, f"{run.duration_s!r} s / {run.step_s!r} s is not a countable "
+                                                 "number of steps")
+        elif abs(ratio - round(ratio)) > 1e-6 * max(1.0, ratio):
             rd.problem("run.duration_s", run.duration_s, f"must be a whole number of steps of {run.step_s} s")
 
     hulls, hull_names, explicit_map = _hulls_from(rd, raw, base_dir)
