@@ -197,6 +197,7 @@ class FmuPlant(Plant):
         for i, inst in enumerate(self._instances):
             if self._setup_done:
                 self._call(i, "Reset", inst.reset())
+                inst.in_error = False  # a Reset leaves the error state (FMI 2.0, 2.1.3)
             values = dict(self._parameter_values[i])
             values.update(zip(self.interface.initial_state, start[i]))
             if self.interface.tau_v is not None:
