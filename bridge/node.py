@@ -222,6 +222,8 @@ def read_bridge_table(path: Path | str) -> dict:
         raise BridgeConfigError(str(path), [f"cannot read the file: {exc.strerror}"]) from None
     except tomllib.TOMLDecodeError as exc:
         raise BridgeConfigError(str(path), [f"not valid TOML: {exc}"]) from None
+    except UnicodeDecodeError as exc:
+        raise BridgeConfigError(str(path), [f"not UTF-8 text (byte {exc.start}): TOML files are UTF-8"]) from None
     if "bridge" not in document:
         raise BridgeConfigError(str(path), ["bridge: section missing"])
     return document["bridge"]
@@ -232,7 +234,7 @@ def has_mavlink_plants(path: Path | str) -> bool:
     try:
         with open(path, "rb") as f:
             document = tomllib.load(f)
-    except (OSError, tomllib.TOMLDecodeError):
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
         return False  # read_bridge_table says why
     usvs = document.get("usv", [])
     return isinstance(usvs, list) and any(isinstance(u, dict) and u.get("plant") == "mavlink" for u in usvs)

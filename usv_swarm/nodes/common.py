@@ -456,8 +456,8 @@ class Node:
             for name, json_type in _EVENT_FIELDS.get(kind, ()):
                 if not isinstance(doc[name], json_type):
                     raise TypeError(f"{name} = {doc[name]!r}")
-        except (ValueError, KeyError, TypeError, RecursionError) as exc:
-            self.drop(key, f"not a JSON event: {exc!r}")
+        except (ValueError, KeyError, TypeError, OverflowError, RecursionError) as exc:
+            self.drop(key, f"not a JSON event: {type(exc).__name__}: {str(exc)[:200]}")
             return None
         if not isinstance(doc, dict) or doc.get("node", source) != source or doc.get("role", role) != role:
             self.drop(key, f"event whose node or role is not its key's ({role} '{source}')")
