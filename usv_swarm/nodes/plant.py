@@ -97,6 +97,10 @@ def main(conf: zenoh.Config, node_args: dict, plant: Plant, *, stale_periods: in
             # The model cannot step any more: say why, and that this is the last state.
             node.event("abort", reason=f"plant '{node.name}' failed: {exc}")
             states.publish(node.step, StateFlag.ZERO_THRUST | StateFlag.STOPPED)
+            # Links stay open until the recorder, which leaves once it has the abort, is gone:
+            # closing at once can lose the event, and the result would blame a vanished node.
+            if node.plan is not None:
+                node.wait_for_finish_of(node.plan.names("recorder"), node.input_timeout_s)
             node.close()
             raise
         node.finish_run(stats)
