@@ -98,16 +98,18 @@ class Cluster:
 
     def add(self, role: str, name: str, *role_args: str, stdout: int | IO | None = subprocess.DEVNULL,
             listen: str | None = None, connect: Sequence[str] | None = None,
-            prefix: Sequence[str] = ()) -> NodeProcess:
+            prefix: Sequence[str] = (), zenoh_config: str | Path | None = None) -> NodeProcess:
         """Start one node; locally it listens on its own socket and connects to the earlier nodes.
 
         `listen` and `connect` replace those endpoints; `prefix` goes before the command
-        (e.g. ``ip netns exec NS`` to run the node in another network namespace).
+        (e.g. ``ip netns exec NS`` to run the node in another network namespace);
+        `zenoh_config` replaces the cluster's file for this node (each node of the secure
+        set-up has its own certificate, docs/security.md).
         """
         argv = [sys.executable, "-m", "usv_swarm.nodes", "node", role, "--scenario", self.scenario_path,
                 "--name", name, "--mode", self.mode, "--exit-with-parent", str(os.getpid()), *self.options,
                 *role_args]
-        endpoint, links = self._links(name, listen, connect)
+        endpoint, links = self._links(name, listen, connect, zenoh_config)
         return self._spawn(role, name, [*prefix, *argv, *links], endpoint, stdout)
 
     def add_bridge(self, name: str, *role_args: str, stdout: int | IO | None = subprocess.DEVNULL) -> NodeProcess:
@@ -119,12 +121,15 @@ class Cluster:
         endpoint, links = self._links(name, None, None)
         return self._spawn("bridge", name, argv + links, endpoint, stdout)
 
-    def add_router(self, name: str, listen: str, prefix: Sequence[str] = ()) -> NodeProcess:
-        """Start `usv-swarm router` listening on `listen` (nodes then connect to it)."""
-        argv = [sys.executable, "-m", "usv_swarm.nodes", "router", "--listen", listen]
-        return self._spawn("router", name, [*prefix, *argv], listen, subprocess.DEVNULL)
+    def add_router(self, name: str, listen: str | None = None, prefix: Sequence[str] = (),
+                   zenoh_config: str | Path | None = None) -> NodeProcess:
+        """Start `usv-swarm router` listening on `listen` or on its `zenoh_config`'s endpoints."""
+        argv = [sys.executable, "-m", "usv_swarm.nodes", "router", *(["--listen", listen] if listen else []),
+                *(["--zenoh-config", str(zenoh_config)] if zenoh_config else [])]
+        return self._spawn("router", name, [*prefix, *argv], listen or "", subprocess.DEVNULL)
 
-    def _links(self, name: str, listen: str | None, connect: Sequence[str] | None) -> tuple[str, list[str]]:
+    def _links(self, name: str, listen: str | None, connect: Sequence[str] | None,
+               zenoh_config: str | Path | None = None) -> tuple[str, list[str]]:
         """(this node's endpoint, its Zenoh and run-id arguments)."""
         if listen is None and self.local_run is not None:
             listen = self.local_run.endpoint(name)
@@ -135,8 +140,8 @@ class Cluster:
         args += [a for ep in connect or () for a in ("--connect", ep)]
         if self.swarm:
             args += ["--swarm", self.swarm]
-        if self.zenoh_config:
-            args += ["--zenoh-config", self.zenoh_config]
+        if zenoh_config or self.zenoh_config:
+            args += ["--zenoh-config", str(zenoh_config or self.zenoh_config)]
         return listen or "", args
 
     def publish(self):

@@ -1,8 +1,8 @@
-"""The distributed co-simulation's nodes and their commands: `node`, `teleop` and `router`.
+"""The distributed co-simulation's nodes and their commands: `node`, `teleop`, `router` and `certs`.
 
 Each node is one OS process with its own Zenoh session: ``usv-swarm node
 plant|controller|operator|recorder --scenario FILE ...``. `register_commands`
-adds the three subcommands to the `usv-swarm` parser. The protocol is described
+adds the four subcommands to the `usv-swarm` parser. The protocol is described
 in docs/protocol.md, multi-host set-ups in docs/deployment.md.
 """
 
@@ -35,7 +35,7 @@ def add_timing_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def register_commands(subparsers):
-    """Add ``node``, ``teleop`` and ``router`` to the `usv-swarm` subcommands.
+    """Add ``node``, ``teleop``, ``router`` and ``certs`` (`usv_swarm.security`) to the `usv-swarm` subcommands.
 
     Returns the subparsers action of ``node``, so that other packages (the MAVLink
     bridge) can add their node roles beside the four of the co-simulation.
@@ -82,6 +82,9 @@ def register_commands(subparsers):
     p = subparsers.add_parser("router", help="run a Zenoh router (for nodes on several hosts)")
     add_zenoh_arguments(p, swarm=False)
     p.set_defaults(func=_cmd_router)
+    from usv_swarm.security import add_certs_command
+
+    add_certs_command(subparsers)
     return roles
 
 
