@@ -218,7 +218,7 @@ def test_secure_run_equals_inprocess_and_refuses_every_stranger(tmp_path):
 
 
 @pytest.mark.slow
-def test_teleop_needs_the_teleop_certificate(tmp_path):
+def test_teleop_needs_the_teleop_certificate_and_nodes_check_the_routers_name(tmp_path):
     scenario = load_scenario(write_scenario(tmp_path, 1.0))
     swarm = scenario.run.swarm
     pki, port = _make_pki(tmp_path / "pki", swarm)
@@ -226,6 +226,14 @@ def test_teleop_needs_the_teleop_certificate(tmp_path):
                  options=["--start-timeout", "60"]) as cluster:
         cluster.add_router("router", zenoh_config=pki / "router" / "zenoh.json5")
         assert wait_for(lambda: _router_up(port), 60), "the router did not listen"
+        # The router's certificate names 127.0.0.1 only: a node dialling it as localhost refuses it.
+        dial = ("import json, sys, zenoh\nzenoh.init_log_from_env_or('warn')\n"
+                "conf = zenoh.Config.from_file(sys.argv[1])\n"
+                "conf.insert_json5('connect/endpoints', json.dumps([sys.argv[2]]))\nzenoh.open(conf)\n")
+        by_name = subprocess.run([sys.executable, "-c", dial, str(pki / "teleop" / "zenoh.json5"),
+                                  f"tls/localhost:{port}"], capture_output=True, text=True, timeout=60,
+                                 env={**ENV, "RUST_LOG": "warn"})
+        assert by_name.returncode != 0 and 'certificate not valid for name "localhost"' in by_name.stdout + by_name.stderr
         cluster.add("operator", "operator", zenoh_config=pki / "operator" / "zenoh.json5")
         teleop = ["teleop", "--swarm", swarm, "--run-id", cluster.run_id, "--center", "90", "310", "--sigma", "60",
                   "--timeout", "20"]
