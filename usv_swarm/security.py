@@ -48,8 +48,6 @@ DEFAULT_DAYS = 365
 #: The nodes a run needs besides its plant nodes, and teleop (a person steering the run).
 DEFAULT_NODES = ("controller/controller", "operator/operator", "recorder/recorder", "teleop/teleop",
                  "plant/plant-1")
-
-
 #: Roles a certificate can carry. A MAVLink bridge serving `plant = "mavlink"` USVs is a plant node.
 ROLES = ("controller", "plant", "operator", "recorder", "bridge", "teleop")
 
@@ -70,26 +68,27 @@ def _node_rules(role: str, name: str, root: str) -> tuple[dict[str, list[str]], 
     alive_all, events_all = f"{root}/alive/**", f"{root}/event/**"
     own = {"put": [f"{root}/event/{role}/{name}"], "liveliness_token": [f"{root}/alive/{role}/{name}"]}
     watch = {"declare_liveliness_subscriber": [alive_all], "liveliness_query": [alive_all]}
+    tokens = {"liveliness_token": [alive_all]}  # what `watch` is answered with
     inputs: list[str]
     if role == "controller":
         inputs = [f"{root}/state/*", f"{root}/command", f"{root}/obstacles", events_all]
         ingress = {**own, **watch, "query": [f"{root}/hull/*"]}
         ingress["put"] = ingress["put"] + [f"{root}/tau"]
-        egress = {"reply": [f"{root}/hull/*"]}
+        egress = {**tokens, "reply": [f"{root}/hull/*"]}
     elif role == "plant":
         inputs = [f"{root}/tau", events_all]
         ingress = {**own, **watch, "declare_queryable": [f"{root}/hull/{name}"], "reply": [f"{root}/hull/{name}"]}
         ingress["put"] = ingress["put"] + [f"{root}/state/{name}"]
-        egress = {"query": [f"{root}/hull/{name}"]}
+        egress = {**tokens, "query": [f"{root}/hull/{name}"]}
     elif role == "operator":
         inputs = [events_all]
         ingress = {**own, **watch, "declare_queryable": [f"{root}/teleop"], "reply": [f"{root}/teleop"]}
         ingress["put"] = ingress["put"] + [f"{root}/command", f"{root}/obstacles"]
-        egress = {"query": [f"{root}/teleop"]}
+        egress = {**tokens, "query": [f"{root}/teleop"]}
     elif role == "recorder":
         inputs = [f"{root}/state/*", f"{root}/tau", f"{root}/command", f"{root}/obstacles", events_all]
         ingress = {**own, **watch}
-        egress = {}
+        egress = dict(tokens)
     elif role == "bridge":  # the MAVLink bridge beside a run: it only follows TAU and STATE
         inputs = [f"{root}/tau", f"{root}/state/*"]
         ingress = dict(own)
@@ -105,8 +104,6 @@ def _node_rules(role: str, name: str, root: str) -> tuple[dict[str, list[str]], 
     if inputs:
         ingress["declare_subscriber"] = inputs
         egress["put"] = inputs
-    if "declare_liveliness_subscriber" in ingress and role != "teleop":
-        egress["liveliness_token"] = [alive_all]
     egress["declare_subscriber"] = egress["declare_queryable"] = [f"{root}/**"]
     return ingress, egress
 
