@@ -32,7 +32,8 @@ from bridge.params import HullParams
 from bridge.stream import Bridge, Phase
 from plants import HULL_PARAMETER_ROLES
 from usv_swarm.nodes.common import Clock as TickClock
-from usv_swarm.nodes.common import Node, RunEnded, Terminated, await_start
+from usv_swarm.nodes.common import Node, RunEnded, Terminated
+from usv_swarm.nodes.handshake import await_start
 from usv_swarm.scenario import Scenario
 from usv_swarm.wire import STATE_DTYPE, Keys, MsgType, StateFlag, encode
 

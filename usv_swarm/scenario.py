@@ -23,6 +23,7 @@ from controller import ControllerParams, ControllerParamsError
 from plants import (HULL_PARAMETER_ROLES, INITIAL_STATE_ROLES, STATE_ROLES, HullInterface, USV3DOF_INTERFACE,
                     check_hull_fmu)
 from plants.hull import ANGLE_UNITS, FRAMES, SCALED_ROLES
+from usv_swarm.wire import check_key_chunk
 
 if TYPE_CHECKING:
     from bridge.config import BridgeConfig
@@ -478,8 +479,10 @@ def parse_scenario(raw: dict, source: str, base_dir: Path) -> Scenario:
         rd.problem("run.snapshot_times_s", snapshots, "expected an array of times within [0, duration_s]")
         snapshots = []
     run = dataclasses.replace(run, snapshot_times_s=tuple(float(v) for v in snapshots))
-    if any(ch in run.swarm for ch in "/*$?# "):
-        rd.problem("run.swarm", run.swarm, "must be one Zenoh key chunk, without / * $ ? # or spaces")
+    try:
+        check_key_chunk("swarm name", run.swarm)
+    except ValueError:
+        rd.problem("run.swarm", run.swarm, "must be 1-64 ASCII letters, digits, '-' or '_' (a Zenoh key chunk)")
     if run.step_s > 0 and run.duration_s > 0:
         ratio = run.duration_s / run.step_s
         if not math.isfinite(ratio):

@@ -23,7 +23,8 @@ import zenoh
 from plants import HULL_PARAMETER_ROLES
 from usv_swarm.loop import SwarmController
 from usv_swarm.nodes.common import (OPERATOR_LEAD, RECORDER_WINDOW, Clock, InputTimeout, Node, RunEnded, RunPlan,
-                                    Stats, StartRefused, coordinate_start, float_view)
+                                    Stats, StartRefused, float_view)
+from usv_swarm.nodes.handshake import coordinate_start
 from usv_swarm.wire import TAU_DTYPE, Message, MsgType, TauFlag, encode
 
 

@@ -21,7 +21,8 @@ import time
 import numpy as np
 import zenoh
 
-from usv_swarm.nodes.common import OFF_CRITICAL_PATH_NICENESS, OPERATOR_LEAD, Clock, Node, RunEnded, await_start
+from usv_swarm.nodes.common import OFF_CRITICAL_PATH_NICENESS, OPERATOR_LEAD, Clock, Node, RunEnded
+from usv_swarm.nodes.handshake import await_start
 from usv_swarm.scenario import Scenario
 from usv_swarm.validation import check_teleop_command
 from usv_swarm.wire import COMMAND_DTYPE, OBSTACLE_DTYPE, MsgType, WireError, decode, encode

@@ -19,8 +19,8 @@ import numpy as np
 import zenoh
 
 from plants import Plant, PlantError
-from usv_swarm.nodes.common import (Clock, InputTimeout, Node, RunAborted, RunEnded, Stats, Terminated,
-                                    await_start, float_view)
+from usv_swarm.nodes.common import Clock, InputTimeout, Node, RunAborted, RunEnded, Stats, Terminated, float_view
+from usv_swarm.nodes.handshake import await_start
 from usv_swarm.wire import STATE_DTYPE, MsgType, StateFlag, TauFlag, encode
 
 

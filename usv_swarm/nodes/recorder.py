@@ -24,7 +24,8 @@ import zenoh
 from controller import swarm_task_state, task_error
 from usv_swarm.nodes import EXIT_RUN_FAILED
 from usv_swarm.nodes.common import (OFF_CRITICAL_PATH_NICENESS, OPERATOR_LEAD, PROGRESS_EVERY, Clock, InputTimeout,
-                                    Node, PeerLost, RunAborted, RunEnded, Stats, Terminated, await_start, float_view)
+                                    Node, PeerLost, RunAborted, RunEnded, Stats, Terminated, float_view)
+from usv_swarm.nodes.handshake import await_start
 from usv_swarm.nodes.controller import command_arrays, expected_inputs, obstacle_arrays
 from usv_swarm.results import ResultsWriteError, ResultsWriter
 from usv_swarm.scenario import scenario_to_dict
