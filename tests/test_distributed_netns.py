@@ -53,12 +53,17 @@ def test_nodes_on_two_hosts_through_a_router_equal_inprocess(tmp_path, two_hosts
     scenario = load_scenario(write_scenario(tmp_path, 2.0))
     out = tmp_path / "out"
     router = [f"tcp/{HOST_A}:7447"]
-    with Cluster(scenario.source, "lockstep", out / "logs") as cluster:
+    # Clients of the router, as in the secure recipe (docs/security.md): every message goes
+    # through it. Peers that also listen and link to each other by gossip failed to find a data
+    # path in about one start in two here.
+    client = tmp_path / "client.json5"
+    client.write_text('{ mode: "client", scouting: { multicast: { enabled: false } } }')
+    with Cluster(scenario.source, "lockstep", out / "logs", local=False) as cluster:
         cluster.add_router("router", router[0], prefix=on_a)
         for role, extra in (("controller", ()), ("operator", ()), ("recorder", ("--out", str(out)))):
-            cluster.add(role, role, *extra, listen=f"tcp/{HOST_A}:0", connect=router, prefix=on_a)
+            cluster.add(role, role, *extra, connect=router, prefix=on_a, zenoh_config=client)
         for name, usvs in (("plant-1", "1,2"), ("plant-3", "3,4")):
-            cluster.add("plant", name, "--usv", usvs, listen=f"tcp/{HOST_B}:0", connect=router, prefix=on_b)
+            cluster.add("plant", name, "--usv", usvs, connect=router, prefix=on_b, zenoh_config=client)
         nodes = [n for n in cluster.nodes if n.role != "router"]
         for n in nodes:
             n.proc.wait(60)
