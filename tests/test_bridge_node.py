@@ -2,6 +2,7 @@
 
 import argparse
 import json
+from contextlib import contextmanager
 import socket
 import threading
 import time
@@ -42,6 +43,31 @@ def tau_payload(step, usv, tau_u, tau_r):
     return encode(MsgType.TAU, records, epoch_ns=123, step=step, t_s=0.1 * step, wall_ns=time.time_ns())
 
 
+@contextmanager
+def bridge_node(port: int, config, out_dir):
+    """The bridge node's `main` on a thread of its own, connected to the test's session on `port`.
+
+    Yields the list its failures go to; at exit the node is stopped and must have ended cleanly.
+    """
+    stop, failures = threading.Event(), []
+
+    def run_bridge():
+        try:
+            main(zenoh_config(connect=[f"tcp/127.0.0.1:{port}"], listen=[], config_file=None), SWARM, config,
+                 out_dir, stop=stop)
+        except Exception as exc:  # reported by the test thread
+            failures.append(exc)
+
+    bridge = threading.Thread(target=run_bridge)
+    bridge.start()
+    try:
+        yield failures
+    finally:
+        stop.set()
+        bridge.join(20.0)
+    assert not bridge.is_alive() and failures == []
+
+
 def test_node_streams_mapped_tau_publishes_telemetry_and_holds_when_tau_stops(tmp_path):
     port = free_tcp_port()
     boat = VesselState(x=5.0, y=-2.0, psi=0.3, u=1.5, v=0.1, r=0.02)
@@ -56,18 +82,7 @@ def test_node_streams_mapped_tau_publishes_telemetry_and_holds_when_tau_stops(tm
             "confirm_timeout_s": 1.0, "autopilot": {"wp_speed_m_s": 4.0},
             "links": [{"usv": 7, "url": autopilot.url, "target_system": 1, "telemetry": True}],
         }, "test.toml")
-        stop, failures = threading.Event(), []
-
-        def run_bridge():
-            try:
-                main(zenoh_config(connect=[f"tcp/127.0.0.1:{port}"], listen=[], config_file=None), SWARM, config,
-                     tmp_path, stop=stop)
-            except Exception as exc:  # reported by the test thread
-                failures.append(exc)
-
-        bridge = threading.Thread(target=run_bridge)
-        bridge.start()
-        try:
+        with bridge_node(port, config, tmp_path) as failures:
             assert alive.wait(10.0), f"bridge never became alive: {failures}"
             assert autopilot.mode == RoverMode.GUIDED  # set and confirmed before the token
             # tau through the hull at the boat's own telemetry state (coupling terms of Eq. 1):
@@ -103,10 +118,6 @@ def test_node_streams_mapped_tau_publishes_telemetry_and_holds_when_tau_stops(tm
                                        [5.0, -2.0, 0.3, 1.5, 0.1, 0.02], rtol=1e-6)
             wait_until(lambda: {"event": "hold", "usv": 7, "result": "confirmed"} in events, 5.0,
                        "the HOLD confirmed event")
-        finally:
-            stop.set()
-            bridge.join(20.0)
-        assert not bridge.is_alive() and failures == []
         assert {"event": "streaming", "usv": 7} in events
     assert autopilot.bad_frames == 0  # the peer decoded every frame the bridge sent
     requests = [r.msg for r in autopilot.messages("COMMAND_LONG")]
@@ -172,28 +183,13 @@ def test_node_sends_the_zero_setpoint_for_a_nan_tau(tmp_path, profile):
             "profile": profile, "staleness_timeout_s": 5.0, "autopilot": {"thruster_spacing_m": 4.0,
                                                                           "thruster_max_force_n": 5e4},
             "links": [{"usv": 7, "url": autopilot.url, "target_system": 1}]}, "test.toml")
-        stop, failures = threading.Event(), []
-
-        def run_bridge():
-            try:
-                main(zenoh_config(connect=[f"tcp/127.0.0.1:{port}"], listen=[], config_file=None), SWARM, config,
-                     tmp_path, stop=stop)
-            except Exception as exc:  # reported by the test thread
-                failures.append(exc)
-
-        bridge = threading.Thread(target=run_bridge)
-        bridge.start()
-        try:
+        with bridge_node(port, config, tmp_path) as failures:
             assert alive.wait(10.0), f"bridge never became alive: {failures}"
             deadline = time.monotonic() + 10.0
             while not any(e["event"] == "setpoint_refused" for e in events) and time.monotonic() < deadline:
                 session.put(KEYS.tau, tau_payload(0, 7, float("nan"), 4.01e6))
                 time.sleep(0.05)
             wait_until(lambda: len(autopilot.messages(message_type)) >= 3, 5.0, "setpoints")
-        finally:
-            stop.set()
-            bridge.join(20.0)
-        assert not bridge.is_alive() and failures == []
     refused = [e for e in events if e["event"] == "setpoint_refused"]
     assert refused and refused[0]["usv"] == 7 and "not finite" in refused[0]["reason"]
     sent = [r.msg for r in autopilot.messages(message_type)]

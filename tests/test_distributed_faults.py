@@ -75,6 +75,12 @@ class Observer:
         self.session.close()
 
 
+def run_teleop(*args: str) -> subprocess.CompletedProcess:
+    """``usv-swarm teleop ARGS`` as a person runs it, in a process of its own."""
+    return subprocess.run([sys.executable, "-m", "usv_swarm.nodes", "teleop", *args], capture_output=True,
+                          text=True, timeout=60, cwd=PROJECT, env={**os.environ, "PYTHONPATH": str(PROJECT)})
+
+
 def test_realtime_run_keeps_invariants_and_records_jitter(tmp_path):
     scenario = load_scenario(write_scenario(tmp_path, 2.0))
     metrics = run_distributed(scenario, tmp_path / "rt", "realtime", argparse.Namespace(plant_nodes=2, quiet=True))
@@ -208,11 +214,7 @@ def test_teleop_takes_over_the_target_mid_run(tmp_path):
         recorder = start_run(cluster, scenario, out, progress=False)
         with Observer(cluster, scenario.run.swarm) as watch:
             watch.wait_progress(100)
-            teleop = subprocess.run(
-                [sys.executable, "-m", "usv_swarm.nodes", "teleop", "--run-id", cluster.run_id,
-                 "--center", "90", "310", "--sigma", "60"],
-                capture_output=True, text=True, timeout=30, cwd=PROJECT,
-                env={**os.environ, "PYTHONPATH": str(PROJECT)})
+            teleop = run_teleop("--run-id", cluster.run_id, "--center", "90", "310", "--sigma", "60")
             assert teleop.returncode == 0, teleop.stderr
             assert "takes X_h = [90.0, 310.0, 60.0] from step" in teleop.stdout
             applied = watch.wait_event(lambda d: d["event"] == "teleop", 5)

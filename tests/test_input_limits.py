@@ -2,15 +2,11 @@
 timeouts and stale periods at argument parsing, absurd teleop commands at the operator node."""
 
 import json
-import os
-import subprocess
-import sys
 
 import pytest
 
-from conftest import PROJECT_ROOT
 from test_cli import run_cli
-from test_distributed_faults import Observer
+from test_distributed_faults import Observer, run_teleop
 from test_distributed_lockstep import write_scenario
 from usv_swarm.distributed import Cluster, start_run, supervise
 from usv_swarm.scenario import load_scenario
@@ -51,11 +47,7 @@ def test_the_operator_refuses_an_absurd_teleop_command_and_the_run_goes_on(tmp_p
         recorder = start_run(cluster, scenario, out, progress=False)
         with Observer(cluster, scenario.run.swarm) as watch:
             watch.wait_progress(100)
-            teleop = subprocess.run(
-                [sys.executable, "-m", "usv_swarm.nodes", "teleop", "--run-id", cluster.run_id,
-                 "--center", "1e308", "0", "--sigma", "60"],
-                capture_output=True, text=True, timeout=30, cwd=PROJECT_ROOT,
-                env={**os.environ, "PYTHONPATH": str(PROJECT_ROOT)})
+            teleop = run_teleop("--run-id", cluster.run_id, "--center", "1e308", "0", "--sigma", "60")
             failed = supervise(cluster, recorder, scenario.run.n_steps, progress=False)
     assert teleop.returncode == 3
     assert "refused" in teleop.stderr and "x = 1e+308 m: must be finite and within +-1e+06 m" in teleop.stderr

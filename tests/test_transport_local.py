@@ -7,19 +7,15 @@ member, which is what the step windows and the sender checks guard against.
 
 import argparse
 import json
-import os
 import signal
-import subprocess
-import sys
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 import zenoh
 
-from test_distributed_faults import Observer
+from test_distributed_faults import Observer, run_teleop
 from test_distributed_lockstep import assert_same_results, write_scenario
 from usv_swarm.distributed import Cluster, run_distributed, start_run, supervise
 from usv_swarm.inprocess import run_inprocess
@@ -29,7 +25,6 @@ from usv_swarm.wire import STATE_DTYPE, TAU_DTYPE, MsgType, encode
 from usv_swarm.zenoh_config import make_config
 
 pytestmark = [pytest.mark.timeout(180), pytest.mark.slow]
-PROJECT = Path(__file__).resolve().parent.parent
 FAR_STEP = 10 ** 12
 
 
@@ -70,6 +65,17 @@ def test_run_folder_is_private_and_removed(tmp_path):
     assert not run.dir.exists()
     with pytest.raises(LocalRunError, match=f"no live run on this host for run id '{run.run_id}'"):
         find_run(run.run_id)
+
+
+def test_teleop_says_when_the_run_has_no_operator(tmp_path):
+    run = LocalRun("s1", "x.toml", tmp_path)
+    try:
+        run.publish({"controller": run.endpoint("controller")})
+        proc = run_teleop("--run-id", run.run_id, "--center", "90", "310", "--sigma", "60")
+    finally:
+        run.close()
+    assert proc.returncode == 3 and f"run {run.run_id} of swarm 's1'" in proc.stderr
+    assert "has no operator node" in proc.stderr and "Traceback" not in proc.stderr
 
 
 def test_a_stranger_can_neither_join_nor_steer_nor_listen(tmp_path):
@@ -130,11 +136,6 @@ def test_two_runs_of_one_scenario_at_once_never_mix(tmp_path):
         assert_same_results(tmp_path / "inprocess", tmp_path / name)
 
 
-def _teleop(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "usv_swarm.nodes", "teleop", *args], capture_output=True,
-                          text=True, timeout=60, cwd=PROJECT, env={**os.environ, "PYTHONPATH": str(PROJECT)})
-
-
 def test_teleop_steers_the_run_it_names_and_refuses_to_guess(tmp_path):
     scenario = load_scenario(write_scenario(tmp_path, 6.0, obstacles=False))
     outs = [tmp_path / "a", tmp_path / "b"]
@@ -143,10 +144,10 @@ def test_teleop_steers_the_run_it_names_and_refuses_to_guess(tmp_path):
         recorders = [start_run(c, scenario, out, progress=False) for c, out in ((a, outs[0]), (b, outs[1]))]
         with Observer(a, scenario.run.swarm) as watch_a:
             watch_a.wait_progress(100)
-            guess = _teleop("--swarm", scenario.run.swarm, "--center", "90", "310", "--sigma", "60")
+            guess = run_teleop("--swarm", scenario.run.swarm, "--center", "90", "310", "--sigma", "60")
             assert guess.returncode == 3
             assert "2 live runs match" in guess.stderr and a.run_id in guess.stderr and b.run_id in guess.stderr
-            named = _teleop("--run-id", a.run_id, "--center", "90", "310", "--sigma", "60")
+            named = run_teleop("--run-id", a.run_id, "--center", "90", "310", "--sigma", "60")
             assert named.returncode == 0, named.stderr
             assert f"run {a.run_id}: operator 'operator' takes X_h = [90.0, 310.0, 60.0]" in named.stdout
             watch_a.wait_event(lambda d: d["event"] == "teleop", 5)
@@ -154,7 +155,7 @@ def test_teleop_steers_the_run_it_names_and_refuses_to_guess(tmp_path):
     assert failed == [[], []]
     targets = [np.genfromtxt(out / "task_errors.csv", delimiter=",", names=True)["target_x"] for out in outs]
     assert np.any(targets[0] == 90.0) and not np.any(targets[1] == 90.0)
-    gone = _teleop("--run-id", a.run_id, "--center", "90", "310", "--sigma", "60")
+    gone = run_teleop("--run-id", a.run_id, "--center", "90", "310", "--sigma", "60")
     assert gone.returncode == 3 and f"no live run on this host for run id '{a.run_id}'" in gone.stderr
 
 

@@ -151,7 +151,7 @@ class Cluster:
         (1 s and more), by when a short lockstep run may be over.
         """
         deadline = time.monotonic() + timeout_s
-        sockets = [Path(n.endpoint.split("/", 1)[1]) for n in self.nodes if n.endpoint.startswith("unixsock-stream/")]
+        sockets = [self.local_run.socket(n.name) for n in self.nodes if n.role != "router"] if self.local_run else []
         while not all(path.exists() for path in sockets):
             if time.monotonic() > deadline:
                 return False

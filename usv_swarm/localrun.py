@@ -90,9 +90,13 @@ class LocalRun:
         self._info = {"run_id": self.run_id, "swarm": swarm, "scenario": str(scenario),
                       "out": str(Path(out_dir).resolve()), "pid": os.getpid(), "endpoints": {}}
 
+    def socket(self, node: str) -> Path:
+        """The Unix socket node `node` listens on."""
+        return self.dir / f"{node}.sock"
+
     def endpoint(self, node: str) -> str:
-        """The Unix-socket endpoint node `node` listens on."""
-        return f"unixsock-stream/{self.dir / (node + '.sock')}"
+        """The Zenoh endpoint of `socket`."""
+        return f"unixsock-stream/{self.socket(node)}"
 
     def publish(self, endpoints: dict[str, str]):
         """Write run.json with the nodes' endpoints: from now on teleop can find this run."""

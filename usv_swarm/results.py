@@ -248,8 +248,7 @@ class ResultsWriter:
                 f.write(",".join(cols) + "\n")
             for f in self._files.values():
                 f.flush()
-            self._committed = {"file_bytes": {name: f.tell() for name, f in self._files.items()},
-                               "metrics": self.metrics.as_dict()}
+            self._committed = self._snapshot()
             created.append(self.out_dir / "metrics.json")
             write_metrics(self.out_dir, self._document(False, "running"))
         except OSError as exc:
@@ -311,9 +310,12 @@ class ResultsWriter:
                 f.flush()
         except OSError as exc:
             self._write_failed(exc)
-        self._committed = {"file_bytes": {name: f.tell() for name, f in self._files.items()},
-                           "metrics": self.metrics.as_dict()}
+        self._committed = self._snapshot()
         self._pending = 0
+
+    def _snapshot(self) -> dict:
+        """The flushed files' sizes and the metrics of the steps in them."""
+        return {"file_bytes": {name: f.tell() for name, f in self._files.items()}, "metrics": self.metrics.as_dict()}
 
     def _document(self, complete: bool, reason: str | None) -> dict:
         return {"complete": complete, **({"incomplete_reason": reason} if not complete else {}),

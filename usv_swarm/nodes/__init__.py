@@ -232,9 +232,12 @@ def _cmd_teleop(args) -> int:
         except LocalRunError as exc:
             print(f"usv-swarm teleop: {exc}", file=sys.stderr)
             return EXIT_RUN_FAILED
-        operators = [ep for name, ep in run.endpoints.items() if name == "operator"] or list(run.endpoints.values())
+        if "operator" not in run.endpoints:
+            print(f"usv-swarm teleop: {run.describe()} has no operator node", file=sys.stderr)
+            return EXIT_RUN_FAILED
+        # A client of the operator itself: peers do not route queries for each other.
         keys = Keys(run.swarm, run.run_id)
-        conf = make_config(connect=operators, mode="client", auth=auth)
+        conf = make_config(connect=[run.endpoints["operator"]], mode="client", auth=auth)
         where = run.describe()
     record = np.zeros(1, dtype=COMMAND_DTYPE)
     record["x"], record["y"], record["sigma"] = args.center[0], args.center[1], args.sigma

@@ -396,16 +396,23 @@ class Node:
             if item is not None:
                 return item
 
-    def drain(self) -> list[Item]:
-        """Items already in the inbox, without waiting and without raising for lost peers."""
-        items, self.watching = [], False
+    def drain(self) -> tuple[list[Item], RunAborted | None]:
+        """Items already in the inbox, without waiting and without raising for lost peers or aborts.
+
+        Also returns the first ``abort`` met: when one node fails, the others can vanish before
+        its abort arrives (events and liveliness travel separately), and the abort names the cause.
+        """
+        items, aborted, self.watching = [], None, False
         while True:
             try:
                 item = self.next(0.0)
+            except RunAborted as exc:
+                aborted = aborted or exc
+                continue
             except RunEnded:
                 continue
             if item is None:
-                return items
+                return items, aborted
             items.append(item)
 
     def _on_alive(self, key: str, is_put: bool):
@@ -443,7 +450,7 @@ class Node:
         except (ValueError, KeyError, TypeError, OverflowError, RecursionError) as exc:
             self.drop(key, f"not a JSON event: {type(exc).__name__}: {str(exc)[:200]}")
             return None
-        if not isinstance(doc, dict) or doc.get("node", source) != source or doc.get("role", role) != role:
+        if doc.get("node", source) != source or doc.get("role", role) != role:
             self.drop(key, f"event whose node or role is not its key's ({role} '{source}')")
             return None
         if source == self.name and role == self.role:

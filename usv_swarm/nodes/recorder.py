@@ -38,11 +38,15 @@ _LAST_CALL_S = 0.5
 class StepAssembler:
     """Collects the pieces of each step and hands out complete steps in order."""
 
+    #: Lockstep: how far past the next step to write a message may be: the operator's lead on
+    #: the recorder's ``progress``, which lags the writes by up to one progress interval.
+    LOCKSTEP_AHEAD = OPERATOR_LEAD + PROGRESS_EVERY
+
     def __init__(self, usv_ids, plants: dict[str, list[int]], n_steps: int, strict: bool, grace: int,
-                 horizon=None):
+                 clock: Clock | None = None):
         self.usv_ids = tuple(usv_ids)
-        #: () -> the last step a message may be for now, or None for no limit.
-        self.horizon = horizon
+        #: Realtime: the run's clock, which bounds the steps a message may be for.
+        self.clock = clock
         row_of = {int(u): i for i, u in enumerate(usv_ids)}
         self.rows = {p: np.array([row_of[u] for u in ids]) for p, ids in plants.items()}
         self.ids = {p: np.array(ids, dtype=np.uint32) for p, ids in plants.items()}
@@ -64,13 +68,13 @@ class StepAssembler:
     def add(self, kind: str, source: str, msg: Message) -> str | None:
         """Store one message; return why it is refused, or None.
 
-        A message for a step after `horizon()` (the furthest any producer can be ahead) is
+        A message for a step after `latest_step()` (the furthest any producer can be ahead) is
         refused, so the messages held stay bounded whatever their headers say.
         """
         if msg.step < self.next_step:
             return f"{kind} for step {msg.step}, already recorded"
-        latest_step = self.horizon() if self.horizon is not None else None
-        if latest_step is not None and msg.step > latest_step:
+        latest_step = self.latest_step()
+        if msg.step > latest_step:
             return f"{kind} for step {msg.step}, beyond step {latest_step} (no producer can be there yet)"
         if kind == "state":
             if source not in self.ids or not np.array_equal(msg.records["usv"], self.ids[source]):
@@ -89,6 +93,10 @@ class StepAssembler:
         else:
             getattr(self, kind)[msg.step] = msg
         return None
+
+    def latest_step(self) -> int:
+        """The last step a message may be for now (lockstep: by the window; realtime: by the clock)."""
+        return self.clock.latest_acceptable_step() if self.clock else self.next_step + self.LOCKSTEP_AHEAD
 
     def ready(self):
         """Yield (k, states, tau msg, command msg, obstacles msg, state arrival time) of writable steps."""
@@ -177,16 +185,14 @@ def main(conf: zenoh.Config, node_args: dict, out_dir: str | Path, *, stale_peri
             node.close()
             raise
         strict = plan.mode == "lockstep"
-        clock = None if strict else Clock(plan.t0_wall_ns, plan.step_s)
-        assembler = StepAssembler(
-            scenario.usv_ids, plan.plants, plan.n_steps, strict=strict, grace=stale_periods,
-            horizon=clock.latest_acceptable_step if clock else lambda: assembler.next_step + OPERATOR_LEAD + PROGRESS_EVERY)
+        assembler = StepAssembler(scenario.usv_ids, plan.plants, plan.n_steps, strict=strict, grace=stale_periods,
+                                  clock=None if strict else Clock(plan.t0_wall_ns, plan.step_s))
         try:
             with ResultsWriter(out_dir, scenario_to_dict(scenario), scenario.controller.usv_safe_radius_m) as writer:
                 try:
                     extra = _run(node, assembler, writer, progress_lines)
                 except RunEnded as exc:
-                    items, aborted = _drain(node)
+                    items, aborted = node.drain()
                     for item in items:
                         if item.msg is not None:
                             assembler.add(item.kind, item.source, item.msg)
@@ -216,29 +222,13 @@ def main(conf: zenoh.Config, node_args: dict, out_dir: str | Path, *, stale_peri
 _LOSS_GATHER_S = 0.5
 
 
-def _drain(node: Node) -> tuple[list, RunAborted | None]:
-    """`Node.drain`, but keeping the first ``abort`` event met instead of dropping it."""
-    items, aborted, node.watching = [], None, False
-    while True:
-        try:
-            item = node.next(0.0)
-        except RunAborted as exc:
-            aborted = aborted or exc
-            continue
-        except RunEnded:
-            continue
-        if item is None:
-            return items, aborted
-        items.append(item)
-
-
 def _all_lost_members(node: Node, plan, first: PeerLost, aborted: RunAborted | None) -> str:
     """Why the run ended, when `first` vanished: a member's ``abort`` met meanwhile, else every member
     gone shortly after `first`. When one node fails or dies, those that stop because of it can vanish
     from the recorder's view before its abort event or its own disappearance arrives (events and
     liveliness travel separately), and the record must name the node that failed."""
     time.sleep(_LOSS_GATHER_S)
-    aborted = aborted or _drain(node)[1]
+    aborted = aborted or node.drain()[1]
     # An abort that only relays `first`'s loss ("... ended the run: <first> vanished") is no cause.
     if aborted is not None and first.reason.split(" (", 1)[0] not in aborted.reason:
         return aborted.reason
