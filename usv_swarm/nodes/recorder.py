@@ -192,6 +192,10 @@ def main(conf: zenoh.Config, node_args: dict, out_dir: str | Path, *, stale_peri
                 try:
                     extra = _run(node, assembler, writer, progress_lines)
                 except RunEnded as exc:
+                    if not isinstance(exc, Terminated):
+                        # The cause, the other nodes' departures and the data sent just before travel
+                        # separately from the event that ended the run: gather them before closing.
+                        time.sleep(_END_GATHER_S)
                     items, aborted = node.drain()
                     for item in items:
                         if item.msg is not None:
@@ -218,8 +222,8 @@ def main(conf: zenoh.Config, node_args: dict, out_dir: str | Path, *, stale_peri
     return 0
 
 
-#: After a member vanishes, how long the recorder waits for others that went with it [s].
-_LOSS_GATHER_S = 0.5
+#: After an abort or a lost member, how long the recorder gathers what was still in flight [s].
+_END_GATHER_S = 0.5
 
 
 def _all_lost_members(node: Node, plan, first: PeerLost, aborted: RunAborted | None) -> str:
@@ -227,8 +231,6 @@ def _all_lost_members(node: Node, plan, first: PeerLost, aborted: RunAborted | N
     gone shortly after `first`. When one node fails or dies, those that stop because of it can vanish
     from the recorder's view before its abort event or its own disappearance arrives (events and
     liveliness travel separately), and the record must name the node that failed."""
-    time.sleep(_LOSS_GATHER_S)
-    aborted = aborted or node.drain()[1]
     # An abort that only relays `first`'s loss ("... ended the run: <first> vanished") is no cause.
     if aborted is not None and first.reason.split(" (", 1)[0] not in aborted.reason:
         return aborted.reason
