@@ -9,7 +9,9 @@ of the same run are byte-identical. For each USV, in one ``DIR/mavlink/usv<N>.tl
   setpoint and a MAV_CMD_DO_SET_MODE HOLD, as at the end of a live run;
 - from the vehicle (the link's target system id): HEARTBEAT at 1 Hz in the profile's
   mode (HOLD after the end), and LOCAL_POSITION_NED + ATTITUDE from the simulated state
-  at the stream rate, so that a log viewer can plot the track.
+  at the stream rate, so that a log viewer can plot the track; with a geo-referenced
+  scenario (`[geo] origin` in the run's scenario.toml, or `origin` given) also
+  GLOBAL_POSITION_INT, so that a ground station's map shows each boat where it was.
 
 Signing is not applied: the export is a record, not something to replay to a vehicle.
 """
@@ -18,6 +20,7 @@ from __future__ import annotations
 
 import logging
 import math
+import tomllib
 from dataclasses import replace
 from pathlib import Path
 
@@ -30,6 +33,7 @@ from bridge.params import PAPER_HULL_13M, RoverMode, VesselState
 from bridge.profiles import Profile, get_profile
 from bridge.telemetry import telemetry_messages, vehicle_heartbeat
 from bridge.tlog import TlogWriter, tlog_path
+from usv_swarm.geo import GeoOrigin
 
 logger = logging.getLogger(__name__)
 
@@ -83,6 +87,19 @@ def read_trajectory(path: Path) -> dict[int, np.ndarray]:
     return rows_by_usv
 
 
+def results_origin(results_dir: Path) -> GeoOrigin | None:
+    """The `[geo] origin` of a results folder's scenario.toml, None without one."""
+    path = results_dir / "scenario.toml"
+    try:
+        with open(path, "rb") as f:
+            origin = tomllib.load(f).get("geo", {}).get("origin")
+    except FileNotFoundError:
+        return None
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise ExportError(f"{path}: cannot read it: {exc}") from None
+    return None if origin is None else GeoOrigin(*origin)
+
+
 def _default_link(usv: int) -> LinkConfig:
     if not 0 <= usv < 255:
         raise ExportError(f"USV {usv} has no default MAVLink system id (usv + 1 must be in 1..255); "
@@ -91,7 +108,7 @@ def _default_link(usv: int) -> LinkConfig:
 
 
 def _export_usv(rows: np.ndarray, link: LinkConfig, profile: Profile, config: BridgeConfig,
-                out: TlogWriter) -> int:
+                out: TlogWriter, origin: GeoOrigin | None) -> int:
     """Write one USV's tlog; return how many setpoints were replaced by the zero setpoint."""
     frames: list[tuple[int, int, bytes]] = []
     bridge = _Frames(link.own_system, link.own_component, frames)
@@ -115,7 +132,7 @@ def _export_usv(rows: np.ndarray, link: LinkConfig, profile: Profile, config: Br
         time_us = round(tick * 1e6 / rate_hz)
         row = rows[max(0, np.searchsorted(times_s, t_s + _TIME_TOLERANCE_S, side="right") - 1)]
         state = VesselState(*(float(value) for value in row[2:8]))
-        for msg in telemetry_messages(state, time_boot_ms=round(t_s * 1000)):
+        for msg in telemetry_messages(state, time_boot_ms=round(t_s * 1000), origin=origin):
             vehicle.add(time_us, msg)
         setpoint, refusal = profile.checked_setpoint(float(row[8]), float(row[9]), state, config.hull,
                                                      link.autopilot, time_boot_ms=round(t_s * 1000), **targets)
@@ -135,15 +152,22 @@ def _export_usv(rows: np.ndarray, link: LinkConfig, profile: Profile, config: Br
     return refused
 
 
-def export_tlogs(results_dir: Path | str, profile: str, config: BridgeConfig | None = None) -> list[Path]:
+def export_tlogs(results_dir: Path | str, profile: str, config: BridgeConfig | None = None,
+                 origin: GeoOrigin | None = None) -> list[Path]:
     """Write ``results_dir/mavlink/usv<N>.tlog`` for every USV of ``results_dir/trajectory.csv``.
 
     `profile` overrides the config's. Without a config each USV n gets the defaults of
     `LinkConfig` (bridge system 255, stream 10 Hz, ArduPilot's default autopilot
-    parameters) with vehicle system id n + 1, and the paper's 13 m hull. Returns the
-    files written; raises `ExportError` (or `UnknownProfileError`) naming what is wrong.
+    parameters) with vehicle system id n + 1, and the paper's 13 m hull. `origin` defaults
+    to the `[geo] origin` of the run's scenario.toml. Returns the files written; raises
+    `ExportError` (or `UnknownProfileError`) naming what is wrong.
     """
     results_dir = Path(results_dir)
+    if origin is None:
+        origin = results_origin(results_dir)
+    if origin is None:
+        logger.info("%s: no [geo] origin in the run's scenario.toml: the tlogs carry no GLOBAL_POSITION_INT",
+                    results_dir)
     chosen = get_profile(profile)
     if config is None:
         config = BridgeConfig(profile=profile, links=(), hull=PAPER_HULL_13M, source="<defaults>")
@@ -165,6 +189,6 @@ def export_tlogs(results_dir: Path | str, profile: str, config: BridgeConfig | N
     for usv, rows, link in plan:
         path = tlog_path(results_dir, usv)
         with TlogWriter(path) as out:
-            _export_usv(rows, link, chosen, config, out)
+            _export_usv(rows, link, chosen, config, out, origin)
         written.append(path)
     return written

@@ -47,6 +47,53 @@ class HilConfigError(ValueError):
     """The scenario cannot run with mavlink plants as asked (mode, missing links)."""
 
 
+class BoatsNotAtStart(HilConfigError):
+    """Some boats are farther from their `[[usv]]` start than `[bridge] start_tolerance_m`."""
+
+
+def start_offsets(bridge: Bridge, scenario: Scenario, usv_ids, timeout_s: float) -> dict[int, float]:
+    """How far [m] each boat of `usv_ids` is from its scenario start, from its first telemetry.
+
+    `HilConfigError` naming the silent boats if some send no telemetry within `timeout_s`.
+    """
+    starts = {u.id: np.array(u.initial_state[:2]) for u in scenario.usvs}
+    offsets: dict[int, float] = {}
+    deadline_s = time.monotonic() + timeout_s
+    while True:
+        for usv in usv_ids:
+            telemetry = bridge.streamers[usv].link.telemetry()
+            if usv not in offsets and telemetry is not None:
+                offsets[usv] = float(np.hypot(telemetry.state.x - starts[usv][0], telemetry.state.y - starts[usv][1]))
+        if len(offsets) == len(usv_ids):
+            return offsets
+        if time.monotonic() > deadline_s:
+            silent = [usv for usv in usv_ids if usv not in offsets]
+            raise HilConfigError(f"USV {silent}: no position telemetry within {timeout_s:g} s of the link's start")
+        time.sleep(_MAX_WAIT_S)
+
+
+def check_start_positions(bridge: Bridge, scenario: Scenario, usv_ids, timeout_s: float) -> None:
+    """Refuse to start (`BoatsNotAtStart`) unless every boat is within `start_tolerance_m` of its start.
+
+    The controller's first command depends on where it believes the boats are; a boat far
+    from its start is a wrong origin, a wrong link or a boat somewhere else. With
+    `[bridge] start_anywhere` the run takes the boats where they are, and says so.
+    """
+    config = bridge.config
+    offsets = start_offsets(bridge, scenario, usv_ids, timeout_s)
+    report = ", ".join(f"USV {usv} {offset:.1f} m" for usv, offset in sorted(offsets.items()))
+    if config.start_anywhere:
+        logger.info("boats taken where they are ([bridge] start_anywhere); from their starts: %s", report)
+        return
+    far = {usv: offset for usv, offset in sorted(offsets.items()) if offset > config.start_tolerance_m}
+    if far:
+        raise BoatsNotAtStart(
+            "; ".join(f"USV {usv} is {offset:.1f} m from its [[usv]] start" for usv, offset in far.items())
+            + f" (more than [bridge] start_tolerance_m = {config.start_tolerance_m:g} m): bring the boats to "
+            "their starts, check [geo] origin and the links, or set [bridge] start_anywhere = true")
+    logger.info("every boat within %g m of its start: %s", config.start_tolerance_m, report)
+
+
 def hil_usv_ids(scenario: Scenario | None, config: BridgeConfig) -> tuple[int, ...]:
     """The USVs this bridge serves as their plant: the scenario's mavlink USVs; `HilConfigError` if unlinked."""
     if scenario is None:
@@ -92,6 +139,7 @@ def run_hil(session: zenoh.Session, keys: Keys, name: str, scenario: Scenario, b
     if mode != "realtime":
         raise HilConfigError(f"mavlink plants need --mode realtime, got {mode!r} "
                              "(lockstep cannot wait on a real boat)")
+    check_start_positions(bridge, scenario, usv_ids, bridge.config.heartbeat_timeout_s)
     node = Node(session, keys=keys, role="plant", name=name, mode=mode, scenario=scenario,
                 log=logging.getLogger(f"bridge.hil.{name}"), start_timeout_s=start_timeout_s,
                 input_timeout_s=input_timeout_s)

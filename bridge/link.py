@@ -32,8 +32,9 @@ from bridge.clock import Clock, PeriodicTimer, wall_clock_us
 from bridge.config import LinkConfig
 from bridge.params import RoverMode, VesselState
 from bridge.signing import SignatureGuard, SigningCounts
-from bridge.telemetry import mode_name, state_from_telemetry
+from bridge.telemetry import mode_name, state_from_global_position, state_from_telemetry
 from bridge.tlog import TlogWriter
+from usv_swarm.geo import GeoOrigin
 
 logger = logging.getLogger(__name__)
 
@@ -111,7 +112,7 @@ class StatusText:
 
 @dataclass(frozen=True)
 class Telemetry:
-    """The vehicle's state from its latest LOCAL_POSITION_NED and ATTITUDE; `received_s` of the older."""
+    """The vehicle's state from its latest position and ATTITUDE; `received_s` of the older."""
 
     state: VesselState
     received_s: float
@@ -149,8 +150,11 @@ class MavlinkLink:
 
     def __init__(self, conn, config: LinkConfig, *, clock: Clock, tlog: TlogWriter | None = None,
                  signing: SignatureGuard | None = None, on_statustext: Callable[[int, StatusText], None] | None = None,
-                 wall_clock: Callable[[], int] = wall_clock_us):
+                 wall_clock: Callable[[], int] = wall_clock_us, origin: GeoOrigin | None = None):
         self.config = config
+        #: The scenario's `[geo] origin`: with it the state is GLOBAL_POSITION_INT projected into the
+        #: scenario's frame; without, LOCAL_POSITION_NED in the autopilot's own EKF frame.
+        self.origin = origin
         self.url = config.url
         self.usv = config.usv
         self._conn = conn
@@ -166,6 +170,7 @@ class MavlinkLink:
         self._acks: queue.Queue[tuple[mavlink2.MAVLink_command_ack_message, int]] = queue.Queue()
         self._command_lock = threading.Lock()
         self._local_position: tuple[mavlink2.MAVLink_local_position_ned_message, float] | None = None
+        self._global_position: tuple[mavlink2.MAVLink_global_position_int_message, float] | None = None
         self._attitude: tuple[mavlink2.MAVLink_attitude_message, float] | None = None
         self.statustexts: list[StatusText] = []
         self.bad_frames = 0
@@ -184,14 +189,14 @@ class MavlinkLink:
     def open(cls, config: LinkConfig, *, clock: Clock, tlog: TlogWriter | None = None,
              signing_key: bytes | None = None, hub: ReceiveHub | None = None,
              on_statustext: Callable[[int, StatusText], None] | None = None,
-             wall_clock: Callable[[], int] = wall_clock_us) -> MavlinkLink:
+             wall_clock: Callable[[], int] = wall_clock_us, origin: GeoOrigin | None = None) -> MavlinkLink:
         """Open `config.url` and start receiving on `hub` (a private one if None).
 
         Raises `LinkOpenError` when the URL cannot be opened.
         """
         link = cls(open_connection(config), config, clock=clock, tlog=tlog,
                    signing=SignatureGuard(signing_key) if signing_key is not None else None,
-                   on_statustext=on_statustext, wall_clock=wall_clock)
+                   on_statustext=on_statustext, wall_clock=wall_clock, origin=origin)
         link.start(hub)
         return link
 
@@ -276,6 +281,8 @@ class MavlinkLink:
                 self._on_statustext(self.usv, status)
         elif msg_type == "LOCAL_POSITION_NED" and from_autopilot:
             self._local_position = (msg, now_s)
+        elif msg_type == "GLOBAL_POSITION_INT" and from_autopilot:
+            self._global_position = (msg, now_s)
         elif msg_type == "ATTITUDE" and from_autopilot:
             self._attitude = (msg, now_s)
 
@@ -290,11 +297,14 @@ class MavlinkLink:
 
     def telemetry(self) -> Telemetry | None:
         """The vehicle's state from its latest telemetry, None before both messages have arrived."""
-        local_position, attitude = self._local_position, self._attitude
-        if local_position is None or attitude is None:
+        position, attitude = (self._local_position if self.origin is None else self._global_position), self._attitude
+        if position is None or attitude is None:
             return None
-        return Telemetry(state_from_telemetry(local_position[0], attitude[0]),
-                         min(local_position[1], attitude[1]))
+        if self.origin is None:
+            state = state_from_telemetry(position[0], attitude[0])
+        else:
+            state = state_from_global_position(position[0], attitude[0], self.origin)
+        return Telemetry(state, min(position[1], attitude[1]))
 
     def _await_heartbeat(self, predicate: Callable[[VehicleHeartbeat], bool], *, newer_than: int,
                          timeout_s: float, error: Callable[[VehicleHeartbeat | None], Exception]
@@ -396,8 +406,13 @@ class MavlinkLink:
                 f"shows it disarmed after {confirm_timeout_s:g} s"))
 
     def request_telemetry(self, rate_hz: float, *, ack_timeout_s: float, attempts: int) -> None:
-        """Ask for LOCAL_POSITION_NED and ATTITUDE at `rate_hz` (MAV_CMD_SET_MESSAGE_INTERVAL)."""
-        for message_id in (mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink2.MAVLINK_MSG_ID_ATTITUDE):
+        """Ask for the position messages and ATTITUDE at `rate_hz` (MAV_CMD_SET_MESSAGE_INTERVAL).
+
+        GLOBAL_POSITION_INT is asked for even when the state is not taken from it, so that the
+        tlog puts the boat on a ground station's map.
+        """
+        for message_id in (mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+                           mavlink2.MAVLINK_MSG_ID_ATTITUDE):
             self.command_long(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, (message_id, 1e6 / rate_hz),
                               ack_timeout_s=ack_timeout_s, attempts=attempts)
 

@@ -37,6 +37,7 @@ from bridge.profiles import PROFILES, UnknownProfileError
 from bridge.signing import SigningKeyError, load_signing_key
 from bridge.stream import Bridge, BridgeStartError, start_links
 from bridge.tlog import TlogWriter, tlog_path
+from usv_swarm.geo import GeoOrigin
 from usv_swarm.wire import DEFAULT_RUN_ID, MsgType, WireError, Keys, decode, encode
 from usv_swarm.zenoh_config import make_config, run_auth_from_environment
 
@@ -93,7 +94,7 @@ def _stop_on_signals(stop: threading.Event):
 def main(zenoh_config: zenoh.Config, swarm: str, bridge_config: BridgeConfig, out_dir: Path | str, *,
          name: str = "bridge", stop: threading.Event | None = None, clock: Clock | None = None,
          scenario=None, mode: str = "realtime", start_timeout_s: float = 10.0,
-         input_timeout_s: float = 5.0, run_id: str = DEFAULT_RUN_ID) -> None:
+         input_timeout_s: float = 5.0, run_id: str = DEFAULT_RUN_ID, origin: GeoOrigin | None = None) -> None:
     """Run the bridge node until `stop` is set (or, when `stop` is None, until SIGINT or SIGTERM).
 
     Opens every link and waits for its vehicle (`BridgeStartError` if any fails),
@@ -106,9 +107,13 @@ def main(zenoh_config: zenoh.Config, swarm: str, bridge_config: BridgeConfig, ou
     With a `scenario` that has mavlink USVs (`[[usv]] plant = "mavlink"`) the node is
     instead their plant node in the scenario's run (`bridge.hil.run_hil`, realtime
     `mode` only) and returns once the run is done; a run ended early raises `RunEnded`.
+    Telemetry is taken in `origin`'s frame (the scenario's `[geo] origin`; a scenario with
+    mavlink plants has one), else in each autopilot's own EKF frame (LOCAL_POSITION_NED).
     """
     keys = Keys(swarm, run_id)
     clock = clock or MonotonicClock()
+    if origin is None and scenario is not None:
+        origin = scenario.geo
     hil_ids = hil_usv_ids(scenario, bridge_config)
     if hil_ids and mode != "realtime":
         raise HilConfigError(f"mavlink plants need --mode realtime, got {mode!r} "
@@ -133,7 +138,7 @@ def main(zenoh_config: zenoh.Config, swarm: str, bridge_config: BridgeConfig, ou
             tlog = TlogWriter(tlog_path(out_dir, link_config.usv))
             stack.callback(tlog.close)
             link = MavlinkLink.open(link_config, clock=clock, tlog=tlog, signing_key=signing_key, hub=hub,
-                                    on_statustext=on_statustext)
+                                    on_statustext=on_statustext, origin=origin)
             stack.callback(link.close)
             links.append(link)
         pump = HeartbeatPump(links, clock).start()

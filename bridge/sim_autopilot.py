@@ -21,6 +21,7 @@ from bridge.link import connect
 from bridge.params import RoverMode, VesselState
 from bridge.signing import SignatureGuard
 from bridge.telemetry import telemetry_messages, vehicle_heartbeat
+from usv_swarm.geo import GeoOrigin
 
 _POLL_S = 0.01
 
@@ -41,12 +42,14 @@ class FakeAutopilot:
                  send_heartbeats: bool = True, ignore_commands: int = 0,
                  command_results: Mapping[int, int] | None = None, apply_commands: bool = True,
                  signing_key: bytes | None = None, telemetry_state: VesselState | None = None,
-                 telemetry_period_s: float = 0.1):
+                 telemetry_period_s: float = 0.1, origin: GeoOrigin | None = None):
         self.system = system
         self.component = component
         self.mode = int(mode)
         self.armed = False
         self.telemetry_state = telemetry_state
+        #: With an origin the fake also reports GLOBAL_POSITION_INT, the state taken in that origin's frame.
+        self.origin = origin
         self._conn = connect(device, source_system=system, source_component=component)
         self.signing = SignatureGuard(signing_key) if signing_key is not None else None
         if self.signing is not None:
@@ -117,7 +120,8 @@ class FakeAutopilot:
             if self._send_heartbeats and self._heartbeat_timer.poll(now_s):
                 self.send(vehicle_heartbeat(self.mode, self.armed))
             if self.telemetry_state is not None and self._telemetry_timer.poll(now_s):
-                for msg in telemetry_messages(self.telemetry_state, int((now_s - self._start_s) * 1000)):
+                for msg in telemetry_messages(self.telemetry_state, int((now_s - self._start_s) * 1000),
+                                              self.origin):
                     self.send(msg)
             if not self._conn.select(_POLL_S):
                 continue

@@ -122,7 +122,8 @@ def test_node_streams_mapped_tau_publishes_telemetry_and_holds_when_tau_stops(tm
     assert autopilot.bad_frames == 0  # the peer decoded every frame the bridge sent
     requests = [r.msg for r in autopilot.messages("COMMAND_LONG")]
     assert [(c.command, c.param1) for c in requests if c.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL] == [
-        (mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 32.0), (mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 30.0)]
+        (mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 32.0), (mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 33.0),
+        (mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 30.0)]
     logged = {msg.get_type() for _, msg in read_tlog(tmp_path / "mavlink" / "usv7.tlog") if msg.get_srcSystem() == 255}
     assert logged == {"HEARTBEAT", "COMMAND_LONG", "SET_ATTITUDE_TARGET"}
 

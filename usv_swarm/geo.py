@@ -97,3 +97,7 @@ class GeoOrigin:
     def velocity_ned(self, lat_deg: float, lon_deg: float, velocity_local_ned) -> np.ndarray:
         """A velocity given in the local NED at (lat, lon), in this origin's NED frame."""
         return self._rotation @ (ned_rotation(lat_deg, lon_deg).T @ np.asarray(velocity_local_ned, float))
+
+    def velocity_local_ned(self, lat_deg: float, lon_deg: float, velocity_ned) -> np.ndarray:
+        """A velocity given in this origin's NED frame, in the local NED at (lat, lon) (inverse of `velocity_ned`)."""
+        return ned_rotation(lat_deg, lon_deg) @ (self._rotation.T @ np.asarray(velocity_ned, float))

@@ -280,7 +280,10 @@ def _run(node: Node, assembler: StepAssembler, writer: ResultsWriter, progress_l
              "peak_rss_mb_total": round(sum(s.get("peak_rss_mb", 0.0) for s in nodes.values()), 1)}
     if plan.mode == "realtime":
         plants = [nodes[f"plant/{n}"] for n in plan.names("plant") if f"plant/{n}" in nodes]
-        extra.update(step_period_jitter=jitter.stats.as_dict(), steps_skipped=assembler.steps_skipped,
+        # Step k of a realtime run is due at t0_wall_ns + k step_s: trajectory.csv's t on the wall
+        # clock, to line the record up with logs made elsewhere (a boat's own telemetry).
+        extra.update(t0_wall_ns=plan.t0_wall_ns, step_period_jitter=jitter.stats.as_dict(),
+                     steps_skipped=assembler.steps_skipped,
                      steps_with_held_tau=assembler.steps_with_held_tau,
                      zero_thrust_steps=sum(s.get("zero_thrust_steps", 0) for s in nodes.values()),
                      plant_steps_unpublished=sum(s.get("ticks_skipped", 0) for s in plants),
