@@ -1,0 +1,213 @@
+"""What a scenario is: the typed, immutable objects a scenario file loads into.
+
+`usv_swarm.scenario` reads and writes the files; everything that runs a scenario
+works on these objects only, in SI units and the scenario's NED frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import MappingProxyType
+from typing import TYPE_CHECKING, Mapping
+
+import numpy as np
+
+from controller import ControllerParams
+from plants import HullInterface
+
+if TYPE_CHECKING:
+    from bridge.config import BridgeConfig
+
+#: `hull.fmu` value naming one of the project's own hull FMUs, built on demand.
+BUILTIN_FMU_PREFIX = "builtin:"
+#: The name of the fleet's hull, the ``[hull]`` section: every USV without a ``hull`` key.
+DEFAULT_HULL = "default"
+#: `[[usv]] plant` values.
+PLANT_KINDS = ("fmu", "mavlink")
+
+
+class ScenarioError(ValueError):
+    """A scenario file that cannot be run; the message lists every problem found."""
+
+    def __init__(self, source: str, problems: list[str]):
+        self.source = source
+        self.problems = list(problems)
+        super().__init__(f"{source}: {len(problems)} problem(s) in the scenario:\n  - "
+                         + "\n  - ".join(problems))
+
+
+@dataclass(frozen=True)
+class Track:
+    """A piecewise-linear path through timed waypoints (t [s], x north [m], y east [m]).
+
+    Before the first and after the last waypoint the point holds still.
+    """
+
+    t_s: tuple[float, ...]
+    x_m: tuple[float, ...]
+    y_m: tuple[float, ...]
+
+    def position(self, t: float) -> np.ndarray:
+        return np.array([np.interp(t, self.t_s, self.x_m), np.interp(t, self.t_s, self.y_m)])
+
+    def velocity(self, t: float) -> np.ndarray:
+        """The slope of the segment holding t [m/s]; zero outside the track's span."""
+        times = self.t_s
+        if len(times) < 2 or t < times[0] or t >= times[-1]:
+            return np.zeros(2)
+        k = int(np.searchsorted(times, t, side="right")) - 1
+        dt = times[k + 1] - times[k]
+        return np.array([(self.x_m[k + 1] - self.x_m[k]) / dt, (self.y_m[k + 1] - self.y_m[k]) / dt])
+
+    @classmethod
+    def still(cls, x_m: float, y_m: float) -> "Track":
+        return cls((0.0,), (x_m,), (y_m,))
+
+
+@dataclass(frozen=True)
+class UsvSpec:
+    """One vehicle, its start state (NED, body velocities) and the name of its hull."""
+
+    id: int
+    initial_state: tuple[float, float, float, float, float, float]
+    hull: str = DEFAULT_HULL
+    #: What serves the vehicle in a distributed run: "fmu" (a plant node) or "mavlink" (the
+    #: MAVLink bridge, closing the loop on a real autopilot; realtime runs only).
+    plant: str = "fmu"
+
+
+@dataclass(frozen=True)
+class ObstacleSpec:
+    """A static or moving obstacle with its safe radius r_o and avoidance radius R_o [m]."""
+
+    id: int
+    track: Track
+    radius_safe_m: float
+    radius_avoid_m: float
+
+
+@dataclass(frozen=True)
+class OperatorSpec:
+    """The operator's task: the target the swarm's centre follows and the distance variance sigma_d."""
+
+    target: Track
+    sigma_m2: float
+
+
+@dataclass(frozen=True)
+class HullSpec:
+    """One hull model: the FMU, its variable map and conventions, parameter values to set,
+    and the controller's model for the hull parameters the map does not name.
+
+    `parameters` are FMU variable name -> value in the FMU's units; `model` is
+    role (m11 .. dr) -> SI value. Together the map's hull parameters and `model`
+    name every role of `plants.HULL_PARAMETER_ROLES`, each once.
+    """
+
+    fmu: str
+    interface: HullInterface
+    parameters: Mapping[str, float] = field(default_factory=dict)
+    model: Mapping[str, float] = field(default_factory=dict)
+    name: str = DEFAULT_HULL
+
+    def __post_init__(self):
+        object.__setattr__(self, "parameters", MappingProxyType(dict(self.parameters)))
+        object.__setattr__(self, "model", MappingProxyType(dict(self.model)))
+
+    @property
+    def key(self) -> str:
+        """Where the hull is in the scenario file: ``hull`` or ``hulls.<name>``."""
+        return "hull" if self.name == DEFAULT_HULL else f"hulls.{self.name}"
+
+    def fmu_path(self) -> Path:
+        """The FMU file, building the project's own FMU when it is missing or stale."""
+        if self.fmu.startswith(BUILTIN_FMU_PREFIX):
+            from fmu_build import ensure_fmu
+
+            return ensure_fmu(self.fmu[len(BUILTIN_FMU_PREFIX):])
+        return Path(self.fmu)
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """Timing and identity of a run."""
+
+    name: str
+    swarm: str
+    step_s: float
+    duration_s: float
+    seed: int
+    #: The times of the path snapshots in the plots (the paper's Figs. 4 and 9) [s].
+    snapshot_times_s: tuple[float, ...] = ()
+
+    @property
+    def n_steps(self) -> int:
+        return int(round(self.duration_s / self.step_s))
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """Everything a run needs, loaded from one file."""
+
+    source: str
+    run: RunSpec
+    #: Every hull of the file by name; `DEFAULT_HULL` is the ``[hull]`` section.
+    hulls: Mapping[str, HullSpec]
+    usvs: tuple[UsvSpec, ...]
+    operator: OperatorSpec
+    obstacles: tuple[ObstacleSpec, ...]
+    controller: ControllerParams
+    #: The MAVLink bridge's links and profile (`[bridge]`, see docs/mavlink.md), if any.
+    bridge: BridgeConfig | None = None
+
+    @property
+    def usv_ids(self) -> tuple[int, ...]:
+        return tuple(u.id for u in self.usvs)
+
+    @property
+    def mavlink_usv_ids(self) -> tuple[int, ...]:
+        """The USVs served by the MAVLink bridge (`[[usv]] plant = "mavlink"`), in scenario order."""
+        return tuple(u.id for u in self.usvs if u.plant == "mavlink")
+
+    @property
+    def fmu_usv_ids(self) -> tuple[int, ...]:
+        """The USVs simulated on an FMU by plant nodes, in scenario order."""
+        return tuple(u.id for u in self.usvs if u.plant != "mavlink")
+
+    def hull_of(self, usv_id: int) -> HullSpec:
+        """The hull USV `usv_id` runs on."""
+        for usv in self.usvs:
+            if usv.id == usv_id:
+                return self.hulls[usv.hull]
+        raise KeyError(f"no USV {usv_id} in the scenario (its USVs: {list(self.usv_ids)})")
+
+    @property
+    def hull(self) -> HullSpec:
+        """The hull of every USV; a `ValueError` for a mixed fleet (use `hull_of`)."""
+        used = sorted({u.hull for u in self.usvs})
+        if len(used) != 1:
+            raise ValueError(f"{self.source}: the fleet has several hulls ({', '.join(used)}); use hull_of(usv_id)")
+        return self.hulls[used[0]]
+
+    def initial_states(self) -> np.ndarray:
+        return np.array([u.initial_state for u in self.usvs], dtype=float)
+
+    def obstacle_arrays(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Obstacle positions (m, 2), velocities (m, 2), safe and avoidance radii (m,) at time t."""
+        m = len(self.obstacles)
+        pos = np.empty((m, 2))
+        vel = np.empty((m, 2))
+        for j, ob in enumerate(self.obstacles):
+            pos[j] = ob.track.position(t)
+            vel[j] = ob.track.velocity(t)
+        r_safe = np.array([ob.radius_safe_m for ob in self.obstacles], dtype=float)
+        r_avoid = np.array([ob.radius_avoid_m for ob in self.obstacles], dtype=float)
+        return pos, vel, r_safe, r_avoid
+
+    def command(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """The operator's X_h = (x, y, sigma_d) and its time derivative at t."""
+        p = self.operator.target.position(t)
+        v = self.operator.target.velocity(t)
+        return np.array([p[0], p[1], self.operator.sigma_m2]), np.array([v[0], v[1], 0.0])
+
