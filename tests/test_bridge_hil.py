@@ -37,7 +37,7 @@ def write_scenario(folder, urls, *, mavlink_ids=(2,), duration_s=2.0, links=True
     for uid, url in urls.items():
         bridge += f'[[bridge.links]]\nusv = {uid}\nurl = "{url}"\ntarget_system = {uid}\n'
     text = (f'[run]\nname = "hil"\nswarm = "hil{uuid.uuid4().hex[:10]}"\nstep_s = 0.05\n'
-            f"duration_s = {duration_s}\n\n[operator]\nsigma_m2 = 80.0\n"
+            f"duration_s = {duration_s}\n\n[geo]\norigin = [43.0, 5.0]\n\n[operator]\nsigma_m2 = 80.0\n"
             "target = [[0.0, 40.0, 180.0], [30.0, 250.0, 450.0]]\n\n" + usvs + (bridge if links else ""))
     path = folder / "hil.toml"
     path.write_text(text, encoding="utf-8")

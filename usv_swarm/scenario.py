@@ -28,11 +28,12 @@ __all__ = ["BUILTIN_FMU_PREFIX", "DEFAULT_HULL", "PLANT_KINDS", "HullSpec", "Obs
            "RunSpec", "Scenario", "ScenarioError", "Track", "UsvSpec", "load_scenario", "parse_scenario",
            "scenario_to_dict"]
 
-_TOP_KEYS = {"run", "hull", "hulls", "controller", "operator", "usv", "obstacle", "bridge"}
+_TOP_KEYS = {"run", "geo", "hull", "hulls", "controller", "operator", "usv", "obstacle", "bridge"}
 _RUN_KEYS = {"name", "swarm", "step_s", "duration_s", "seed", "snapshot_times_s"}
-_OPERATOR_KEYS = {"sigma_m2", "target"}
-_USV_KEYS = {"id", "x", "y", "psi", "u", "v", "r", "hull", "plant"}
-_OBSTACLE_KEYS = {"id", "x", "y", "track", "radius_safe_m", "radius_avoid_m"}
+_OPERATOR_KEYS = {"sigma_m2", "target", "target_lat_lon"}
+_USV_KEYS = {"id", "x", "y", "lat_lon", "psi", "u", "v", "r", "hull", "plant"}
+_OBSTACLE_POSITION_KEYS = ("x", "y", "lat_lon", "track", "track_lat_lon")
+_OBSTACLE_KEYS = {"id", *_OBSTACLE_POSITION_KEYS, "radius_safe_m", "radius_avoid_m"}
 
 
 def _controller_from(reader: Reader, raw: Any) -> ControllerParams:
@@ -86,14 +87,20 @@ def parse_scenario(raw: dict, source: str, base_dir: Path) -> Scenario:
         elif abs(ratio - round(ratio)) > 1e-6 * max(1.0, ratio):
             rd.problem("run.duration_s", run.duration_s, f"must be a whole number of steps of {run.step_s} s")
 
+    # Before every table with positions: lat/lon values are converted at its origin as they are read.
+    geo = rd.read_geo(raw["geo"]) if "geo" in raw else None
+
     hulls, hull_names, explicit_map = hulls_from(rd, raw, base_dir)
 
     controller = _controller_from(rd, raw.get("controller", {}))
 
-    op_raw = rd.table(raw.get("operator", {}), "operator", _OPERATOR_KEYS, required={"sigma_m2", "target"})
+    op_raw = rd.table(raw.get("operator", {}), "operator", _OPERATOR_KEYS, required={"sigma_m2"})
     sigma = rd.number(op_raw, "sigma_m2", "operator", default=math.nan if "sigma_m2" in op_raw else 0.0,
                       positive=True)
-    target = rd.track(op_raw["target"], "operator.target") if "target" in op_raw else None
+    target = rd.track_in(op_raw, "target", "operator")
+    if not {"target", "target_lat_lon"} & set(op_raw):
+        rd.problems.append("operator.target: missing (required: target = [[t_s, x_m, y_m], ...] or "
+                           "target_lat_lon = [[t_s, lat_deg, lon_deg], ...])")
     operator = OperatorSpec(target=target or Track.still(0.0, 0.0), sigma_m2=sigma)
 
     usvs = []
@@ -106,15 +113,18 @@ def parse_scenario(raw: dict, source: str, base_dir: Path) -> Scenario:
     seen_ids: dict[int, int] = {}
     for i, u_raw in enumerate(usv_list):
         path = f"usv[{i}]"
-        u_raw = rd.table(u_raw, path, _USV_KEYS, required={"id", "x", "y"})
+        u_raw = rd.table(u_raw, path, _USV_KEYS, required={"id"})
         uid = rd.integer(u_raw, "id", path)
         if "id" in u_raw and not 0 <= uid < 2**32:
             rd.problem(f"{path}.id", uid, "must be in 0 .. 2^32-1")
         if uid in seen_ids:
             rd.problem(f"{path}.id", uid, f"duplicate USV id (also usv[{seen_ids[uid]}])")
         seen_ids.setdefault(uid, i)
-        state = tuple(rd.number(u_raw, key, path, default=None if key in ("x", "y") else 0.0)
-                      for key in ("x", "y", "psi", "u", "v", "r"))
+        start = rd.position(u_raw, path)
+        if start is None:
+            rd.problems.append(f"{path}: no start position: give x and y [m] or lat_lon = [lat_deg, lon_deg]")
+            start = (math.nan, math.nan)
+        state = (*start, *(rd.number(u_raw, key, path, default=0.0) for key in ("psi", "u", "v", "r")))
         hull = rd.string(u_raw, "hull", path, default=DEFAULT_HULL)
         if hull and hull not in hull_names:
             rd.problem(f"{path}.hull", hull, f"no such hull (defined: {', '.join(sorted(hull_names))}; "
@@ -137,15 +147,13 @@ def parse_scenario(raw: dict, source: str, base_dir: Path) -> Scenario:
         if oid in seen_obstacles:
             rd.problem(f"{path}.id", oid, "duplicate obstacle id")
         seen_obstacles.add(oid)
-        has_point, has_track = ("x" in o_raw or "y" in o_raw), "track" in o_raw
+        has_point = any(k in o_raw for k in ("x", "y", "lat_lon"))
+        has_track = any(k in o_raw for k in ("track", "track_lat_lon"))
         if has_point == has_track:
-            rd.problem(path, {k: o_raw[k] for k in ("x", "y", "track") if k in o_raw},
-                       "give either x and y (a static obstacle) or track (a moving one)")
+            rd.problem(path, {k: o_raw[k] for k in _OBSTACLE_POSITION_KEYS if k in o_raw},
+                       "give either x and y or lat_lon (a static obstacle), or track or track_lat_lon (a moving one)")
             continue
-        if has_track:
-            track = rd.track(o_raw["track"], f"{path}.track")
-        else:
-            track = Track.still(rd.number(o_raw, "x", path), rd.number(o_raw, "y", path))
+        track = rd.track_in(o_raw, "track", path) if has_track else Track.still(*rd.position(o_raw, path))
         r_safe = rd.number(o_raw, "radius_safe_m", path, default=controller.obstacle_safe_radius_m, positive=True)
         r_avoid = rd.number(o_raw, "radius_avoid_m", path, default=controller.obstacle_avoid_radius_m,
                             positive=True)
@@ -194,6 +202,9 @@ def parse_scenario(raw: dict, source: str, base_dir: Path) -> Scenario:
         if usv.plant == "mavlink" and usv.id not in linked and not bridge_failed:
             rd.problem(f"usv[{i}].plant", usv.plant,
                        f"needs a [[bridge.links]] entry with usv = {usv.id} (the link to its autopilot)")
+        if usv.plant == "mavlink" and "geo" not in raw:
+            rd.problem(f"usv[{i}].plant", usv.plant, "mavlink plants report GPS positions: the scenario needs "
+                                                     "[geo] origin = [lat_deg, lon_deg] to put them in its frame")
     # The FMUs are opened last, after everything the file alone can tell, and only
     # for the hulls that run: a hull no USV uses costs no build and no validation.
     for name in sorted({u.hull for u in usvs} & set(hulls)):
@@ -201,7 +212,7 @@ def parse_scenario(raw: dict, source: str, base_dir: Path) -> Scenario:
     if rd.problems:
         raise ScenarioError(source, rd.problems)
     return Scenario(source=source, run=run, hulls=MappingProxyType(hulls), usvs=tuple(usvs), operator=operator,
-                    obstacles=tuple(obstacles), controller=controller, bridge=bridge)
+                    obstacles=tuple(obstacles), controller=controller, bridge=bridge, geo=geo)
 
 
 def load_scenario(path: str | Path) -> Scenario:
@@ -232,8 +243,11 @@ def scenario_to_dict(s: Scenario) -> dict:
         value = getattr(s.controller, f.name)
         if f.init and value is not None:
             controller[f.name] = value.value if hasattr(value, "value") else value
-    return {
-        "run": dataclasses.asdict(s.run),
+    doc = {"run": dataclasses.asdict(s.run)}
+    if s.geo is not None:
+        # Positions are written in metres, converted on load: the origin keeps them placed on the earth.
+        doc["geo"] = {"origin": [s.geo.lat_deg, s.geo.lon_deg]}
+    doc.update({
         "hull": hull_to_dict(s.hulls[DEFAULT_HULL]),
         "hulls": {name: hull_to_dict(h) for name, h in s.hulls.items() if name != DEFAULT_HULL},
         "controller": controller,
@@ -242,4 +256,5 @@ def scenario_to_dict(s: Scenario) -> dict:
                 for u in s.usvs],
         "obstacle": [{"id": o.id, "track": _track_rows(o.track), "radius_safe_m": o.radius_safe_m,
                       "radius_avoid_m": o.radius_avoid_m} for o in s.obstacles],
-    }
+    })
+    return doc

@@ -15,6 +15,7 @@ import numpy as np
 
 from controller import ControllerParams
 from plants import HullInterface
+from usv_swarm.geo import GeoOrigin
 
 if TYPE_CHECKING:
     from bridge.config import BridgeConfig
@@ -160,6 +161,8 @@ class Scenario:
     controller: ControllerParams
     #: The MAVLink bridge's links and profile (`[bridge]`, see docs/mavlink.md), if any.
     bridge: BridgeConfig | None = None
+    #: The WGS-84 point whose tangent plane is the scenario's NED frame (`[geo] origin`), if any.
+    geo: GeoOrigin | None = None
 
     @property
     def usv_ids(self) -> tuple[int, ...]:
