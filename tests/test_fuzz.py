@@ -183,7 +183,7 @@ def test_scenario_of_arbitrary_bytes_is_refused_or_valid(tmp_path_factory, data)
 TOML_SCALARS = st.booleans() | st.integers(-2**63, 2**63 - 1) | st.floats() | st.text(max_size=12)
 TOML = st.recursive(TOML_SCALARS, lambda inner: st.lists(inner, max_size=4)
                     | st.dictionaries(st.text(min_size=1, max_size=8), inner, max_size=4), max_leaves=16)
-SCENARIO_KEYS = ["run", "usv", "operator", "hull", "hulls", "controller", "obstacle", "bridge"]
+SCENARIO_KEYS = ["run", "geo", "usv", "operator", "hull", "hulls", "controller", "obstacle", "bridge"]
 
 
 @FUZZ_SCENARIO
