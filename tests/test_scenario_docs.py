@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import re
 
 import pytest
@@ -15,16 +16,22 @@ PAGE = (PROJECT_ROOT / "docs" / "scenarios.md").read_text()
 BLOCKS = re.findall(r"```toml\n(.*?)```", PAGE, re.S)
 
 
+def block(marker: str) -> str:
+    """The one example of the page that holds `marker`."""
+    (found,) = [b for b in BLOCKS if marker in b]
+    return found
+
+
 def test_the_complete_example_loads(tmp_path):
     path = tmp_path / "two_hulls.toml"
-    path.write_text(BLOCKS[0])
+    path.write_text(block('name = "two_hulls"'))
     scenario = load_scenario(path)
     assert [scenario.hull_of(i).name for i in scenario.usv_ids] == ["default", "otter"]
 
 
 def test_the_worked_example_fails_as_shown_then_runs_once_fixed(tmp_path):
     build_fmu("usv3dof_enu_deg", tmp_path / "hulls")
-    first, fix = BLOCKS[1], BLOCKS[2]
+    first, fix = block('name = "my_hull"'), block('v0 = "speed_sway_port_start"')
     path = tmp_path / "my_hull.toml"
     path.write_text(first)
     with pytest.raises(ScenarioError) as info:
@@ -38,3 +45,18 @@ def test_the_worked_example_fails_as_shown_then_runs_once_fixed(tmp_path):
     scenario = load_scenario(path)
     metrics = run_inprocess(scenario, None, progress=False)
     assert metrics["complete"] and metrics["separation_violations"] == 0
+
+
+def test_the_geo_example_loads_in_metres_of_its_origin(tmp_path):
+    from geographiclib.geodesic import Geodesic
+
+    path = tmp_path / "off_marseille.toml"
+    path.write_text(block("[geo]"))
+    scenario = load_scenario(path)
+    assert (scenario.geo.lat_deg, scenario.geo.lon_deg) == (43.25, 5.30)
+    # As its comment says: usv 1 is 22.2 m south and 24.4 m east of the origin.
+    line = Geodesic.WGS84.Inverse(43.25, 5.30, 43.2498, 5.3003)
+    expected = line["s12"] * math.cos(math.radians(line["azi1"])), line["s12"] * math.sin(math.radians(line["azi1"]))
+    assert scenario.usvs[0].initial_state[:2] == pytest.approx(expected, abs=0.01)
+    assert [round(c, 1) for c in expected] == [-22.2, 24.4]
+    assert scenario.usvs[1].initial_state[:2] == (-25.0, -10.0)
