@@ -35,8 +35,8 @@ class Reader:
         self.source = source
         self.problems: list[str] = []
         self.geo: GeoOrigin | None = None
-        # A [geo] table with problems of its own: lat/lon values then stay unconverted, without
-        # a second problem each telling to add the table.
+        # With a [geo] table that has problems of its own, lat/lon values stay unconverted
+        # without a second problem each telling to add the table.
         self._geo_given = False
 
     def problem(self, path: str, value: Any, why: str):
@@ -148,7 +148,8 @@ class Reader:
         return float(ned[0]), float(ned[1])
 
     def lat_lon(self, value: Any, path: str) -> tuple[float, float] | None:
-        """A `[lat_deg, lon_deg]` point as the scenario's (x, y) [m]; None, its problem recorded, if it is not one."""
+        """A `[lat_deg, lon_deg]` point as the scenario's (x, y) [m]; None when it cannot be placed (its problem,
+        or the [geo] table's, recorded)."""
         if not self._has_frame(path, value):
             return None
         if not _numbers(value, 2):
