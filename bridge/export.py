@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import logging
 import math
-import tomllib
 from dataclasses import replace
 from pathlib import Path
 
@@ -34,6 +33,7 @@ from bridge.profiles import Profile, get_profile
 from bridge.telemetry import telemetry_messages, vehicle_heartbeat
 from bridge.tlog import TlogWriter, tlog_path
 from usv_swarm.geo import GeoOrigin
+from usv_swarm.scenario import ScenarioError, load_geo_origin
 
 logger = logging.getLogger(__name__)
 
@@ -88,16 +88,14 @@ def read_trajectory(path: Path) -> dict[int, np.ndarray]:
 
 
 def results_origin(results_dir: Path) -> GeoOrigin | None:
-    """The `[geo] origin` of a results folder's scenario.toml, None without one."""
+    """The `[geo] origin` of a results folder's scenario.toml, None without one (or without the file)."""
     path = results_dir / "scenario.toml"
-    try:
-        with open(path, "rb") as f:
-            origin = tomllib.load(f).get("geo", {}).get("origin")
-    except FileNotFoundError:
+    if not path.is_file():
         return None
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
-        raise ExportError(f"{path}: cannot read it: {exc}") from None
-    return None if origin is None else GeoOrigin(*origin)
+    try:
+        return load_geo_origin(path)
+    except ScenarioError as exc:
+        raise ExportError(str(exc)) from None
 
 
 def _default_link(usv: int) -> LinkConfig:

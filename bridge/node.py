@@ -308,7 +308,7 @@ def _config_from_args(args: argparse.Namespace, scenario=None) -> BridgeConfig:
 def run_from_args(args: argparse.Namespace) -> int:
     """Run ``usv-swarm node bridge`` with parsed `args`; return the exit code."""
     from usv_swarm.nodes.common import RunEnded, StartRefused
-    from usv_swarm.scenario import ScenarioError, load_scenario
+    from usv_swarm.scenario import ScenarioError, load_geo_origin, load_scenario
 
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format=f"%(asctime)s bridge '{args.name}' %(levelname)s: %(message)s")
@@ -318,11 +318,14 @@ def run_from_args(args: argparse.Namespace) -> int:
         _exit_with_parent(args.exit_with_parent)
     try:
         scenario = load_scenario(args.config) if has_mavlink_plants(args.config) else None
+        # A file with a [geo] origin puts every boat's telemetry in its frame, HIL or not.
+        origin = scenario.geo if scenario is not None else load_geo_origin(args.config)
         config = _config_from_args(args, scenario)
         swarm = args.swarm or (scenario.run.swarm if scenario is not None else "default")
         main(zenoh_config(connect=args.connect, listen=args.listen, config_file=args.zenoh_config),
              swarm, config, args.out, name=args.name, scenario=scenario, mode=args.mode,
-             start_timeout_s=args.start_timeout, input_timeout_s=args.input_timeout, run_id=args.run_id)
+             start_timeout_s=args.start_timeout, input_timeout_s=args.input_timeout, run_id=args.run_id,
+             origin=origin)
     except (BridgeConfigError, SigningKeyError, UnknownProfileError, ScenarioError, HilConfigError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_CONFIG

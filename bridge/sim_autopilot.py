@@ -42,7 +42,8 @@ class FakeAutopilot:
                  send_heartbeats: bool = True, ignore_commands: int = 0,
                  command_results: Mapping[int, int] | None = None, apply_commands: bool = True,
                  signing_key: bytes | None = None, telemetry_state: VesselState | None = None,
-                 telemetry_period_s: float = 0.1, origin: GeoOrigin | None = None):
+                 telemetry_period_s: float = 0.1, origin: GeoOrigin | None = None,
+                 ekf_origin_m: tuple[float, float] = (0.0, 0.0)):
         self.system = system
         self.component = component
         self.mode = int(mode)
@@ -50,6 +51,8 @@ class FakeAutopilot:
         self.telemetry_state = telemetry_state
         #: With an origin the fake also reports GLOBAL_POSITION_INT, the state taken in that origin's frame.
         self.origin = origin
+        #: Where its EKF origin is, in that frame: LOCAL_POSITION_NED is relative to it.
+        self.ekf_origin_m = ekf_origin_m
         self._conn = connect(device, source_system=system, source_component=component)
         self.signing = SignatureGuard(signing_key) if signing_key is not None else None
         if self.signing is not None:
@@ -121,7 +124,7 @@ class FakeAutopilot:
                 self.send(vehicle_heartbeat(self.mode, self.armed))
             if self.telemetry_state is not None and self._telemetry_timer.poll(now_s):
                 for msg in telemetry_messages(self.telemetry_state, int((now_s - self._start_s) * 1000),
-                                              self.origin):
+                                              self.origin, self.ekf_origin_m):
                     self.send(msg)
             if not self._conn.select(_POLL_S):
                 continue

@@ -59,19 +59,20 @@ def _centi(value_m_s: float) -> int:
     return max(-32768, min(32767, round(value_m_s * 100.0)))
 
 
-def telemetry_messages(state: VesselState, time_boot_ms: int, origin: GeoOrigin | None = None
-                       ) -> list[mavlink2.MAVLink_message]:
+def telemetry_messages(state: VesselState, time_boot_ms: int, origin: GeoOrigin | None = None,
+                       ekf_origin_m: tuple[float, float] = (0.0, 0.0)) -> list[mavlink2.MAVLink_message]:
     """What a level boat in `state` reports: LOCAL_POSITION_NED and ATTITUDE, and with an `origin`
     GLOBAL_POSITION_INT (the inverses of `state_from_telemetry` and `state_from_global_position`).
 
-    The EKF origin of LOCAL_POSITION_NED is taken at the scenario's origin.
+    LOCAL_POSITION_NED is relative to `ekf_origin_m`, the (x, y) in the scenario's frame where
+    the autopilot's EKF set its origin (a real one: where it got its first GPS fix).
     """
     cos_psi, sin_psi = math.cos(state.psi), math.sin(state.psi)
     velocity_north_m_s = state.u * cos_psi - state.v * sin_psi
     velocity_east_m_s = state.u * sin_psi + state.v * cos_psi
     messages = [
         mavlink2.MAVLink_local_position_ned_message(
-            time_boot_ms=time_boot_ms, x=state.x, y=state.y, z=0.0,
+            time_boot_ms=time_boot_ms, x=state.x - ekf_origin_m[0], y=state.y - ekf_origin_m[1], z=0.0,
             vx=velocity_north_m_s, vy=velocity_east_m_s, vz=0.0),
         mavlink2.MAVLink_attitude_message(
             time_boot_ms=time_boot_ms, roll=0.0, pitch=0.0, yaw=math.remainder(state.psi, math.tau),

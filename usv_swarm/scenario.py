@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from controller import ControllerParams, ControllerParamsError
+from usv_swarm.geo import GeoOrigin
 from usv_swarm.scenario_hulls import check_fmu, hull_to_dict, hulls_from
 from usv_swarm.scenario_model import (BUILTIN_FMU_PREFIX, DEFAULT_HULL, PLANT_KINDS, HullSpec, ObstacleSpec,
                                       OperatorSpec, RunSpec, Scenario, ScenarioError, Track, UsvSpec)
@@ -218,8 +219,25 @@ def parse_scenario(raw: dict, source: str, base_dir: Path) -> Scenario:
 def load_scenario(path: str | Path) -> Scenario:
     """Read and validate a scenario file; raise `ScenarioError` naming every problem."""
     path = Path(path)
+    return parse_scenario(_read_toml(path), str(path), path.parent)
+
+
+def load_geo_origin(path: str | Path) -> GeoOrigin | None:
+    """The `[geo] origin` of a TOML file (a scenario, a results folder's scenario.toml, a bridge file), None
+    without one; `ScenarioError` naming the problems of a malformed one."""
+    raw = _read_toml(Path(path))
+    if "geo" not in raw:
+        return None
+    reader = Reader(str(path))
+    origin = reader.read_geo(raw["geo"])
+    if reader.problems:
+        raise ScenarioError(str(path), reader.problems)
+    return origin
+
+
+def _read_toml(path: Path) -> dict:
     try:
-        raw = tomllib.loads(path.read_text(encoding="utf-8"))
+        return tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise ScenarioError(str(path), ["file not found"]) from None
     except IsADirectoryError:
@@ -228,7 +246,6 @@ def load_scenario(path: str | Path) -> Scenario:
         raise ScenarioError(str(path), [f"cannot read the file: {exc.strerror or exc}"]) from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ScenarioError(str(path), [f"not valid TOML: {exc}"]) from None
-    return parse_scenario(raw, str(path), path.parent)
 
 
 def _track_rows(track: Track) -> list[list[float]]:
