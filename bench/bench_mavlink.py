@@ -20,7 +20,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from bridge.clock import MonotonicClock
 from bridge.config import BridgeConfig, LinkConfig
-from bridge.link import HeartbeatPump, MavlinkLink, ReceiveHub
+from bridge.hub import HeartbeatPump, ReceiveHub
+from bridge.link import MavlinkLink
 from bridge.params import PAPER_HULL_13M, AutopilotParams, VesselState
 from bridge.profiles import PROFILES
 from bridge.signing import SignatureGuard

@@ -11,10 +11,11 @@ import logging
 import math
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from bridge.params import PAPER_HULL_13M, AutopilotParams, HullParams
 from bridge.profiles import PROFILES
+from bridge.toml_table import Table, in_range, positive
 
 _log = logging.getLogger(__name__)
 
@@ -132,80 +133,6 @@ class BridgeConfig:
         return replace(self, signing_key_file=path)
 
 
-_REQUIRED = object()
-
-
-class _Table:
-    """Reads one TOML table, collecting problems instead of raising, and refuses unknown keys."""
-
-    def __init__(self, table: Any, path: str, problems: list[str]):
-        self.path = path
-        self.problems = problems
-        self.ok = isinstance(table, dict)
-        if not self.ok:
-            problems.append(f"{path} = {table!r}: expected a table")
-        self.table: dict = table if self.ok else {}
-        self._taken: set[str] = set()
-
-    def key_path(self, key: str) -> str:
-        return f"{self.path}.{key}"
-
-    def has(self, key: str) -> bool:
-        return key in self.table
-
-    def problem(self, key: str, message: str) -> None:
-        self.problems.append(f"{self.key_path(key)} = {self.table[key]!r}: {message}"
-                             if key in self.table else f"{self.key_path(key)}: {message}")
-
-    def take(self, key: str, kind: str, default: Any = _REQUIRED,
-             check: Callable[[Any], str | None] | None = None) -> Any:
-        """The value of `key` if it is of `kind` and passes `check` (which returns a reason or None)."""
-        self._taken.add(key)
-        if key not in self.table:
-            if default is _REQUIRED:
-                self.problems.append(f"{self.key_path(key)}: required key is missing")
-                return None
-            return default
-        value = self.table[key]
-        reason = _kind_problem(value, kind) or (check(value) if check else None)
-        if reason:
-            self.problem(key, reason)
-            return default if default is not _REQUIRED else None
-        return float(value) if kind == "number" else value
-
-    def finish(self) -> None:
-        for key in self.table:
-            if key not in self._taken:
-                self.problems.append(f"{self.key_path(key)}: unknown key; known keys: "
-                                     f"{', '.join(sorted(self._taken))}")
-
-
-def _kind_problem(value: Any, kind: str) -> str | None:
-    if kind == "number":
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            return "expected a number"
-        if not math.isfinite(value):
-            return "expected a finite number"
-    elif kind == "int":
-        if isinstance(value, bool) or not isinstance(value, int):
-            return "expected an integer"
-    elif kind == "bool" and not isinstance(value, bool):
-        return "expected true or false"
-    elif kind == "str" and not isinstance(value, str):
-        return "expected a string"
-    return None
-
-
-def _positive(value: float) -> str | None:
-    return None if value > 0 else "must be > 0"
-
-
-def _in_range(low: int, high: int, what: str = "") -> Callable[[int], str | None]:
-    def check(value: int) -> str | None:
-        return None if low <= value <= high else f"{what}must be in {low}..{high}"
-    return check
-
-
 def _stream_rate(value: float) -> str | None:
     if value * AUTOPILOT_TARGET_TIMEOUT_S <= 1.0:
         return (f"must be > {1 / AUTOPILOT_TARGET_TIMEOUT_S:.3g} Hz: the autopilot drops a target "
@@ -225,28 +152,28 @@ def _profile(value: str) -> str | None:
     return None if value in PROFILES else f"unknown profile; known profiles: {', '.join(sorted(PROFILES))}"
 
 
-_SYSTEM_ID = _in_range(1, 255, "MAVLink system id ")
-_COMPONENT_ID = _in_range(0, 255, "MAVLink component id ")
-_RC_CHANNEL = _in_range(1, 18, "RC_CHANNELS_OVERRIDE channel ")
-_PWM = _in_range(800, 2200, "PWM ")
+_SYSTEM_ID = in_range(1, 255, "MAVLink system id ")
+_COMPONENT_ID = in_range(0, 255, "MAVLink component id ")
+_RC_CHANNEL = in_range(1, 18, "RC_CHANNELS_OVERRIDE channel ")
+_PWM = in_range(800, 2200, "PWM ")
 
 _HULL_KEYS = tuple(f.name for f in fields(HullParams))
 
 
-def _read_autopilot(table: _Table, base: AutopilotParams) -> AutopilotParams:
+def _read_autopilot(table: Table, base: AutopilotParams) -> AutopilotParams:
     """AutopilotParams from `table`, each missing key falling back to `base`'s value."""
     yaw_rate_deg_s = table.take("max_yaw_rate_deg_s", "number", math.degrees(base.max_yaw_rate_rad_s),
-                                _positive)
+                                positive)
     params = replace(
         base,
-        wp_speed_m_s=table.take("wp_speed_m_s", "number", base.wp_speed_m_s, _positive),
+        wp_speed_m_s=table.take("wp_speed_m_s", "number", base.wp_speed_m_s, positive),
         max_yaw_rate_rad_s=math.radians(yaw_rate_deg_s),
-        speed_response_s=table.take("speed_response_s", "number", base.speed_response_s, _positive),
+        speed_response_s=table.take("speed_response_s", "number", base.speed_response_s, positive),
         yaw_rate_response_s=table.take("yaw_rate_response_s", "number", base.yaw_rate_response_s,
-                                       _positive),
-        thruster_spacing_m=table.take("thruster_spacing_m", "number", base.thruster_spacing_m, _positive),
+                                       positive),
+        thruster_spacing_m=table.take("thruster_spacing_m", "number", base.thruster_spacing_m, positive),
         thruster_max_force_n=table.take("thruster_max_force_n", "number", base.thruster_max_force_n,
-                                        _positive),
+                                        positive),
         rc_steering_channel=table.take("rc_steering_channel", "int", base.rc_steering_channel, _RC_CHANNEL),
         rc_throttle_channel=table.take("rc_throttle_channel", "int", base.rc_throttle_channel, _RC_CHANNEL),
         rc_pwm_min_us=table.take("rc_pwm_min_us", "int", base.rc_pwm_min_us, _PWM),
@@ -263,8 +190,8 @@ def _read_autopilot(table: _Table, base: AutopilotParams) -> AutopilotParams:
     return params
 
 
-def _read_hull(table: _Table) -> HullParams:
-    values = {key: table.take(key, "number", check=_positive) for key in _HULL_KEYS}
+def _read_hull(table: Table) -> HullParams:
+    values = {key: table.take(key, "number", check=positive) for key in _HULL_KEYS}
     table.finish()
     if any(value is None for value in values.values()):
         return PAPER_HULL_13M
@@ -277,7 +204,7 @@ def parse_bridge_config(table: dict, source: str) -> BridgeConfig:
     Relative paths (``signing_key_file``) are taken relative to the directory of `source`.
     """
     problems: list[str] = []
-    top = _Table(table, "bridge", problems)
+    top = Table(table, "bridge", problems)
     profile_name = top.take("profile", "str", check=_profile)
     defaults = LinkConfig(usv=0, url="", target_system=1)
     stream_rate_hz = top.take("stream_rate_hz", "number", defaults.stream_rate_hz, _stream_rate)
@@ -286,13 +213,13 @@ def parse_bridge_config(table: dict, source: str) -> BridgeConfig:
     telemetry = top.take("telemetry", "bool", defaults.telemetry)
     base = BridgeConfig(profile="", links=())
     settings = dict(
-        staleness_timeout_s=top.take("staleness_timeout_s", "number", base.staleness_timeout_s, _positive),
-        heartbeat_timeout_s=top.take("heartbeat_timeout_s", "number", base.heartbeat_timeout_s, _positive),
+        staleness_timeout_s=top.take("staleness_timeout_s", "number", base.staleness_timeout_s, positive),
+        heartbeat_timeout_s=top.take("heartbeat_timeout_s", "number", base.heartbeat_timeout_s, positive),
         command_ack_timeout_s=top.take("command_ack_timeout_s", "number", base.command_ack_timeout_s,
-                                       _positive),
+                                       positive),
         command_attempts=top.take("command_attempts", "int", base.command_attempts,
                                   lambda n: None if n >= 1 else "must be >= 1"),
-        confirm_timeout_s=top.take("confirm_timeout_s", "number", base.confirm_timeout_s, _positive),
+        confirm_timeout_s=top.take("confirm_timeout_s", "number", base.confirm_timeout_s, positive),
         set_mode=top.take("set_mode", "bool", base.set_mode),
         arm=top.take("arm", "bool", base.arm),
     )
@@ -302,11 +229,11 @@ def parse_bridge_config(table: dict, source: str) -> BridgeConfig:
 
     autopilot = AutopilotParams()
     if top.has("autopilot"):
-        autopilot = _read_autopilot(_Table(top.take("autopilot", "table"), "bridge.autopilot", problems),
+        autopilot = _read_autopilot(Table(top.take("autopilot", "table"), "bridge.autopilot", problems),
                                     autopilot)
     hull = PAPER_HULL_13M
     if top.has("hull"):
-        hull = _read_hull(_Table(top.take("hull", "table"), "bridge.hull", problems))
+        hull = _read_hull(Table(top.take("hull", "table"), "bridge.hull", problems))
     else:
         # The profiles turn forces into speeds through this model: a real boat that is not the
         # paper's hull gets wrong setpoints, so the fallback is said out loud, never silent.
@@ -321,12 +248,12 @@ def parse_bridge_config(table: dict, source: str) -> BridgeConfig:
     first_path_of: dict[tuple[str, Any], str] = {}
     for index, raw in enumerate(raw_links or []):
         path = f"bridge.links[{index}]"
-        entry = _Table(raw, path, problems)
+        entry = Table(raw, path, problems)
         if not entry.ok:
             continue
         link_autopilot = autopilot
         if entry.has("autopilot"):
-            link_autopilot = _read_autopilot(_Table(entry.take("autopilot", "table"), f"{path}.autopilot",
+            link_autopilot = _read_autopilot(Table(entry.take("autopilot", "table"), f"{path}.autopilot",
                                                     problems), autopilot)
         link = LinkConfig(
             usv=entry.take("usv", "int", check=lambda n: None if n >= 0 else "must be >= 0"),

@@ -25,7 +25,7 @@ import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from bridge.config import BridgeConfig, LinkConfig
-from bridge.link import HEARTBEAT_PERIOD_S
+from bridge.hub import HEARTBEAT_PERIOD_S
 from bridge.params import PAPER_HULL_13M, RoverMode, VesselState
 from bridge.profiles import Profile, get_profile
 from bridge.telemetry import telemetry_messages, vehicle_heartbeat

@@ -3,7 +3,7 @@
 Threads and call order. `MavlinkLink.open` -> any of `wait_heartbeat`, `send`,
 `set_mode`, `arm`, ... -> `close`. A `ReceiveHub` thread receives on every link it
 is given (one of its own when none is), waiting on all their sockets at once. A
-`HeartbeatPump` thread sends the 1 Hz HEARTBEATs of every link, so neither the
+`HeartbeatPump` thread (both in `bridge.hub`) sends the 1 Hz HEARTBEATs of every link, so neither the
 setpoint stream nor a command waiting for its ACK can delay them. `send` may be called
 from any thread; each frame is sent and logged under the link's lock, which is held
 for one frame only. Commands (`command_long`, `set_mode`, `arm`) block until
@@ -17,19 +17,18 @@ from __future__ import annotations
 
 import logging
 import queue
-import selectors
-import socket
 import threading
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Callable, Iterable, Sequence
+from typing import Callable, Sequence
 
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from bridge.clock import Clock, PeriodicTimer, wall_clock_us
+from bridge.clock import Clock, wall_clock_us
 from bridge.config import LinkConfig
+from bridge.hub import ReceiveHub
 from bridge.params import RoverMode, VesselState
 from bridge.signing import SignatureGuard, SigningCounts
 from bridge.telemetry import mode_name, state_from_telemetry
@@ -37,7 +36,6 @@ from bridge.tlog import TlogWriter
 
 logger = logging.getLogger(__name__)
 
-HEARTBEAT_PERIOD_S = 1.0
 _RESULT_NAMES = {entry: value.name.removeprefix("MAV_RESULT_")
                  for entry, value in mavlink2.enums["MAV_RESULT"].items()}
 _STATUSTEXT_LOG_LEVELS = {
@@ -413,101 +411,3 @@ class MavlinkLink:
                 self._hub.stop()
         with self._lock:
             self._conn.close()
-
-
-class ReceiveHub:
-    """One thread receiving on many links: it sleeps until one of their sockets is readable.
-
-    With a thread per link, a swarm of a thousand links would wake a thousand threads
-    to poll; here nothing runs while nothing arrives, and stopping is immediate.
-    mavutil's own select() is not used: it refuses descriptors >= FD_SETSIZE (1024),
-    which a bridge of a few hundred links (a socket and a log each) passes.
-    """
-
-    def __init__(self):
-        self._selector = selectors.DefaultSelector()
-        self._wake_receive, self._wake_send = socket.socketpair()
-        self._wake_receive.setblocking(False)
-        self._selector.register(self._wake_receive, selectors.EVENT_READ)
-        self._lock = threading.Lock()
-        self._stopping = False
-        self._thread = threading.Thread(target=self._run, name="mavlink-receive", daemon=True)
-
-    def start(self) -> ReceiveHub:
-        self._thread.start()
-        return self
-
-    def add(self, link: MavlinkLink) -> None:
-        with self._lock:
-            self._selector.register(link.fd, selectors.EVENT_READ, link)
-
-    def remove(self, link: MavlinkLink) -> None:
-        """Stop receiving on `link`; returns once the hub is no longer handling it."""
-        with self._lock:
-            try:
-                self._selector.unregister(link.fd)
-            except KeyError:  # a lost link is unregistered as soon as it is found lost
-                pass
-
-    def _run(self) -> None:
-        while True:
-            events = self._selector.select()
-            with self._lock:
-                if self._stopping:
-                    return
-                links = [key.data for key, _ in events if key.data is not None
-                         and key.fd in self._selector.get_map()]
-                for link in links:
-                    link.receive_available()
-                    if link.lost is not None:
-                        self._selector.unregister(link.fd)
-                try:
-                    self._wake_receive.recv(4096)
-                except BlockingIOError:
-                    pass
-
-    def stop(self) -> None:
-        with self._lock:
-            self._stopping = True
-        self._wake_send.send(b"\0")
-        self._thread.join()
-        self._selector.close()
-        self._wake_receive.close()
-        self._wake_send.close()
-
-
-class HeartbeatPump:
-    """Sends a HEARTBEAT on every link at 1 Hz from its own thread.
-
-    `pump(now_s)` does one round and returns when the next is due; the thread only
-    calls it, so the schedule can be driven by hand with any clock.
-    """
-
-    def __init__(self, links: Iterable[MavlinkLink], clock: Clock, period_s: float = HEARTBEAT_PERIOD_S):
-        self._links = tuple(links)
-        self._clock = clock
-        self._timer = PeriodicTimer(period_s, clock.now_s())
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="heartbeats", daemon=True)
-
-    def pump(self, now_s: float) -> float:
-        if self._timer.poll(now_s):
-            for link in self._links:
-                if link.lost is None:
-                    link.send_heartbeat()
-        return self._timer.next_due_s
-
-    def _run(self) -> None:
-        while True:
-            next_due_s = self.pump(self._clock.now_s())
-            if self._stop.wait(max(0.0, next_due_s - self._clock.now_s())):
-                return
-
-    def start(self) -> HeartbeatPump:
-        self._thread.start()
-        return self
-
-    def stop(self) -> None:
-        self._stop.set()
-        if self._thread.is_alive():
-            self._thread.join()

@@ -32,7 +32,8 @@ from bridge.clock import Clock, MonotonicClock, PeriodicTimer
 from bridge.config import BridgeConfig, BridgeConfigError, parse_bridge_config
 from bridge.export import ExportError, export_tlogs
 from bridge.hil import HilConfigError, hil_usv_ids, run_hil
-from bridge.link import HeartbeatPump, LinkError, LinkOpenError, MavlinkLink, ReceiveHub, StatusText
+from bridge.hub import HeartbeatPump, ReceiveHub
+from bridge.link import LinkError, LinkOpenError, MavlinkLink, StatusText
 from bridge.profiles import PROFILES, UnknownProfileError
 from bridge.signing import SigningKeyError, load_signing_key
 from bridge.stream import Bridge, BridgeStartError, start_links

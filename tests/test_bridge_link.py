@@ -11,8 +11,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from bridge.clock import MonotonicClock
 from bridge.config import BridgeConfig, LinkConfig
-from bridge.link import (CommandRefused, CommandTimeout, HeartbeatPump, HeartbeatTimeout, LinkOpenError,
-                         MavlinkLink, NotConfirmed)
+from bridge.hub import HeartbeatPump
+from bridge.link import CommandRefused, CommandTimeout, HeartbeatTimeout, LinkOpenError, MavlinkLink, NotConfirmed
 from bridge.params import AT_REST, PAPER_HULL_13M, AutopilotParams, RoverMode
 from bridge.profiles import PROFILES
 from bridge.sim_autopilot import FakeAutopilot

@@ -7,7 +7,7 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from bridge.clock import PeriodicTimer
-from bridge.link import HeartbeatPump
+from bridge.hub import HeartbeatPump
 from bridge.params import AT_REST, PAPER_HULL_13M, AutopilotParams, RoverMode, VesselState
 from bridge.profiles import (GUIDED_TYPE_MASK, PROFILES, UnknownProfileError, ardupilot_guided,
                              ardupilot_manual, differential_thrust, get_profile, thruster_forces)
