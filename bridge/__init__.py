@@ -8,8 +8,8 @@ and `run_from_args` (``usv-swarm node bridge``), `add_export_arguments` and
 from bridge.config import BridgeConfig, BridgeConfigError, LinkConfig, parse_bridge_config
 from bridge.export import EXPORT_EPOCH_US, ExportError, export_tlogs
 from bridge.hub import HeartbeatPump
-from bridge.link import (CommandRefused, CommandTimeout, HeartbeatTimeout, LinkError, LinkOpenError,
-                         MavlinkLink, NotConfirmed)
+from bridge.connection import LinkError, LinkOpenError
+from bridge.link import CommandRefused, CommandTimeout, HeartbeatTimeout, MavlinkLink, NotConfirmed
 from bridge.params import PAPER_HULL_13M, AutopilotParams, HullParams, RoverMode, VesselState
 from bridge.profiles import PROFILES, Profile, UnknownProfileError, get_profile
 from bridge.signing import SignatureGuard, SigningKeyError, load_signing_key

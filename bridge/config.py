@@ -13,7 +13,7 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
-from bridge.params import PAPER_HULL_13M, AutopilotParams, HullParams
+from bridge.params import PAPER_HULL_13M, AutopilotParams, HullParams, RcChannel
 from bridge.profiles import PROFILES
 from bridge.toml_table import Table, in_range, positive
 
@@ -124,6 +124,14 @@ class BridgeConfig:
     set_mode: bool = True
     #: Arm each vehicle at start (after the mode change).
     arm: bool = False
+    #: Read the parameters the mapping depends on from each vehicle at start (ArduPilot only).
+    read_vehicle_params: bool = True
+    #: Disarm each vehicle once it is confirmed in HOLD at the end.
+    disarm_at_end: bool = True
+    #: How far a boat may be from its scenario start when the run begins [m].
+    start_tolerance_m: float = 5.0
+    #: Take the boats where they are instead of checking their scenario starts.
+    start_anywhere: bool = False
     #: 32-byte MAVLink 2 signing key; None: links are not signed.
     signing_key_file: Path | None = None
     #: Where the section came from, for messages.
@@ -156,14 +164,51 @@ _SYSTEM_ID = in_range(1, 255, "MAVLink system id ")
 _COMPONENT_ID = in_range(0, 255, "MAVLink component id ")
 _RC_CHANNEL = in_range(1, 18, "RC_CHANNELS_OVERRIDE channel ")
 _PWM = in_range(800, 2200, "PWM ")
+_DEADZONE = in_range(0, 200, "RCn_DZ ")
 
 _HULL_KEYS = tuple(f.name for f in fields(HullParams))
 
 
+_RC_SHARED_KEYS = {"min_us": "rc_pwm_min_us", "trim_us": "rc_pwm_trim_us", "max_us": "rc_pwm_max_us",
+                   "deadzone_us": "rc_deadzone_us"}
+
+
+def _read_rc_channel(table: Table, name: str, base: RcChannel, shared: dict[str, int | None]
+                     ) -> tuple[RcChannel, set[str]]:
+    """The channel `name` (``rc_steering``): its own table's keys, else the shared ``rc_pwm_*`` keys, else `base`.
+
+    Returns the channel and which of its fields the scenario set.
+    """
+    values = {key: shared[key] if shared[key] is not None else getattr(base, key) for key in _RC_SHARED_KEYS}
+    given = {key for key in _RC_SHARED_KEYS if shared[key] is not None}
+    if table.has(name):
+        own = Table(table.take(name, "table"), table.key_path(name), table.problems)
+        for key in _RC_SHARED_KEYS:
+            if own.has(key):
+                given.add(key)
+            values[key] = own.take(key, "int", values[key], _DEADZONE if key == "deadzone_us" else _PWM)
+        own.finish()
+    channel = RcChannel(**values)
+    if given and channel.problem():
+        table.problems.append(f"{table.key_path(name)}: {channel.problem()}")
+    return channel, {f"{name}.{key}" for key in given}
+
+
 def _read_autopilot(table: Table, base: AutopilotParams) -> AutopilotParams:
-    """AutopilotParams from `table`, each missing key falling back to `base`'s value."""
+    """AutopilotParams from `table`, each missing key falling back to `base`'s value.
+
+    `explicit` records every vehicle parameter the table (or `base`) sets: at start
+    those must match the vehicle, the others are taken from it.
+    """
+    given = {name for name in ("wp_speed_m_s", "rc_steering_channel", "rc_throttle_channel") if table.has(name)}
+    if table.has("max_yaw_rate_deg_s"):
+        given.add("max_yaw_rate_rad_s")
     yaw_rate_deg_s = table.take("max_yaw_rate_deg_s", "number", math.degrees(base.max_yaw_rate_rad_s),
                                 positive)
+    shared = {key: table.take(shared_key, "int", None, _DEADZONE if key == "deadzone_us" else _PWM)
+              for key, shared_key in _RC_SHARED_KEYS.items()}
+    rc_steering, steering_given = _read_rc_channel(table, "rc_steering", base.rc_steering, shared)
+    rc_throttle, throttle_given = _read_rc_channel(table, "rc_throttle", base.rc_throttle, shared)
     params = replace(
         base,
         wp_speed_m_s=table.take("wp_speed_m_s", "number", base.wp_speed_m_s, positive),
@@ -176,17 +221,14 @@ def _read_autopilot(table: Table, base: AutopilotParams) -> AutopilotParams:
                                         positive),
         rc_steering_channel=table.take("rc_steering_channel", "int", base.rc_steering_channel, _RC_CHANNEL),
         rc_throttle_channel=table.take("rc_throttle_channel", "int", base.rc_throttle_channel, _RC_CHANNEL),
-        rc_pwm_min_us=table.take("rc_pwm_min_us", "int", base.rc_pwm_min_us, _PWM),
-        rc_pwm_trim_us=table.take("rc_pwm_trim_us", "int", base.rc_pwm_trim_us, _PWM),
-        rc_pwm_max_us=table.take("rc_pwm_max_us", "int", base.rc_pwm_max_us, _PWM),
+        rc_steering=rc_steering,
+        rc_throttle=rc_throttle,
+        explicit=base.explicit | given | steering_given | throttle_given,
     )
     table.finish()
     if params.rc_steering_channel == params.rc_throttle_channel:
         table.problems.append(f"{table.path}: rc_steering_channel and rc_throttle_channel are both "
                               f"{params.rc_steering_channel}")
-    if not params.rc_pwm_min_us < params.rc_pwm_trim_us < params.rc_pwm_max_us:
-        table.problems.append(f"{table.path}: needs rc_pwm_min_us < rc_pwm_trim_us < rc_pwm_max_us, got "
-                              f"{params.rc_pwm_min_us}, {params.rc_pwm_trim_us}, {params.rc_pwm_max_us}")
     return params
 
 
@@ -222,6 +264,10 @@ def parse_bridge_config(table: dict, source: str) -> BridgeConfig:
         confirm_timeout_s=top.take("confirm_timeout_s", "number", base.confirm_timeout_s, positive),
         set_mode=top.take("set_mode", "bool", base.set_mode),
         arm=top.take("arm", "bool", base.arm),
+        read_vehicle_params=top.take("read_vehicle_params", "bool", base.read_vehicle_params),
+        disarm_at_end=top.take("disarm_at_end", "bool", base.disarm_at_end),
+        start_tolerance_m=top.take("start_tolerance_m", "number", base.start_tolerance_m, positive),
+        start_anywhere=top.take("start_anywhere", "bool", base.start_anywhere),
     )
     key_file = top.take("signing_key_file", "str", None,
                         lambda s: None if s else "must name a file")

@@ -3,10 +3,11 @@
 Threads and call order. `MavlinkLink.open` -> any of `wait_heartbeat`, `send`,
 `set_mode`, `arm`, ... -> `close`. A `ReceiveHub` thread receives on every link it
 is given (one of its own when none is), waiting on all their sockets at once. A
-`HeartbeatPump` thread (both in `bridge.hub`) sends the 1 Hz HEARTBEATs of every link, so neither the
-setpoint stream nor a command waiting for its ACK can delay them. `send` may be called
-from any thread; each frame is sent and logged under the link's lock, which is held
-for one frame only. Commands (`command_long`, `set_mode`, `arm`) block until
+`HeartbeatPump` thread (both in `bridge.hub`) sends the 1 Hz HEARTBEATs of every
+link, so neither the setpoint stream nor a command waiting for its ACK can delay them.
+`send` may be called from any thread; each frame is sent and logged under the link's
+lock, which is held for one frame only. Commands (`command_long`, `set_mode`, `arm`,
+`disarm`) block until
 acknowledged and confirmed; `submit` runs them on the link's own worker thread instead.
 
 Every wait that can time out raises a named exception (`HeartbeatTimeout`,
@@ -28,6 +29,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from bridge.clock import Clock, wall_clock_us
 from bridge.config import LinkConfig
+from bridge.connection import (CommandRefused, CommandTimeout, HeartbeatTimeout, NotConfirmed, command_name,
+                               open_connection, result_name)
 from bridge.hub import ReceiveHub
 from bridge.params import RoverMode, VesselState
 from bridge.signing import SignatureGuard, SigningCounts
@@ -36,53 +39,12 @@ from bridge.tlog import TlogWriter
 
 logger = logging.getLogger(__name__)
 
-_RESULT_NAMES = {entry: value.name.removeprefix("MAV_RESULT_")
-                 for entry, value in mavlink2.enums["MAV_RESULT"].items()}
 _STATUSTEXT_LOG_LEVELS = {
     mavlink2.MAV_SEVERITY_EMERGENCY: logging.CRITICAL, mavlink2.MAV_SEVERITY_ALERT: logging.CRITICAL,
     mavlink2.MAV_SEVERITY_CRITICAL: logging.CRITICAL, mavlink2.MAV_SEVERITY_ERROR: logging.ERROR,
     mavlink2.MAV_SEVERITY_WARNING: logging.WARNING, mavlink2.MAV_SEVERITY_NOTICE: logging.INFO,
     mavlink2.MAV_SEVERITY_INFO: logging.INFO, mavlink2.MAV_SEVERITY_DEBUG: logging.DEBUG,
 }
-
-
-def command_name(command: int) -> str:
-    entry = mavlink2.enums["MAV_CMD"].get(command)
-    return entry.name if entry else f"command {command}"
-
-
-def result_name(result: int) -> str:
-    return _RESULT_NAMES.get(result, f"result {result}")
-
-
-class LinkError(RuntimeError):
-    """A link failed; the message names its URL."""
-
-
-class LinkOpenError(LinkError):
-    """The connection URL could not be opened."""
-
-
-class HeartbeatTimeout(LinkError, TimeoutError):
-    """No HEARTBEAT from the vehicle in time."""
-
-
-class CommandTimeout(LinkError, TimeoutError):
-    """No COMMAND_ACK after every attempt."""
-
-
-class CommandRefused(LinkError):
-    """The vehicle answered a command with a result other than ACCEPTED."""
-
-    def __init__(self, message: str, *, command: int, result: int):
-        super().__init__(message)
-        self.command = command
-        self.result = result
-        self.result_name = result_name(result)
-
-
-class NotConfirmed(LinkError, TimeoutError):
-    """The vehicle accepted a command, but its HEARTBEAT does not show the result."""
 
 
 @dataclass(frozen=True)
@@ -94,6 +56,8 @@ class VehicleHeartbeat:
     system_status: int
     received_s: float
     count: int
+    #: MAV_AUTOPILOT_*: which firmware the vehicle runs.
+    autopilot: int = mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA
 
     @property
     def armed(self) -> bool:
@@ -115,33 +79,6 @@ class Telemetry:
     received_s: float
 
 
-def connect(device: str, *, source_system: int, source_component: int, baud: int = 115200):
-    """A pymavlink connection to `device` (mavutil syntax) that speaks MAVLink 2 with the ardupilotmega dialect."""
-    conn = mavutil.mavlink_connection(device, baud=baud, source_system=source_system,
-                                      source_component=source_component, retries=1)
-    # mavutil starts in whichever protocol its process-wide dialect says and switches on
-    # the first frame it sees, replacing its MAVLink object (and any signing set on it);
-    # a MAVLink 2 object from the start, with the switch disabled, avoids both.
-    conn.mav = mavlink2.MAVLink(conn, srcSystem=source_system, srcComponent=source_component)
-    conn.mav.robust_parsing = True
-    conn.WIRE_PROTOCOL_VERSION = "2.0"
-    conn.first_byte = False
-    return conn
-
-
-def open_connection(link: LinkConfig):
-    """`connect` to `link.url`; `LinkOpenError` naming the URL when it cannot be opened."""
-    url = link.connection
-    try:
-        return connect(url.mavutil_device, baud=url.baud, source_system=link.own_system,
-                       source_component=link.own_component)
-    except ModuleNotFoundError as exc:
-        raise LinkOpenError(f"cannot open {link.url}: {exc.name} is not installed "
-                            f"(serial links need pyserial)") from None
-    except (OSError, ValueError) as exc:
-        raise LinkOpenError(f"cannot open {link.url}: {exc}") from None
-
-
 class MavlinkLink:
     """One vehicle's link: sends (and logs) frames, receives its HEARTBEAT, acks, telemetry and STATUSTEXT."""
 
@@ -149,6 +86,8 @@ class MavlinkLink:
                  signing: SignatureGuard | None = None, on_statustext: Callable[[int, StatusText], None] | None = None,
                  wall_clock: Callable[[], int] = wall_clock_us):
         self.config = config
+        #: The autopilot parameters the mapping uses: the configured ones, then the vehicle's once read.
+        self.autopilot = config.autopilot
         self.url = config.url
         self.usv = config.usv
         self._conn = conn
@@ -163,6 +102,8 @@ class MavlinkLink:
         self._heartbeat: VehicleHeartbeat | None = None
         self._acks: queue.Queue[tuple[mavlink2.MAVLink_command_ack_message, int]] = queue.Queue()
         self._command_lock = threading.Lock()
+        #: Every PARAM_VALUE from the vehicle, for `bridge.vehicle_params` to take.
+        self.param_values: queue.Queue[mavlink2.MAVLink_param_value_message] = queue.Queue()
         self._local_position: tuple[mavlink2.MAVLink_local_position_ned_message, float] | None = None
         self._attitude: tuple[mavlink2.MAVLink_attitude_message, float] | None = None
         self.statustexts: list[StatusText] = []
@@ -261,7 +202,7 @@ class MavlinkLink:
             with self._heartbeat_changed:
                 count = self._heartbeat.count + 1 if self._heartbeat else 1
                 self._heartbeat = VehicleHeartbeat(msg.custom_mode, msg.base_mode, msg.system_status, now_s,
-                                                   count)
+                                                   count, msg.autopilot)
                 self._heartbeat_changed.notify_all()
         elif msg_type == "COMMAND_ACK" and msg.target_system in (0, self.config.own_system):
             self._acks.put((msg, self._heartbeat.count if self._heartbeat else 0))
@@ -276,6 +217,8 @@ class MavlinkLink:
             self._local_position = (msg, now_s)
         elif msg_type == "ATTITUDE" and from_autopilot:
             self._attitude = (msg, now_s)
+        elif msg_type == "PARAM_VALUE" and from_autopilot:
+            self.param_values.put(msg)
 
     @property
     def heartbeat(self) -> VehicleHeartbeat | None:
@@ -307,12 +250,22 @@ class MavlinkLink:
             return self._heartbeat
 
     def wait_heartbeat(self, timeout_s: float) -> VehicleHeartbeat:
-        """The vehicle's first HEARTBEAT; `HeartbeatTimeout` naming the URL if none comes in `timeout_s`."""
-        return self._await_heartbeat(
-            lambda heartbeat: True, newer_than=0, timeout_s=timeout_s,
-            error=lambda _: HeartbeatTimeout(
-                f"{self.url}: no HEARTBEAT from system {self.config.target_system} component "
-                f"{self.config.target_component} within {timeout_s:g} s"))
+        """The vehicle's first HEARTBEAT; `HeartbeatTimeout` naming the URL if none comes in `timeout_s`.
+
+        When frames came but were refused for their signature, the error says so: the
+        vehicle is there, its key (or its signing) is not the bridge's.
+        """
+        def error(_) -> HeartbeatTimeout:
+            message = (f"{self.url}: no HEARTBEAT from system {self.config.target_system} component "
+                       f"{self.config.target_component} within {timeout_s:g} s")
+            counts = self.signing_counts
+            if counts is not None and counts.refused:
+                message += (f"; {counts.refused} frames from the vehicle refused: bad signature "
+                            f"{counts.bad_signature}, unsigned {counts.unsigned}, replayed {counts.replayed}; "
+                            "check the signing key")
+            return HeartbeatTimeout(message)
+
+        return self._await_heartbeat(lambda heartbeat: True, newer_than=0, timeout_s=timeout_s, error=error)
 
     # -- commands ----------------------------------------------------------------------------
 
@@ -385,13 +338,23 @@ class MavlinkLink:
 
     def arm(self, *, ack_timeout_s: float, attempts: int, confirm_timeout_s: float) -> VehicleHeartbeat:
         """Arm (MAV_CMD_COMPONENT_ARM_DISARM) and return the HEARTBEAT that shows it armed."""
-        heartbeats_at_ack = self.command_long(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,),
+        return self._arm_disarm(True, ack_timeout_s=ack_timeout_s, attempts=attempts,
+                                confirm_timeout_s=confirm_timeout_s)
+
+    def disarm(self, *, ack_timeout_s: float, attempts: int, confirm_timeout_s: float) -> VehicleHeartbeat:
+        """Disarm (MAV_CMD_COMPONENT_ARM_DISARM, param1 = 0) and return the HEARTBEAT that shows it disarmed."""
+        return self._arm_disarm(False, ack_timeout_s=ack_timeout_s, attempts=attempts,
+                                confirm_timeout_s=confirm_timeout_s)
+
+    def _arm_disarm(self, arm: bool, *, ack_timeout_s: float, attempts: int,
+                    confirm_timeout_s: float) -> VehicleHeartbeat:
+        heartbeats_at_ack = self.command_long(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, (1.0 if arm else 0.0,),
                                               ack_timeout_s=ack_timeout_s, attempts=attempts)
         return self._await_heartbeat(
-            lambda heartbeat: heartbeat.armed, newer_than=heartbeats_at_ack, timeout_s=confirm_timeout_s,
+            lambda heartbeat: heartbeat.armed == arm, newer_than=heartbeats_at_ack, timeout_s=confirm_timeout_s,
             error=lambda _: NotConfirmed(
-                f"{self.url}: vehicle {self.config.target_system} accepted arming but its HEARTBEAT "
-                f"shows it disarmed after {confirm_timeout_s:g} s"))
+                f"{self.url}: vehicle {self.config.target_system} accepted {'arming' if arm else 'disarming'} "
+                f"but its HEARTBEAT shows it {'disarmed' if arm else 'armed'} after {confirm_timeout_s:g} s"))
 
     def request_telemetry(self, rate_hz: float, *, ack_timeout_s: float, attempts: int) -> None:
         """Ask for LOCAL_POSITION_NED and ATTITUDE at `rate_hz` (MAV_CMD_SET_MESSAGE_INTERVAL)."""

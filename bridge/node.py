@@ -3,8 +3,9 @@
 `main` is the node; `add_bridge_arguments` / `run_from_args` hang it under the CLI as
 ``usv-swarm node bridge``, and `add_export_arguments` / `run_export_from_args` give
 ``usv-swarm export-mavlink DIR --profile P``. Exit codes: `EXIT_OK`, `EXIT_CONFIG`
-(bad configuration, key or profile), `EXIT_NO_HEARTBEAT` (a vehicle is silent),
-`EXIT_COMMAND` (a mode change, arming or HOLD was refused, unacknowledged or not
+(bad configuration, key or profile, or a vehicle whose parameters differ from the
+scenario's), `EXIT_NO_HEARTBEAT` (a vehicle is silent), `EXIT_COMMAND` (a parameter
+read, mode change, arming, HOLD or disarming was refused, unanswered or not
 confirmed), `EXIT_LINK` (a connection URL could not be opened), `EXIT_RUN` (hardware in
 the loop: the run ended early, see `bridge.hil`).
 
@@ -33,7 +34,8 @@ from bridge.config import BridgeConfig, BridgeConfigError, parse_bridge_config
 from bridge.export import ExportError, export_tlogs
 from bridge.hil import HilConfigError, hil_usv_ids, run_hil
 from bridge.hub import HeartbeatPump, ReceiveHub
-from bridge.link import LinkError, LinkOpenError, MavlinkLink, StatusText
+from bridge.connection import LinkError, LinkOpenError
+from bridge.link import MavlinkLink, StatusText
 from bridge.profiles import PROFILES, UnknownProfileError
 from bridge.signing import SigningKeyError, load_signing_key
 from bridge.stream import Bridge, BridgeStartError, start_links
@@ -52,11 +54,11 @@ EXIT_RUN = 6
 
 
 class BridgeShutdownError(LinkError):
-    """Some vehicles were not confirmed in HOLD when the bridge stopped."""
+    """Some vehicles were not confirmed in HOLD (or, with disarm_at_end, disarmed) when the bridge stopped."""
 
     def __init__(self, errors: dict[int, Exception]):
         self.errors = errors
-        super().__init__("not every vehicle is confirmed in HOLD:\n"
+        super().__init__("not every vehicle is confirmed in HOLD and, where asked, disarmed:\n"
                          + "\n".join(f"  USV {usv}: {exc}" for usv, exc in sorted(errors.items())))
 
 
@@ -100,7 +102,8 @@ def main(zenoh_config: zenoh.Config, swarm: str, bridge_config: BridgeConfig, ou
     Opens every link and waits for its vehicle (`BridgeStartError` if any fails),
     declares the liveliness token ``keys.alive("bridge", name)``, then streams each
     USV's latest tau until stopped, and finally sends zero setpoints and HOLD on every
-    link (`BridgeShutdownError` if a vehicle is not confirmed in HOLD). Logs go to
+    link, then disarms (``disarm_at_end``) (`BridgeShutdownError` if a vehicle is not
+    confirmed in HOLD, or disarmed). Logs go to
     ``out_dir/mavlink/usv<N>.tlog``; events (streaming, hold, statustext) to
     ``keys.event("bridge", name)`` as JSON. Without `stop` it must run on the main thread.
 
@@ -332,7 +335,9 @@ def run_from_args(args: argparse.Namespace) -> int:
         print(f"error: {exc}", file=sys.stderr)
         if exc.open_failed:
             return EXIT_LINK
-        return EXIT_NO_HEARTBEAT if exc.no_heartbeat else EXIT_COMMAND
+        if exc.no_heartbeat:
+            return EXIT_NO_HEARTBEAT
+        return EXIT_CONFIG if exc.misconfigured else EXIT_COMMAND
     except LinkOpenError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_LINK

@@ -30,16 +30,45 @@ PAPER_HULL_13M = HullParams(m11=120e3, m22=177.9e3, m33=636e5, du=215e2, dv=147e
 
 
 @dataclass(frozen=True)
+class RcChannel:
+    """One RC input channel as the autopilot reads it: RCn_MIN, RCn_TRIM, RCn_MAX, RCn_DZ [us].
+
+    ArduPilot reads a pulse inside trim +- deadzone as 0, and scales the rest linearly
+    from the deadzone's edge to the end of its side (RC_Channel::pwm_to_angle_dz_trim).
+    """
+
+    min_us: int = 1100
+    trim_us: int = 1500
+    max_us: int = 1900
+    #: Rover's own default for its steering and throttle channels (RC_Channel's is 0).
+    deadzone_us: int = 30
+
+    def problem(self) -> str | None:
+        """Why ArduPilot could not read both directions on this channel, or None."""
+        if self.min_us < self.trim_us - self.deadzone_us and self.trim_us + self.deadzone_us < self.max_us:
+            return None
+        return (f"needs min < trim - deadzone and trim + deadzone < max, got min {self.min_us}, trim "
+                f"{self.trim_us}, max {self.max_us}, deadzone {self.deadzone_us} us")
+
+
+#: The AutopilotParams fields (and RcChannel fields, as ``rc_steering.min_us``) that mirror a vehicle parameter.
+VEHICLE_FIELDS = ("wp_speed_m_s", "max_yaw_rate_rad_s", "rc_steering_channel", "rc_throttle_channel",
+                  *(f"{channel}.{name}" for channel in ("rc_steering", "rc_throttle")
+                    for name in ("min_us", "trim_us", "max_us", "deadzone_us")))
+
+
+@dataclass(frozen=True)
 class AutopilotParams:
     """What the bridge must know of one boat's autopilot; defaults are ArduPilot Rover's own.
 
-    Each field mirrors a vehicle parameter (named in its comment) and must match it:
-    the bridge cannot read it back, and a mismatch scales the setpoints.
+    Each field named in `VEHICLE_FIELDS` mirrors a vehicle parameter (named in its
+    comment). At start the bridge reads them from the vehicle (docs/mavlink.md): a
+    field in `explicit` must then match the vehicle's value, the others take it.
     """
 
     #: WP_SPEED: the speed that SET_ATTITUDE_TARGET thrust = 1 stands for [m/s].
     wp_speed_m_s: float = 2.0
-    #: ATC_STR_RAT_MAX: the turn rate the steering controller is limited to [rad/s].
+    #: ATC_STR_RAT_MAX: the turn rate the steering controller is limited to [rad/s] (inf: no limit).
     max_yaw_rate_rad_s: float = math.radians(120.0)
     #: Response time of the autopilot's speed loop [s]; None: the hull's own, m11/du.
     speed_response_s: float | None = None
@@ -53,10 +82,17 @@ class AutopilotParams:
     rc_steering_channel: int = 1
     #: RCMAP_THROTTLE: the RC channel carrying throttle.
     rc_throttle_channel: int = 3
-    #: RCn_MIN, RCn_TRIM, RCn_MAX of those channels [us].
-    rc_pwm_min_us: int = 1100
-    rc_pwm_trim_us: int = 1500
-    rc_pwm_max_us: int = 1900
+    #: RCn_MIN, RCn_TRIM, RCn_MAX, RCn_DZ of the steering channel.
+    rc_steering: RcChannel = RcChannel()
+    #: The same of the throttle channel.
+    rc_throttle: RcChannel = RcChannel()
+    #: The `VEHICLE_FIELDS` the scenario set itself (not left to the vehicle or the defaults).
+    explicit: frozenset[str] = frozenset()
+
+    def value(self, name: str):
+        """A `VEHICLE_FIELDS` entry's value (``rc_steering.min_us`` is a field of a channel)."""
+        channel, _, field_name = name.rpartition(".")
+        return getattr(getattr(self, channel) if channel else self, field_name)
 
 
 class RoverMode(IntEnum):

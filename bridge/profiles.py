@@ -19,7 +19,7 @@ from typing import Protocol
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from bridge.params import AT_REST, AutopilotParams, HullParams, RoverMode, VesselState
+from bridge.params import AT_REST, AutopilotParams, HullParams, RcChannel, RoverMode, VesselState
 
 #: SET_ATTITUDE_TARGET: use body yaw rate and thrust only (Rover ignores the rest anyway).
 GUIDED_TYPE_MASK = (mavlink2.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
@@ -89,19 +89,51 @@ def ardupilot_guided(tau_u_n: float, tau_r_n_m: float, state: VesselState, hull:
         thrust=_clip(speed_m_s / autopilot.wp_speed_m_s, 1.0))
 
 
+def rc_pwm_us(command: float, channel: RcChannel) -> int:
+    """The pulse [us] that ArduPilot reads as `command` in [-1, 1] on `channel`, to the nearest microsecond.
+
+    The inverse of RC_Channel::pwm_to_angle_dz_trim, which reads a pulse within trim +-
+    deadzone as 0 and is linear from the deadzone's edge to RCn_MAX (or RCn_MIN):
+    a pulse scaled from trim alone would lose the deadzone's share of every command.
+    """
+    if command > 0:
+        edge_us = channel.trim_us + channel.deadzone_us
+        return round(edge_us + command * (channel.max_us - edge_us))
+    if command < 0:
+        edge_us = channel.trim_us - channel.deadzone_us
+        return round(edge_us + command * (edge_us - channel.min_us))
+    return channel.trim_us
+
+
+def manual_control_axis(pwm_us: int, channel: RcChannel) -> int:
+    """The MANUAL_CONTROL axis value in [-1000, 1000] that ArduPilot turns into `pwm_us` on `channel`.
+
+    GCS_MAVLINK::manual_override overrides the channel with
+    trunc(RCn_MIN + (RCn_MAX - RCn_MIN) (value + 1000) / 2000). The smallest value that
+    reaches `pwm_us` gives exactly `pwm_us`: one step of value moves the pulse by
+    (RCn_MAX - RCn_MIN) / 2000, under 1 us for any range within 800..2200 us.
+    """
+    span_us = channel.max_us - channel.min_us
+    steps = -(-2 * STICK_FULL_SCALE * (pwm_us - channel.min_us) // span_us)  # a ceiling, in integers
+    return max(-STICK_FULL_SCALE, min(STICK_FULL_SCALE, steps - STICK_FULL_SCALE))
+
+
 def ardupilot_manual(tau_u_n: float, tau_r_n_m: float, state: VesselState, hull: HullParams,
                      autopilot: AutopilotParams, *, target_system: int, target_component: int,
                      time_boot_ms: int) -> mavlink2.MAVLink_manual_control_message:
     """MANUAL_CONTROL for Rover MANUAL: y = steering, z = throttle, tau over its saturation.
 
-    Rover maps y and z in [-1000, 1000] across each channel's RCn_MIN..RCn_MAX itself,
-    so no PWM calibration is needed here; x and r are flagged unused.
+    Rover turns y and z into an RC override of its steering and throttle channels, then
+    reads those through their deadzones; each axis is the value whose pulse reads back
+    as the fraction asked for (`rc_pwm_us`, `manual_control_axis`). x and r are flagged unused.
     """
     steering = _clip(tau_r_n_m / hull.tau_r_max_n_m, 1.0)
     throttle = _clip(tau_u_n / hull.tau_u_max_n, 1.0)
     return mavlink2.MAVLink_manual_control_message(
-        target=target_system, x=STICK_UNUSED, y=round(STICK_FULL_SCALE * steering),
-        z=round(STICK_FULL_SCALE * throttle), r=STICK_UNUSED, buttons=0)
+        target=target_system, x=STICK_UNUSED,
+        y=manual_control_axis(rc_pwm_us(steering, autopilot.rc_steering), autopilot.rc_steering),
+        z=manual_control_axis(rc_pwm_us(throttle, autopilot.rc_throttle), autopilot.rc_throttle),
+        r=STICK_UNUSED, buttons=0)
 
 
 def thruster_forces(tau_u_n: float, tau_r_n_m: float, autopilot: AutopilotParams) -> tuple[float, float]:
@@ -118,13 +150,6 @@ def thruster_forces(tau_u_n: float, tau_r_n_m: float, autopilot: AutopilotParams
     return common_n + differential_n, common_n - differential_n
 
 
-def _pwm_us(command: float, autopilot: AutopilotParams) -> int:
-    """RC PWM for a command in [-1, 1], linear on each side of trim as Rover reads it."""
-    span_us = (autopilot.rc_pwm_max_us - autopilot.rc_pwm_trim_us if command >= 0
-               else autopilot.rc_pwm_trim_us - autopilot.rc_pwm_min_us)
-    return round(autopilot.rc_pwm_trim_us + command * span_us)
-
-
 def differential_thrust(tau_u_n: float, tau_r_n_m: float, state: VesselState, hull: HullParams,
                         autopilot: AutopilotParams, *, target_system: int, target_component: int,
                         time_boot_ms: int) -> mavlink2.MAVLink_rc_channels_override_message:
@@ -132,16 +157,17 @@ def differential_thrust(tau_u_n: float, tau_r_n_m: float, state: VesselState, hu
 
     The per-thruster commands n = T / T_max are sent as the steering and throttle that
     ArduPilot's skid-steer mixer (left = throttle + steering, right = throttle - steering)
-    turns back into exactly n_L and n_R: steering = (n_L - n_R)/2, throttle = (n_L + n_R)/2.
-    Going through the mixer rather than driving the thruster outputs directly keeps
-    the autopilot's arming checks and failsafes in force.
+    turns back into n_L and n_R: steering = (n_L - n_R)/2, throttle = (n_L + n_R)/2, each
+    sent as the pulse the vehicle reads back as that value (`rc_pwm_us`). Going through
+    the mixer rather than driving the thruster outputs directly keeps the autopilot's
+    arming checks and failsafes in force.
     """
     left_n, right_n = thruster_forces(tau_u_n, tau_r_n_m, autopilot)
     left = left_n / autopilot.thruster_max_force_n
     right = right_n / autopilot.thruster_max_force_n
     channels = [RC_CHANNEL_UNUSED] * 18
-    channels[autopilot.rc_steering_channel - 1] = _pwm_us((left - right) / 2.0, autopilot)
-    channels[autopilot.rc_throttle_channel - 1] = _pwm_us((left + right) / 2.0, autopilot)
+    channels[autopilot.rc_steering_channel - 1] = rc_pwm_us((left - right) / 2.0, autopilot.rc_steering)
+    channels[autopilot.rc_throttle_channel - 1] = rc_pwm_us((left + right) / 2.0, autopilot.rc_throttle)
     return mavlink2.MAVLink_rc_channels_override_message(target_system, target_component, *channels)
 
 
@@ -155,6 +181,8 @@ class Profile:
     message_type: str
     #: AutopilotParams fields that have no default this profile can use.
     requires: tuple[str, ...] = ()
+    #: What the mapping depends on, read from the vehicle at start (`bridge.vehicle_params.PARAMETER_GROUPS`).
+    reads: tuple[str, ...] = ()
 
     def zero_setpoint(self, hull: HullParams, autopilot: AutopilotParams, *, target_system: int,
                       target_component: int, time_boot_ms: int) -> mavlink2.MAVLink_message:
@@ -195,10 +223,11 @@ def implausible_tau(tau_u_n: float, tau_r_n_m: float, hull: HullParams) -> str |
 
 
 PROFILES: dict[str, Profile] = {profile.name: profile for profile in (
-    Profile("ardupilot-guided", ardupilot_guided, RoverMode.GUIDED, "SET_ATTITUDE_TARGET"),
-    Profile("ardupilot-manual", ardupilot_manual, RoverMode.MANUAL, "MANUAL_CONTROL"),
+    Profile("ardupilot-guided", ardupilot_guided, RoverMode.GUIDED, "SET_ATTITUDE_TARGET",
+            reads=("guided",)),
+    Profile("ardupilot-manual", ardupilot_manual, RoverMode.MANUAL, "MANUAL_CONTROL", reads=("rc",)),
     Profile("differential-thrust", differential_thrust, RoverMode.MANUAL, "RC_CHANNELS_OVERRIDE",
-            requires=("thruster_spacing_m", "thruster_max_force_n")),
+            requires=("thruster_spacing_m", "thruster_max_force_n"), reads=("rc", "skid_steering")),
 )}
 
 

@@ -3,7 +3,9 @@
 It is not a vehicle model: it sends HEARTBEATs (and, if given a state, telemetry),
 records and decodes every frame it receives, answers COMMAND_LONG as told (ignore the
 first N, refuse some commands with a given result, or accept and apply mode changes
-and arming), and can sign like a real autopilot. Everything runs on one thread, as a
+and arming), answers PARAM_REQUEST_READ and PARAM_REQUEST_LIST from its parameter
+table as ArduPilot does (values cast to float, no answer for an unknown name), and can
+sign like a real autopilot. Everything runs on one thread, as a
 firmware main loop would.
 """
 
@@ -12,17 +14,42 @@ from __future__ import annotations
 import threading
 import time
 from dataclasses import dataclass
-from typing import Callable, Mapping
+from typing import Callable, Collection, Mapping
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from bridge.clock import PeriodicTimer
-from bridge.link import connect
+from bridge.connection import connect
 from bridge.params import RoverMode, VesselState
 from bridge.signing import SignatureGuard
 from bridge.telemetry import telemetry_messages, vehicle_heartbeat
 
 _POLL_S = 0.01
+
+
+def _rover_defaults() -> dict[str, float]:
+    defaults = {"WP_SPEED": 2.0, "ATC_STR_RAT_MAX": 120.0, "RCMAP_ROLL": 1, "RCMAP_THROTTLE": 3,
+                "MOT_STR_THR_MIX": 0.5, "MOT_THST_EXPO": 0.0, "MOT_THR_MIN": 0, "MOT_THR_MAX": 100,
+                "MOT_SLEWRATE": 100}
+    for n in range(1, 17):
+        defaults.update({f"RC{n}_MIN": 1100, f"RC{n}_TRIM": 1500, f"RC{n}_MAX": 1900, f"RC{n}_DZ": 0,
+                         f"SERVO{n}_FUNCTION": 0})
+    # Rover gives its steering and throttle inputs a deadzone, and those outputs their functions.
+    defaults.update({"RC1_DZ": 30, "RC3_DZ": 30, "SERVO1_FUNCTION": 26, "SERVO3_FUNCTION": 70})
+    return defaults
+
+
+#: ArduPilot Rover's defaults of the parameters the bridge reads (steering on RC1 and SERVO1,
+#: throttle on RC3 and SERVO3).
+ROVER_DEFAULTS: Mapping[str, float] = _rover_defaults()
+_REAL_PARAMETERS = {"WP_SPEED", "ATC_STR_RAT_MAX", "MOT_STR_THR_MIX", "MOT_THST_EXPO"}
+
+
+def param_type(name: str) -> int:
+    """The MAV_PARAM_TYPE ArduPilot gives a parameter of `ROVER_DEFAULTS` (RCMAP_* are AP_Int8)."""
+    if name in _REAL_PARAMETERS:
+        return mavlink2.MAV_PARAM_TYPE_REAL32
+    return mavlink2.MAV_PARAM_TYPE_INT8 if name.startswith("RCMAP_") else mavlink2.MAV_PARAM_TYPE_INT16
 
 
 @dataclass(frozen=True)
@@ -41,12 +68,17 @@ class FakeAutopilot:
                  send_heartbeats: bool = True, ignore_commands: int = 0,
                  command_results: Mapping[int, int] | None = None, apply_commands: bool = True,
                  signing_key: bytes | None = None, telemetry_state: VesselState | None = None,
-                 telemetry_period_s: float = 0.1):
+                 telemetry_period_s: float = 0.1, params: Mapping[str, float] | None = None,
+                 param_ignore: Collection[str] = (), firmware: int = mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA):
+        """`params` override `ROVER_DEFAULTS`; names in `param_ignore` get no answer, as unknown ones."""
         self.system = system
         self.component = component
         self.mode = int(mode)
         self.armed = False
         self.telemetry_state = telemetry_state
+        self.params = {**ROVER_DEFAULTS, **(params or {})}
+        self._param_ignore = set(param_ignore)
+        self._firmware = firmware
         self._conn = connect(device, source_system=system, source_component=component)
         self.signing = SignatureGuard(signing_key) if signing_key is not None else None
         if self.signing is not None:
@@ -115,7 +147,7 @@ class FakeAutopilot:
         while not self._stop.is_set():
             now_s = time.monotonic()
             if self._send_heartbeats and self._heartbeat_timer.poll(now_s):
-                self.send(vehicle_heartbeat(self.mode, self.armed))
+                self.send(vehicle_heartbeat(self.mode, self.armed, autopilot=self._firmware))
             if self.telemetry_state is not None and self._telemetry_timer.poll(now_s):
                 for msg in telemetry_messages(self.telemetry_state, int((now_s - self._start_s) * 1000)):
                     self.send(msg)
@@ -135,8 +167,29 @@ class FakeAutopilot:
         with self._received_changed:
             self.received.append(Received(time.monotonic(), msg))
             self._received_changed.notify_all()
-        if msg.get_type() == "COMMAND_LONG" and msg.target_system == self.system:
+        if getattr(msg, "target_system", None) != self.system:
+            return
+        if msg.get_type() == "COMMAND_LONG":
             self._answer(msg)
+        elif msg.get_type() == "PARAM_REQUEST_READ":
+            if msg.param_index == -1:
+                name = msg.param_id
+            elif 0 <= msg.param_index < len(self.params):
+                name = list(self.params)[msg.param_index]
+            else:
+                return
+            if name in self.params:
+                self._send_param(name)
+        elif msg.get_type() == "PARAM_REQUEST_LIST":
+            for name in self.params:
+                self._send_param(name)
+
+    def _send_param(self, name: str) -> None:
+        if name in self._param_ignore:
+            return
+        self.send(mavlink2.MAVLink_param_value_message(
+            name.encode(), float(self.params[name]), param_type(name), len(self.params),
+            list(self.params).index(name)))
 
     def _answer(self, command: mavlink2.MAVLink_command_long_message) -> None:
         if self._ignore_remaining > 0:

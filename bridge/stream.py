@@ -1,6 +1,7 @@
 """The bridge's core, without Zenoh: start the links, stream each USV's mapped tau, stop safely.
 
-Call order: `start_links` (first HEARTBEAT, mode, arming, telemetry requests) ->
+Call order: `start_links` (first HEARTBEAT, the vehicle's parameters, mode, arming,
+telemetry requests) ->
 `Bridge` -> any number of `receive_tau` / `receive_state` / `step` -> `Bridge.shutdown`.
 `step(now_s)` is driven by an injected clock; each link sends at its own rate.
 
@@ -10,6 +11,7 @@ the profile's setpoint; when tau goes stale (older than `staleness_timeout_s`) o
 controller flags SAFE_STOP, it sends a zero setpoint and requests HOLD, and from then
 on streams zeros. It never leaves HOLD by itself: re-engaging a boat after a fault is
 the operator's decision (restart the bridge, or change mode from the ground station).
+`Bridge.shutdown` ends every link in HOLD and, with `disarm_at_end`, disarmed.
 """
 
 from __future__ import annotations
@@ -25,9 +27,11 @@ import numpy as np
 
 from bridge.clock import PeriodicTimer
 from bridge.config import BridgeConfig
-from bridge.link import HeartbeatTimeout, LinkError, LinkOpenError, MavlinkLink
+from bridge.connection import LinkError, LinkOpenError
+from bridge.link import HeartbeatTimeout, MavlinkLink
 from bridge.params import AT_REST, RoverMode, VesselState
 from bridge.profiles import Profile, get_profile
+from bridge.vehicle_params import VehicleParamsError, vehicle_autopilot
 from usv_swarm.wire import STATE_DTYPE, Message, StateFlag, TauFlag
 
 logger = logging.getLogger(__name__)
@@ -51,10 +55,19 @@ class BridgeStartError(LinkError):
     def open_failed(self) -> bool:
         return any(isinstance(exc, LinkOpenError) for exc in self.errors.values())
 
+    @property
+    def misconfigured(self) -> bool:
+        """Some vehicle is not the boat the scenario describes, or cannot be mapped to as it is set up."""
+        return any(isinstance(exc, VehicleParamsError) and not isinstance(exc, TimeoutError)
+                   for exc in self.errors.values())
+
 
 def _start_link(link: MavlinkLink, config: BridgeConfig, profile: Profile) -> None:
     link.wait_heartbeat(config.heartbeat_timeout_s)
     commands = dict(ack_timeout_s=config.command_ack_timeout_s, attempts=config.command_attempts)
+    # Before the mode changes: a boat the scenario describes wrongly is left as it was.
+    if config.read_vehicle_params:
+        link.autopilot = vehicle_autopilot(link, profile, **commands)
     if config.set_mode:
         link.set_mode(profile.vehicle_mode, confirm_timeout_s=config.confirm_timeout_s, **commands)
     if config.arm:
@@ -64,7 +77,7 @@ def _start_link(link: MavlinkLink, config: BridgeConfig, profile: Profile) -> No
 
 
 def start_links(links: Sequence[MavlinkLink], config: BridgeConfig) -> None:
-    """Wait for every vehicle's HEARTBEAT, then set its mode, arm it and ask for telemetry as configured.
+    """Wait for every vehicle's HEARTBEAT, read its parameters, set its mode, arm it, ask for telemetry, as configured.
 
     The links start in parallel (each on its own command thread); every failure is
     collected and raised once in a `BridgeStartError` naming each USV.
@@ -112,7 +125,7 @@ class LinkStreamer:
                     time_boot_ms=self.link.time_boot_ms())
 
     def send_zero(self) -> None:
-        self.link.send(self._profile.zero_setpoint(self._config.hull, self.link.config.autopilot,
+        self.link.send(self._profile.zero_setpoint(self._config.hull, self.link.autopilot,
                                                    **self._targets()))
 
     def step(self, now_s: float, tau: TauSample | None, state: VesselState) -> None:
@@ -125,7 +138,7 @@ class LinkStreamer:
             self._on_event({"event": "streaming", "usv": self.usv})
         if self.phase is Phase.STREAMING and fresh:
             message, refusal = self._profile.checked_setpoint(tau.tau_u_n, tau.tau_r_n_m, state, self._config.hull,
-                                                              self.link.config.autopilot, **self._targets())
+                                                              self.link.autopilot, **self._targets())
             self.link.send(message)
             if refusal is not None:
                 self._refused(refusal)
@@ -166,6 +179,26 @@ class LinkStreamer:
         else:
             logger.error("USV %d: HOLD failed: %s", self.usv, error)
             self._on_event({"event": "hold", "usv": self.usv, "result": "failed", "error": str(error)})
+
+    def request_disarm(self) -> Future:
+        """Ask for disarming on the link's command thread (once HOLD is confirmed)."""
+        self._on_event({"event": "disarm", "usv": self.usv, "result": "requested"})
+        future = self.link.submit(self.link.disarm, ack_timeout_s=self._config.command_ack_timeout_s,
+                                  attempts=self._config.command_attempts,
+                                  confirm_timeout_s=self._config.confirm_timeout_s)
+        future.add_done_callback(self._disarm_done)
+        return future
+
+    def _disarm_done(self, future: Future) -> None:
+        if future.cancelled():
+            return
+        error = future.exception()
+        if error is None:
+            logger.info("USV %d: disarmed", self.usv)
+            self._on_event({"event": "disarm", "usv": self.usv, "result": "confirmed"})
+        else:
+            logger.error("USV %d: disarming failed: %s", self.usv, error)
+            self._on_event({"event": "disarm", "usv": self.usv, "result": "failed", "error": str(error)})
 
     @property
     def held(self) -> bool:
@@ -228,9 +261,11 @@ class Bridge:
         return np.array(rows, dtype=STATE_DTYPE)
 
     def shutdown(self, timeout_s: float | None = None) -> dict[int, Exception]:
-        """Zero setpoints on every link, then HOLD where not already confirmed; wait for the acks.
+        """Zero setpoints on every link, then HOLD where not already confirmed, then (`disarm_at_end`) disarm.
 
-        Returns the failures by USV (empty when every vehicle is confirmed in HOLD).
+        Each stage waits for the acks and confirmations of every link at once, at most
+        `timeout_s`. A vehicle is disarmed only once it is confirmed in HOLD. Returns the
+        failures by USV (empty when every vehicle is confirmed in HOLD, and disarmed if asked).
         """
         if timeout_s is None:
             timeout_s = (self.config.command_attempts * self.config.command_ack_timeout_s
@@ -246,11 +281,21 @@ class Bridge:
                 pending[usv] = streamer.hold
             else:
                 pending[usv] = streamer.request_hold("bridge shutting down")
-        wait(pending.values(), timeout=timeout_s)
-        errors: dict[int, Exception] = {}
-        for usv, future in pending.items():
-            if not future.done():
-                errors[usv] = TimeoutError(f"USV {usv}: HOLD not confirmed within {timeout_s:g} s")
-            elif future.exception() is not None:
-                errors[usv] = future.exception()
-        return errors
+        errors = _failures(pending, timeout_s, "HOLD")
+        if self.config.disarm_at_end:
+            disarming = {usv: streamer.request_disarm() for usv, streamer in self.streamers.items()
+                         if streamer.link.lost is None and streamer.held}
+            errors.update(_failures(disarming, timeout_s, "disarming"))
+        return dict(sorted(errors.items()))
+
+
+def _failures(pending: dict[int, Future], timeout_s: float, what: str) -> dict[int, Exception]:
+    """Wait for every future at once; the exception (or time-out) of each that failed, by USV."""
+    wait(pending.values(), timeout=timeout_s)
+    errors: dict[int, Exception] = {}
+    for usv, future in pending.items():
+        if not future.done():
+            errors[usv] = TimeoutError(f"USV {usv}: {what} not confirmed within {timeout_s:g} s")
+        elif future.exception() is not None:
+            errors[usv] = future.exception()
+    return errors

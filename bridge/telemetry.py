@@ -41,13 +41,14 @@ def telemetry_messages(state: VesselState, time_boot_ms: int) -> tuple[
     return local_position, attitude
 
 
-def vehicle_heartbeat(mode: int, armed: bool) -> mavlink2.MAVLink_heartbeat_message:
-    """The HEARTBEAT an ArduPilot boat in Rover mode `mode` sends."""
+def vehicle_heartbeat(mode: int, armed: bool, *, autopilot: int = mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA
+                      ) -> mavlink2.MAVLink_heartbeat_message:
+    """The HEARTBEAT an ArduPilot boat in Rover mode `mode` sends (`autopilot`: as another firmware would)."""
     base_mode = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
     if armed:
         base_mode |= mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
     return mavlink2.MAVLink_heartbeat_message(
-        type=mavlink2.MAV_TYPE_SURFACE_BOAT, autopilot=mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA,
+        type=mavlink2.MAV_TYPE_SURFACE_BOAT, autopilot=autopilot,
         base_mode=base_mode, custom_mode=int(mode),
         system_status=mavlink2.MAV_STATE_ACTIVE if armed else mavlink2.MAV_STATE_STANDBY, mavlink_version=3)
 

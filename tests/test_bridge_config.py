@@ -121,14 +121,16 @@ def test_every_problem_is_reported_at_once():
         "bridge.links[1].stream_rate_hz = 0.2: must be > 0.333 Hz",
         "bridge.links[2].usv: required key is missing",
         "bridge.links[2].url = 'tcp:127.0.0.1:5760': already used by bridge.links[1]",
-        "bridge.links[2].autopilot: needs rc_pwm_min_us < rc_pwm_trim_us < rc_pwm_max_us, got 1600, 1500, 1900",
+        "bridge.links[2].autopilot.rc_steering: needs min < trim - deadzone and trim + deadzone < max, got min "
+        "1600, trim 1500, max 1900, deadzone 30 us",
+        "bridge.links[2].autopilot.rc_throttle: needs min < trim - deadzone",
         "bridge.autopilot.thruster_spacing_m: required by profile 'differential-thrust' "
         "(missing for links[0], links[1], links[2])",
     ]
     for text in expected:
         assert text in message
-    # the 13 above, the other 6 missing hull keys and thruster_max_force_n
-    assert len(info.value.problems) == 20
+    # the 14 above, the other 6 missing hull keys and thruster_max_force_n
+    assert len(info.value.problems) == 21
     assert message.count("bridge.hull.") == 7
 
 

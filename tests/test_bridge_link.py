@@ -12,7 +12,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from bridge.clock import MonotonicClock
 from bridge.config import BridgeConfig, LinkConfig
 from bridge.hub import HeartbeatPump
-from bridge.link import CommandRefused, CommandTimeout, HeartbeatTimeout, LinkOpenError, MavlinkLink, NotConfirmed
+from bridge.connection import LinkOpenError
+from bridge.link import CommandRefused, CommandTimeout, HeartbeatTimeout, MavlinkLink, NotConfirmed
 from bridge.params import AT_REST, PAPER_HULL_13M, AutopilotParams, RoverMode
 from bridge.profiles import PROFILES
 from bridge.sim_autopilot import FakeAutopilot
@@ -198,10 +199,11 @@ def test_peer_decodes_each_profile_with_the_mapped_fields(fake, open_link, name)
     expected = {
         # 6e4 / 21500 = 2.7907 m/s over WP_SPEED 4; 4e4 / 8.02e6 rad/s
         "ardupilot-guided": {"thrust": 6e4 / 21500 / 4.0, "body_yaw_rate": 4e4 / 8.02e6, "type_mask": 131},
-        # 6e4 / 1e6 and 4e4 / 1e9 of full scale 1000
-        "ardupilot-manual": {"z": 60, "y": 0, "target": 1},
-        # T_L = 4e4, T_R = 2e4 of 5e4: steering 0.2, throttle 0.6 around 1500 us +- 400
-        "differential-thrust": {"chan1_raw": 1580, "chan3_raw": 1740, "chan2_raw": 65535},
+        # throttle 6e4 / 1e6: 1530 + 0.06 * 370 = 1552 us, z = ceil(2000 (1552 - 1100) / 800) - 1000;
+        # steering 4e4 / 1e9: the deadzone's edge, 1530 us, y = ceil(2000 * 430 / 800) - 1000
+        "ardupilot-manual": {"z": 130, "y": 75, "target": 1},
+        # T_L = 4e4, T_R = 2e4 of 5e4: steering 0.2, throttle 0.6 beyond the 30 us deadzone, 370 us span
+        "differential-thrust": {"chan1_raw": 1604, "chan3_raw": 1752, "chan2_raw": 65535},
     }[name]
     np.testing.assert_allclose([getattr(got, key) for key in expected], list(expected.values()), rtol=1e-6)
     assert (got.get_srcSystem(), got.get_srcComponent()) == (255, 190)
@@ -274,9 +276,12 @@ def test_safe_stop_flag_holds_at_once(fake, open_link):
     bridge.receive_tau(tau_message(4, 5e5, 0.0, flags=TauFlag.SAFE_STOP), received_s=0.1)
     bridge.step(0.1)
     bridge.streamers[4].hold.result(timeout=2.0)
-    assert [r.msg.z for r in fake.messages("MANUAL_CONTROL")] == [500, 0]
-    assert bridge.shutdown() == {}  # already held: zero setpoint only, no second request
-    assert len(fake.messages("COMMAND_LONG")) == 1
+    # throttle 0.5: 1530 + 185 = 1715 us, z = ceil(2000 * 615 / 800) - 1000 = 538
+    assert [r.msg.z for r in fake.messages("MANUAL_CONTROL")] == [538, 0]
+    assert bridge.shutdown() == {}  # already held: zero setpoint and disarming, no second HOLD request
+    assert [(r.msg.command, r.msg.param1) for r in fake.messages("COMMAND_LONG")] == [
+        (mavlink2.MAV_CMD_DO_SET_MODE, mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED),
+        (mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0.0)]
 
 
 def test_heartbeat_holds_at_1_hz_while_setpoints_stream_at_10_hz_and_a_command_blocks(open_link):

@@ -72,7 +72,7 @@ def test_node_streams_mapped_tau_publishes_telemetry_and_holds_when_tau_stops(tm
     port = free_tcp_port()
     boat = VesselState(x=5.0, y=-2.0, psi=0.3, u=1.5, v=0.1, r=0.02)
     events, states, alive = [], [], threading.Event()
-    with FakeAutopilot(heartbeat_period_s=0.1, telemetry_state=boat) as autopilot, \
+    with FakeAutopilot(heartbeat_period_s=0.1, telemetry_state=boat, params={"WP_SPEED": 4.0}) as autopilot, \
             zenoh.open(zenoh_config(connect=[], listen=[f"tcp/127.0.0.1:{port}"], config_file=None)) as session:
         session.declare_subscriber(KEYS.event("bridge", "bridge"), lambda s: events.append(json.loads(s.payload.to_bytes())))
         session.declare_subscriber(KEYS.state("bridge"), lambda s: states.append(decode(s.payload.to_bytes())))
@@ -124,7 +124,7 @@ def test_node_streams_mapped_tau_publishes_telemetry_and_holds_when_tau_stops(tm
     assert [(c.command, c.param1) for c in requests if c.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL] == [
         (mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 32.0), (mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 30.0)]
     logged = {msg.get_type() for _, msg in read_tlog(tmp_path / "mavlink" / "usv7.tlog") if msg.get_srcSystem() == 255}
-    assert logged == {"HEARTBEAT", "COMMAND_LONG", "SET_ATTITUDE_TARGET"}
+    assert logged == {"HEARTBEAT", "PARAM_REQUEST_READ", "COMMAND_LONG", "SET_ATTITUDE_TARGET"}
 
 
 def write_scenario(path, url, **bridge):
@@ -174,7 +174,8 @@ def test_node_sends_the_zero_setpoint_for_a_nan_tau(tmp_path, profile):
     port = free_tcp_port()
     events = []
     message_type, zero = ZERO_FIELDS[profile]
-    with FakeAutopilot(heartbeat_period_s=0.1) as autopilot, \
+    twin_thrusters = {"SERVO1_FUNCTION": 73, "SERVO3_FUNCTION": 74}  # used by differential-thrust only
+    with FakeAutopilot(heartbeat_period_s=0.1, params=twin_thrusters) as autopilot, \
             zenoh.open(zenoh_config(connect=[], listen=[f"tcp/127.0.0.1:{port}"], config_file=None)) as session:
         session.declare_subscriber(KEYS.event("bridge", "bridge"), lambda s: events.append(json.loads(s.payload.to_bytes())))
         alive = threading.Event()

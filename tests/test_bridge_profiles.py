@@ -8,7 +8,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from bridge.clock import PeriodicTimer
 from bridge.hub import HeartbeatPump
-from bridge.params import AT_REST, PAPER_HULL_13M, AutopilotParams, RoverMode, VesselState
+from bridge.params import AT_REST, PAPER_HULL_13M, AutopilotParams, RcChannel, RoverMode, VesselState
 from bridge.profiles import (GUIDED_TYPE_MASK, PROFILES, UnknownProfileError, ardupilot_guided,
                              ardupilot_manual, differential_thrust, get_profile, thruster_forces)
 from bridge.telemetry import state_from_telemetry, telemetry_messages
@@ -53,8 +53,11 @@ def test_guided_clips_to_wp_speed_and_turn_rate_limit():
 
 
 def test_manual_is_tau_over_saturation_on_y_and_z():
+    # RC 1100/1500/1900, deadzone 30. Throttle 0.25: 1530 + 0.25 * 370 = 1622.5 -> 1622 us, reached by
+    # z = ceil(2000 (1622 - 1100) / 800) - 1000 = 305. Steering -0.3: 1470 - 0.3 * 370 = 1359 us,
+    # y = ceil(2000 * 259 / 800) - 1000 = -352 (1100 + 800 * 648 / 2000 = 1359.2 -> 1359).
     msg = ardupilot_manual(2.5e5, -3e8, AT_REST, HULL, GUIDED, **TARGETS)
-    assert (msg.target, msg.y, msg.z) == (3, -300, 250)
+    assert (msg.target, msg.y, msg.z) == (3, -352, 305)
     assert msg.x == msg.r == 32767  # flagged unused
     clipped = ardupilot_manual(2e6, 2e9, AT_REST, HULL, GUIDED, **TARGETS)
     assert (clipped.y, clipped.z) == (1000, 1000)
@@ -74,9 +77,10 @@ def test_thruster_saturation_keeps_the_yaw_moment():
 
 
 @pytest.mark.parametrize("tau_u, tau_r, steering_pwm, throttle_pwm", [
-    (6e4, 4e4, 1580, 1740),     # n = 0.8 / 0.4: steering 0.2, throttle 0.6
-    (2e5, 1.2e5, 1740, 1660),   # n = 1.0 / -0.2: steering 0.6, throttle 0.4
-    (-4e4, 0.0, 1500, 1340),    # n = -0.4 each: reverse below trim, 400 us span
+    # Rover's RC 1100/1500/1900 with its deadzone of 30 us: 370 us beyond the deadzone on each side.
+    (6e4, 4e4, 1604, 1752),     # n = 0.8 / 0.4: steering 0.2 -> 1530 + 74, throttle 0.6 -> 1530 + 222
+    (2e5, 1.2e5, 1752, 1678),   # n = 1.0 / -0.2: steering 0.6, throttle 0.4 -> 1530 + 148
+    (-4e4, 0.0, 1500, 1322),    # n = -0.4 each: reverse below the deadzone, 1470 - 148; no steering: trim
 ])
 def test_differential_thrust_pwm(tau_u, tau_r, steering_pwm, throttle_pwm):
     msg = differential_thrust(tau_u, tau_r, AT_REST, HULL, TWIN, **TARGETS)
@@ -88,10 +92,11 @@ def test_differential_thrust_pwm(tau_u, tau_r, steering_pwm, throttle_pwm):
 
 def test_differential_thrust_channels_and_range_are_configurable():
     autopilot = AutopilotParams(thruster_spacing_m=4.0, thruster_max_force_n=5e4, rc_steering_channel=2,
-                                rc_throttle_channel=4, rc_pwm_min_us=1000, rc_pwm_trim_us=1500,
-                                rc_pwm_max_us=2000)
+                                rc_throttle_channel=4, rc_steering=RcChannel(1000, 1500, 2000, 0),
+                                rc_throttle=RcChannel(1000, 1520, 2000, 20))
     msg = differential_thrust(6e4, 4e4, AT_REST, HULL, autopilot, **TARGETS)
-    assert (msg.chan1_raw, msg.chan2_raw, msg.chan3_raw, msg.chan4_raw) == (65535, 1600, 65535, 1800)
+    # steering 0.2: 1500 + 0.2 * 500; throttle 0.6: 1540 + 0.6 * 460
+    assert (msg.chan1_raw, msg.chan2_raw, msg.chan3_raw, msg.chan4_raw) == (65535, 1600, 65535, 1816)
 
 
 @pytest.mark.parametrize("name, fields", [
