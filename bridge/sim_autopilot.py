@@ -69,8 +69,10 @@ class FakeAutopilot:
                  command_results: Mapping[int, int] | None = None, apply_commands: bool = True,
                  signing_key: bytes | None = None, telemetry_state: VesselState | None = None,
                  telemetry_period_s: float = 0.1, params: Mapping[str, float] | None = None,
-                 param_ignore: Collection[str] = (), firmware: int = mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA):
-        """`params` override `ROVER_DEFAULTS`; names in `param_ignore` get no answer, as unknown ones."""
+                 param_ignore: Collection[str] = (), drop_param_requests: int = 0,
+                 firmware: int = mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA):
+        """`params` override `ROVER_DEFAULTS`; names in `param_ignore` get no answer, as unknown ones;
+        the first `drop_param_requests` PARAM_REQUEST_READs are dropped, as a full queue drops them."""
         self.system = system
         self.component = component
         self.mode = int(mode)
@@ -78,6 +80,7 @@ class FakeAutopilot:
         self.telemetry_state = telemetry_state
         self.params = {**ROVER_DEFAULTS, **(params or {})}
         self._param_ignore = set(param_ignore)
+        self._drop_param_requests = drop_param_requests
         self._firmware = firmware
         self._conn = connect(device, source_system=system, source_component=component)
         self.signing = SignatureGuard(signing_key) if signing_key is not None else None
@@ -172,6 +175,9 @@ class FakeAutopilot:
         if msg.get_type() == "COMMAND_LONG":
             self._answer(msg)
         elif msg.get_type() == "PARAM_REQUEST_READ":
+            if self._drop_param_requests > 0:
+                self._drop_param_requests -= 1
+                return
             if msg.param_index == -1:
                 name = msg.param_id
             elif 0 <= msg.param_index < len(self.params):

@@ -9,8 +9,10 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from bridge.clock import PeriodicTimer
 from bridge.hub import HeartbeatPump
 from bridge.params import AT_REST, PAPER_HULL_13M, AutopilotParams, RcChannel, RoverMode, VesselState
+from ardupilot_rc import manual_override_pwm, pwm_to_angle
 from bridge.profiles import (GUIDED_TYPE_MASK, PROFILES, UnknownProfileError, ardupilot_guided,
-                             ardupilot_manual, differential_thrust, get_profile, thruster_forces)
+                             ardupilot_manual, differential_thrust, get_profile, manual_control_axis, rc_pwm_us,
+                             thruster_forces)
 from bridge.telemetry import state_from_telemetry, telemetry_messages
 
 HULL = PAPER_HULL_13M
@@ -97,6 +99,30 @@ def test_differential_thrust_channels_and_range_are_configurable():
     msg = differential_thrust(6e4, 4e4, AT_REST, HULL, autopilot, **TARGETS)
     # steering 0.2: 1500 + 0.2 * 500; throttle 0.6: 1540 + 0.6 * 460
     assert (msg.chan1_raw, msg.chan2_raw, msg.chan3_raw, msg.chan4_raw) == (65535, 1600, 65535, 1816)
+
+
+CHANNELS = [RcChannel(1000, 1500, 2000, 30), RcChannel(1100, 1500, 1900, 30), RcChannel(1100, 1520, 1900, 50),
+            RcChannel(982, 1491, 2006, 0), RcChannel(800, 1500, 2200, 200)]
+
+
+@pytest.mark.parametrize("rc", CHANNELS, ids=str)
+def test_rc_pulses_read_back_as_the_command_through_the_deadzone(rc):
+    """ArduPilot's reading (ardupilot_rc, its own formula) of each pulse is the command, to half a microsecond."""
+    for command in np.linspace(-1.0, 1.0, 801):
+        pwm = rc_pwm_us(command, rc)
+        read = float(pwm_to_angle(pwm, rc.min_us, rc.trim_us, rc.max_us, rc.deadzone_us, 1))
+        beyond_us = rc.max_us - rc.trim_us - rc.deadzone_us if command > 0 else rc.trim_us - rc.deadzone_us - rc.min_us
+        assert abs(read - command) <= 0.5 / beyond_us + 1e-6, (command, pwm, read)
+    assert rc_pwm_us(0.0, rc) == rc.trim_us
+    assert (rc_pwm_us(1.0, rc), rc_pwm_us(-1.0, rc)) == (rc.max_us, rc.min_us)
+
+
+@pytest.mark.parametrize("rc", CHANNELS, ids=str)
+def test_manual_control_axis_gives_every_pulse_exactly(rc):
+    """Through GCS_MAVLINK::manual_override (ardupilot_rc), the axis value lands on the pulse asked for."""
+    for pwm in range(rc.min_us, rc.max_us + 1):
+        axis = manual_control_axis(pwm, rc)
+        assert -1000 <= axis <= 1000 and manual_override_pwm(axis, rc.min_us, rc.max_us) == pwm, (pwm, axis)
 
 
 @pytest.mark.parametrize("name, fields", [
