@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from bridge.config import BridgeConfigError, parse_bridge_config, parse_connection_url
-from bridge.params import PAPER_HULL_13M
+from bridge.params import PAPER_HULL_13M, RcChannel
 
 DOCS_EXAMPLE = Path(__file__).resolve().parents[1] / "docs" / "mavlink.md"
 
@@ -160,3 +160,46 @@ def test_missing_hull_model_is_said_out_loud(caplog):
     with caplog.at_level("WARNING", logger="bridge.config"):
         parse_bridge_config(table, "fleet.toml")
     assert "no [bridge.hull]" not in caplog.text
+
+
+def test_start_keys_and_switches():
+    config = parse_bridge_config(minimal(), "s.toml")
+    assert (config.read_vehicle_params, config.disarm_at_end) == (True, True)
+    assert (config.start_tolerance_m, config.start_anywhere) == (5.0, False)
+    config = parse_bridge_config(minimal(read_vehicle_params=False, disarm_at_end=False, start_tolerance_m=12,
+                                         start_anywhere=True), "s.toml")
+    assert (config.read_vehicle_params, config.disarm_at_end) == (False, False)
+    assert (config.start_tolerance_m, config.start_anywhere) == (12.0, True)
+    with pytest.raises(BridgeConfigError) as info:
+        parse_bridge_config(minimal(start_tolerance_m=0, start_anywhere="yes", read_vehicle_params=1), "s.toml")
+    assert {"bridge.start_tolerance_m = 0: must be > 0", "bridge.start_anywhere = 'yes': expected true or false",
+            "bridge.read_vehicle_params = 1: expected true or false"} == set(info.value.problems)
+
+
+def test_the_autopilot_keys_given_are_recorded_as_explicit():
+    table = minimal(autopilot={"wp_speed_m_s": 3.0, "rc_pwm_min_us": 1000, "rc_deadzone_us": 20,
+                               "rc_throttle": {"trim_us": 1520, "deadzone_us": 40}})
+    table["links"].append({"usv": 1, "url": "tcp:10.0.0.2:5760", "target_system": 2,
+                           "autopilot": {"max_yaw_rate_deg_s": 90, "rc_steering_channel": 2}})
+    first, second = (link.autopilot for link in parse_bridge_config(table, "s.toml").links)
+    assert first.rc_steering == RcChannel(1000, 1500, 1900, 20)  # the shared keys
+    assert first.rc_throttle == RcChannel(1000, 1520, 1900, 40)  # its own table over them
+    assert first.explicit == {"wp_speed_m_s", "rc_steering.min_us", "rc_steering.deadzone_us", "rc_throttle.min_us",
+                              "rc_throttle.trim_us", "rc_throttle.deadzone_us"}
+    # A link's own keys add to the bridge-level ones it inherits.
+    assert second.explicit == first.explicit | {"max_yaw_rate_rad_s", "rc_steering_channel"}
+    assert (second.rc_steering_channel, second.rc_throttle) == (2, first.rc_throttle)
+    assert parse_bridge_config(minimal(), "s.toml").links[0].autopilot.explicit == frozenset()
+
+
+def test_rc_channel_problems_are_named():
+    table = minimal(autopilot={"rc_deadzone_us": 250, "rc_steering": {"trim_us": 1200, "deadzone_us": 100,
+                                                                       "dz": 3}})
+    with pytest.raises(BridgeConfigError) as info:
+        parse_bridge_config(table, "s.toml")
+    assert set(info.value.problems) == {
+        "bridge.autopilot.rc_deadzone_us = 250: RCn_DZ must be in 0..200",
+        "bridge.autopilot.rc_steering.dz: unknown key; known keys: deadzone_us, max_us, min_us, trim_us",
+        "bridge.autopilot.rc_steering: needs min < trim - deadzone and trim + deadzone < max, got min 1100, "
+        "trim 1200, max 1900, deadzone 100 us",
+    }

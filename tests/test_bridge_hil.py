@@ -11,6 +11,7 @@ from contextlib import ExitStack
 
 import numpy as np
 import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from bridge.hil import hull_reply
 from bridge.params import PAPER_HULL_13M, RoverMode, VesselState
@@ -62,8 +63,11 @@ def test_realtime_run_closes_the_loop_on_the_autopilot(tmp_path, mavlink_ids):
         assert all(link.telemetry for link in scenario.bridge.links)  # implied by plant = "mavlink"
         out = tmp_path / "rt"
         metrics = run_distributed(scenario, out, "realtime", argparse.Namespace(quiet=True))
-        # Zero setpoints and HOLD once the run is done.
+        # Zero setpoints, HOLD and disarming once the run is done.
         assert all(a.mode == RoverMode.HOLD for a in autopilots.values())
+        for autopilot in autopilots.values():
+            last = autopilot.messages("COMMAND_LONG")[-1].msg
+            assert (last.command, last.param1) == (mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0.0)
     assert metrics["complete"], metrics.get("incomplete_reason")
     assert metrics["plant_nodes"] == (2 if len(mavlink_ids) == 1 else 1)
     assert metrics["steps"] + metrics["steps_skipped"] == scenario.run.n_steps + 1

@@ -347,3 +347,59 @@ def test_tlog_of_a_run_decodes_per_system_id(fake, open_link, tmp_path):
     dump = subprocess.run(["mavlogdump.py", "--types", "SET_ATTITUDE_TARGET", str(path)], capture_output=True,
                           text=True, timeout=30)
     assert dump.returncode == 0 and dump.stdout.count("SET_ATTITUDE_TARGET {") == 5
+
+
+def shut_down(vehicle, open_link, **config):
+    """Stream one tau to `vehicle` (armed), then shut the bridge down; the failures and the events."""
+    events = []
+    link = open_link(vehicle.url)
+    link.send_heartbeat()
+    link.wait_heartbeat(2.0)
+    vehicle.armed = True
+    bridge = Bridge(BridgeConfig(profile="ardupilot-guided", links=(link.config,), **FAST_COMMANDS, **config),
+                    [link], start_s=0.0, on_event=events.append)
+    bridge.receive_tau(tau_message(4, 43e3, 0.0), received_s=0.0)
+    bridge.step(0.0)
+    return bridge.shutdown(), events
+
+
+def commands(vehicle):
+    return [(r.msg.command, r.msg.param1 if r.msg.command == mavlink2.MAV_CMD_COMPONENT_ARM_DISARM else r.msg.param2)
+            for r in vehicle.messages("COMMAND_LONG")]
+
+
+HOLD = (mavlink2.MAV_CMD_DO_SET_MODE, RoverMode.HOLD)
+DISARM = (mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0.0)
+
+
+def test_shutdown_disarms_once_hold_is_confirmed(fake, open_link):
+    errors, events = shut_down(fake, open_link)
+    assert errors == {} and not fake.armed and fake.mode == RoverMode.HOLD
+    assert commands(fake) == [HOLD, DISARM]
+    # The events come from the command thread and the caller's: their order between the two is not fixed,
+    # and a future's callbacks run just after its waiters wake.
+    wait_until(lambda: {"event": "disarm", "usv": 4, "result": "confirmed"} in events, 2.0, "the disarm event")
+    assert sorted((e["event"], e["result"]) for e in events if e["event"] in ("hold", "disarm")) == [
+        ("disarm", "confirmed"), ("disarm", "requested"), ("hold", "confirmed"), ("hold", "requested")]
+
+
+def test_a_refused_disarm_is_reported_like_a_refused_hold(open_link):
+    with FakeAutopilot(heartbeat_period_s=0.1, command_results={
+            mavlink2.MAV_CMD_COMPONENT_ARM_DISARM: mavlink2.MAV_RESULT_DENIED}) as vehicle:
+        errors, events = shut_down(vehicle, open_link)
+    assert list(errors) == [4] and isinstance(errors[4], CommandRefused)
+    assert str(errors[4]).endswith("vehicle 1 refused MAV_CMD_COMPONENT_ARM_DISARM: DENIED")
+    assert vehicle.armed
+    wait_until(lambda: {"event": "disarm", "usv": 4, "result": "failed", "error": str(errors[4])} in events, 2.0,
+               "the failed disarm event")
+
+
+def test_no_disarm_without_hold_or_when_not_asked(open_link):
+    with FakeAutopilot(heartbeat_period_s=0.1, command_results={
+            mavlink2.MAV_CMD_DO_SET_MODE: mavlink2.MAV_RESULT_FAILED}) as vehicle:
+        errors, _ = shut_down(vehicle, open_link)
+    assert "refused MAV_CMD_DO_SET_MODE: FAILED" in str(errors[4])
+    assert commands(vehicle) == [HOLD] and vehicle.armed  # a vehicle not in HOLD is not disarmed
+    with FakeAutopilot(heartbeat_period_s=0.1) as vehicle:
+        errors, _ = shut_down(vehicle, open_link, disarm_at_end=False)
+    assert errors == {} and commands(vehicle) == [HOLD] and vehicle.armed

@@ -147,6 +147,19 @@ def test_cli_silent_vehicle_exits_with_its_own_code(tmp_path, capsys):
     assert f"USV 0: {url}: no HEARTBEAT from system 1 component 1 within 0.3 s" in capsys.readouterr().err
 
 
+def test_cli_vehicle_unlike_the_scenario_exits_with_the_config_code(tmp_path, capsys):
+    with FakeAutopilot(heartbeat_period_s=0.1) as autopilot:  # WP_SPEED 2 m/s, as Rover's default
+        url = autopilot.url
+        path = tmp_path / "s.toml"
+        write_scenario(path, url, profile="ardupilot-guided", command_ack_timeout_s=0.3)
+        path.write_text(path.read_text() + "[bridge.links.autopilot]\nwp_speed_m_s = 4.0\n")
+        code = run_from_args(node_args(path, "--out", tmp_path, "--listen", f"tcp/127.0.0.1:{free_tcp_port()}"))
+        assert autopilot.messages("COMMAND_LONG") == []  # refused before any mode change
+    assert code == EXIT_CONFIG
+    assert (f"USV 0: {url}: vehicle 1 is not the boat the scenario describes: WP_SPEED = 2 on the vehicle, "
+            "wp_speed_m_s = 4 in the scenario") in capsys.readouterr().err
+
+
 def test_cli_bad_config_exits_with_the_config_code(tmp_path, capsys):
     write_scenario(tmp_path / "s.toml", "udpout:127.0.0.1:14550", profile="ardupilot-guided", own_system=0)
     assert run_from_args(node_args(tmp_path / "s.toml")) == EXIT_CONFIG

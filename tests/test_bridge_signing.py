@@ -141,3 +141,42 @@ def test_pymavlink_alone_is_locked_out_by_the_same_frame():
 
     assert receiver(guarded=False) == ["BAD_DATA", "BAD_DATA"]
     assert receiver(guarded=True) == ["BAD_DATA", "HEARTBEAT"]
+
+
+@pytest.mark.parametrize("vehicle_key, counts", [
+    (WRONG_KEY, "bad signature {n}, unsigned 0, replayed 0"),
+    (None, "bad signature 0, unsigned {n}, replayed 0"),
+], ids=["another key", "unsigned"])
+def test_a_heartbeat_time_out_says_the_vehicle_was_refused_for_its_signature(vehicle_key, counts):
+    from bridge.link import HeartbeatTimeout
+
+    with FakeAutopilot(heartbeat_period_s=0.05, signing_key=vehicle_key) as autopilot:
+        url = autopilot.url
+        link = MavlinkLink.open(LinkConfig(usv=0, url=url, target_system=1), clock=CLOCK, signing_key=KEY)
+        try:
+            link.send_heartbeat()
+            with pytest.raises(HeartbeatTimeout) as info:
+                link.wait_heartbeat(0.5)
+            refused = link.signing_counts.refused
+        finally:
+            link.close()
+    assert refused >= 3  # 0.5 s of heartbeats every 0.05 s
+    assert str(info.value).startswith(f"{url}: no HEARTBEAT from system 1 component 1 within 0.5 s; ")
+    # Counted when the error was made: the frames refused up to then.
+    message = str(info.value)
+    n = int(message.split("; ")[1].split(" ")[0])
+    assert 3 <= n <= refused
+    assert message.endswith(f"{n} frames from the vehicle refused: {counts.format(n=n)}; check the signing key")
+
+
+def test_a_heartbeat_time_out_without_refusals_says_nothing_of_signing():
+    from bridge.link import HeartbeatTimeout
+
+    with FakeAutopilot(send_heartbeats=False, signing_key=KEY) as silent:
+        link = MavlinkLink.open(LinkConfig(usv=0, url=silent.url, target_system=1), clock=CLOCK, signing_key=KEY)
+        try:
+            link.send_heartbeat()
+            with pytest.raises(HeartbeatTimeout, match=r"within 0\.3 s$"):
+                link.wait_heartbeat(0.3)
+        finally:
+            link.close()
