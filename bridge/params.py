@@ -51,19 +51,14 @@ class RcChannel:
                 f"{self.trim_us}, max {self.max_us}, deadzone {self.deadzone_us} us")
 
 
-#: The AutopilotParams fields (and RcChannel fields, as ``rc_steering.min_us``) that mirror a vehicle parameter.
-VEHICLE_FIELDS = ("wp_speed_m_s", "max_yaw_rate_rad_s", "rc_steering_channel", "rc_throttle_channel",
-                  *(f"{channel}.{name}" for channel in ("rc_steering", "rc_throttle")
-                    for name in ("min_us", "trim_us", "max_us", "deadzone_us")))
-
-
 @dataclass(frozen=True)
 class AutopilotParams:
     """What the bridge must know of one boat's autopilot; defaults are ArduPilot Rover's own.
 
-    Each field named in `VEHICLE_FIELDS` mirrors a vehicle parameter (named in its
-    comment). At start the bridge reads them from the vehicle (docs/mavlink.md): a
-    field in `explicit` must then match the vehicle's value, the others take it.
+    The fields whose comment names a vehicle parameter mirror it (those of the RC
+    channels named as ``rc_steering.min_us``). At start the bridge reads them from the
+    vehicle (docs/mavlink.md): a field in `explicit` must then match the vehicle's
+    value, the others take it.
     """
 
     #: WP_SPEED: the speed that SET_ATTITUDE_TARGET thrust = 1 stands for [m/s].
@@ -86,11 +81,11 @@ class AutopilotParams:
     rc_steering: RcChannel = RcChannel()
     #: The same of the throttle channel.
     rc_throttle: RcChannel = RcChannel()
-    #: The `VEHICLE_FIELDS` the scenario set itself (not left to the vehicle or the defaults).
+    #: The mirroring fields the scenario set itself (not left to the vehicle or the defaults).
     explicit: frozenset[str] = frozenset()
 
     def value(self, name: str):
-        """A `VEHICLE_FIELDS` entry's value (``rc_steering.min_us`` is a field of a channel)."""
+        """A mirroring field's value by name (``rc_steering.min_us`` is a field of a channel)."""
         channel, _, field_name = name.rpartition(".")
         return getattr(getattr(self, channel) if channel else self, field_name)
 

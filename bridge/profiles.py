@@ -181,7 +181,8 @@ class Profile:
     message_type: str
     #: AutopilotParams fields that have no default this profile can use.
     requires: tuple[str, ...] = ()
-    #: What the mapping depends on, read from the vehicle at start (`bridge.vehicle_params.PARAMETER_GROUPS`).
+    #: What the mapping depends on, read from the vehicle at start (`bridge.vehicle_params`): "guided"
+    #: (GUIDED's speed and turn-rate scale), "rc" (the steering and throttle channels), "skid_steering".
     reads: tuple[str, ...] = ()
 
     def zero_setpoint(self, hull: HullParams, autopilot: AutopilotParams, *, target_system: int,

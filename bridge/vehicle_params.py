@@ -38,9 +38,6 @@ REQUESTS_IN_FLIGHT = 5
 THROTTLE_LEFT, THROTTLE_RIGHT = 73, 74
 #: SERVO1..SERVO16_FUNCTION: the outputs every ArduPilot build has.
 SERVO_OUTPUTS = 16
-#: What a profile can depend on: GUIDED's speed and turn-rate scale, the steering and
-#: throttle RC channels, and the skid-steering mixer.
-PARAMETER_GROUPS = ("guided", "rc", "skid_steering")
 MIXER_PARAMETERS = ("MOT_STR_THR_MIX", "MOT_THST_EXPO", "MOT_THR_MIN", "MOT_THR_MAX", "MOT_SLEWRATE")
 _INTEGER_TYPES = {mavlink2.MAV_PARAM_TYPE_UINT8, mavlink2.MAV_PARAM_TYPE_INT8, mavlink2.MAV_PARAM_TYPE_UINT16,
                   mavlink2.MAV_PARAM_TYPE_INT16, mavlink2.MAV_PARAM_TYPE_UINT32, mavlink2.MAV_PARAM_TYPE_INT32}
