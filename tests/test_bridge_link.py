@@ -11,8 +11,9 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from bridge.clock import MonotonicClock
 from bridge.config import BridgeConfig, LinkConfig
-from bridge.link import (CommandRefused, CommandTimeout, HeartbeatPump, HeartbeatTimeout, LinkOpenError,
-                         MavlinkLink, NotConfirmed)
+from bridge.hub import HeartbeatPump
+from bridge.connection import LinkOpenError
+from bridge.link import CommandRefused, CommandTimeout, HeartbeatTimeout, MavlinkLink, NotConfirmed
 from bridge.params import AT_REST, PAPER_HULL_13M, AutopilotParams, RoverMode
 from bridge.profiles import PROFILES
 from bridge.sim_autopilot import FakeAutopilot
@@ -198,10 +199,11 @@ def test_peer_decodes_each_profile_with_the_mapped_fields(fake, open_link, name)
     expected = {
         # 6e4 / 21500 = 2.7907 m/s over WP_SPEED 4; 4e4 / 8.02e6 rad/s
         "ardupilot-guided": {"thrust": 6e4 / 21500 / 4.0, "body_yaw_rate": 4e4 / 8.02e6, "type_mask": 131},
-        # 6e4 / 1e6 and 4e4 / 1e9 of full scale 1000
-        "ardupilot-manual": {"z": 60, "y": 0, "target": 1},
-        # T_L = 4e4, T_R = 2e4 of 5e4: steering 0.2, throttle 0.6 around 1500 us +- 400
-        "differential-thrust": {"chan1_raw": 1580, "chan3_raw": 1740, "chan2_raw": 65535},
+        # throttle 6e4 / 1e6: 1530 + 0.06 * 370 = 1552 us, z = ceil(2000 (1552 - 1100) / 800) - 1000;
+        # steering 4e4 / 1e9: the deadzone's edge, 1530 us, y = ceil(2000 * 430 / 800) - 1000
+        "ardupilot-manual": {"z": 130, "y": 75, "target": 1},
+        # T_L = 4e4, T_R = 2e4 of 5e4: steering 0.2, throttle 0.6 beyond the 30 us deadzone, 370 us span
+        "differential-thrust": {"chan1_raw": 1604, "chan3_raw": 1752, "chan2_raw": 65535},
     }[name]
     np.testing.assert_allclose([getattr(got, key) for key in expected], list(expected.values()), rtol=1e-6)
     assert (got.get_srcSystem(), got.get_srcComponent()) == (255, 190)
@@ -274,9 +276,12 @@ def test_safe_stop_flag_holds_at_once(fake, open_link):
     bridge.receive_tau(tau_message(4, 5e5, 0.0, flags=TauFlag.SAFE_STOP), received_s=0.1)
     bridge.step(0.1)
     bridge.streamers[4].hold.result(timeout=2.0)
-    assert [r.msg.z for r in fake.messages("MANUAL_CONTROL")] == [500, 0]
-    assert bridge.shutdown() == {}  # already held: zero setpoint only, no second request
-    assert len(fake.messages("COMMAND_LONG")) == 1
+    # throttle 0.5: 1530 + 185 = 1715 us, z = ceil(2000 * 615 / 800) - 1000 = 538
+    assert [r.msg.z for r in fake.messages("MANUAL_CONTROL")] == [538, 0]
+    assert bridge.shutdown() == {}  # already held: zero setpoint and disarming, no second HOLD request
+    assert [(r.msg.command, r.msg.param1) for r in fake.messages("COMMAND_LONG")] == [
+        (mavlink2.MAV_CMD_DO_SET_MODE, mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED),
+        (mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0.0)]
 
 
 def test_heartbeat_holds_at_1_hz_while_setpoints_stream_at_10_hz_and_a_command_blocks(open_link):
@@ -342,3 +347,59 @@ def test_tlog_of_a_run_decodes_per_system_id(fake, open_link, tmp_path):
     dump = subprocess.run(["mavlogdump.py", "--types", "SET_ATTITUDE_TARGET", str(path)], capture_output=True,
                           text=True, timeout=30)
     assert dump.returncode == 0 and dump.stdout.count("SET_ATTITUDE_TARGET {") == 5
+
+
+def shut_down(vehicle, open_link, **config):
+    """Stream one tau to `vehicle` (armed), then shut the bridge down; the failures and the events."""
+    events = []
+    link = open_link(vehicle.url)
+    link.send_heartbeat()
+    link.wait_heartbeat(2.0)
+    vehicle.armed = True
+    bridge = Bridge(BridgeConfig(profile="ardupilot-guided", links=(link.config,), **FAST_COMMANDS, **config),
+                    [link], start_s=0.0, on_event=events.append)
+    bridge.receive_tau(tau_message(4, 43e3, 0.0), received_s=0.0)
+    bridge.step(0.0)
+    return bridge.shutdown(), events
+
+
+def commands(vehicle):
+    return [(r.msg.command, r.msg.param1 if r.msg.command == mavlink2.MAV_CMD_COMPONENT_ARM_DISARM else r.msg.param2)
+            for r in vehicle.messages("COMMAND_LONG")]
+
+
+HOLD = (mavlink2.MAV_CMD_DO_SET_MODE, RoverMode.HOLD)
+DISARM = (mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0.0)
+
+
+def test_shutdown_disarms_once_hold_is_confirmed(fake, open_link):
+    errors, events = shut_down(fake, open_link)
+    assert errors == {} and not fake.armed and fake.mode == RoverMode.HOLD
+    assert commands(fake) == [HOLD, DISARM]
+    # The events come from the command thread and the caller's: their order between the two is not fixed,
+    # and a future's callbacks run just after its waiters wake.
+    wait_until(lambda: {"event": "disarm", "usv": 4, "result": "confirmed"} in events, 2.0, "the disarm event")
+    assert sorted((e["event"], e["result"]) for e in events if e["event"] in ("hold", "disarm")) == [
+        ("disarm", "confirmed"), ("disarm", "requested"), ("hold", "confirmed"), ("hold", "requested")]
+
+
+def test_a_refused_disarm_is_reported_like_a_refused_hold(open_link):
+    with FakeAutopilot(heartbeat_period_s=0.1, command_results={
+            mavlink2.MAV_CMD_COMPONENT_ARM_DISARM: mavlink2.MAV_RESULT_DENIED}) as vehicle:
+        errors, events = shut_down(vehicle, open_link)
+    assert list(errors) == [4] and isinstance(errors[4], CommandRefused)
+    assert str(errors[4]).endswith("vehicle 1 refused MAV_CMD_COMPONENT_ARM_DISARM: DENIED")
+    assert vehicle.armed
+    wait_until(lambda: {"event": "disarm", "usv": 4, "result": "failed", "error": str(errors[4])} in events, 2.0,
+               "the failed disarm event")
+
+
+def test_no_disarm_without_hold_or_when_not_asked(open_link):
+    with FakeAutopilot(heartbeat_period_s=0.1, command_results={
+            mavlink2.MAV_CMD_DO_SET_MODE: mavlink2.MAV_RESULT_FAILED}) as vehicle:
+        errors, _ = shut_down(vehicle, open_link)
+    assert "refused MAV_CMD_DO_SET_MODE: FAILED" in str(errors[4])
+    assert commands(vehicle) == [HOLD] and vehicle.armed  # a vehicle not in HOLD is not disarmed
+    with FakeAutopilot(heartbeat_period_s=0.1) as vehicle:
+        errors, _ = shut_down(vehicle, open_link, disarm_at_end=False)
+    assert errors == {} and commands(vehicle) == [HOLD] and vehicle.armed

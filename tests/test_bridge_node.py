@@ -72,7 +72,7 @@ def test_node_streams_mapped_tau_publishes_telemetry_and_holds_when_tau_stops(tm
     port = free_tcp_port()
     boat = VesselState(x=5.0, y=-2.0, psi=0.3, u=1.5, v=0.1, r=0.02)
     events, states, alive = [], [], threading.Event()
-    with FakeAutopilot(heartbeat_period_s=0.1, telemetry_state=boat) as autopilot, \
+    with FakeAutopilot(heartbeat_period_s=0.1, telemetry_state=boat, params={"WP_SPEED": 4.0}) as autopilot, \
             zenoh.open(zenoh_config(connect=[], listen=[f"tcp/127.0.0.1:{port}"], config_file=None)) as session:
         session.declare_subscriber(KEYS.event("bridge", "bridge"), lambda s: events.append(json.loads(s.payload.to_bytes())))
         session.declare_subscriber(KEYS.state("bridge"), lambda s: states.append(decode(s.payload.to_bytes())))
@@ -125,7 +125,7 @@ def test_node_streams_mapped_tau_publishes_telemetry_and_holds_when_tau_stops(tm
         (mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 32.0), (mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 33.0),
         (mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 30.0)]
     logged = {msg.get_type() for _, msg in read_tlog(tmp_path / "mavlink" / "usv7.tlog") if msg.get_srcSystem() == 255}
-    assert logged == {"HEARTBEAT", "COMMAND_LONG", "SET_ATTITUDE_TARGET"}
+    assert logged == {"HEARTBEAT", "PARAM_REQUEST_READ", "COMMAND_LONG", "SET_ATTITUDE_TARGET"}
 
 
 def write_scenario(path, url, **bridge):
@@ -146,6 +146,19 @@ def test_cli_silent_vehicle_exits_with_its_own_code(tmp_path, capsys):
                                        f"tcp/127.0.0.1:{free_tcp_port()}"))
     assert code == EXIT_NO_HEARTBEAT
     assert f"USV 0: {url}: no HEARTBEAT from system 1 component 1 within 0.3 s" in capsys.readouterr().err
+
+
+def test_cli_vehicle_unlike_the_scenario_exits_with_the_config_code(tmp_path, capsys):
+    with FakeAutopilot(heartbeat_period_s=0.1) as autopilot:  # WP_SPEED 2 m/s, as Rover's default
+        url = autopilot.url
+        path = tmp_path / "s.toml"
+        write_scenario(path, url, profile="ardupilot-guided", command_ack_timeout_s=0.3)
+        path.write_text(path.read_text() + "[bridge.links.autopilot]\nwp_speed_m_s = 4.0\n")
+        code = run_from_args(node_args(path, "--out", tmp_path, "--listen", f"tcp/127.0.0.1:{free_tcp_port()}"))
+        assert autopilot.messages("COMMAND_LONG") == []  # refused before any mode change
+    assert code == EXIT_CONFIG
+    assert (f"USV 0: {url}: vehicle 1 is not the boat the scenario describes: WP_SPEED = 2 on the vehicle, "
+            "wp_speed_m_s = 4 in the scenario") in capsys.readouterr().err
 
 
 def test_cli_bad_config_exits_with_the_config_code(tmp_path, capsys):
@@ -175,7 +188,8 @@ def test_node_sends_the_zero_setpoint_for_a_nan_tau(tmp_path, profile):
     port = free_tcp_port()
     events = []
     message_type, zero = ZERO_FIELDS[profile]
-    with FakeAutopilot(heartbeat_period_s=0.1) as autopilot, \
+    twin_thrusters = {"SERVO1_FUNCTION": 73, "SERVO3_FUNCTION": 74}  # used by differential-thrust only
+    with FakeAutopilot(heartbeat_period_s=0.1, params=twin_thrusters) as autopilot, \
             zenoh.open(zenoh_config(connect=[], listen=[f"tcp/127.0.0.1:{port}"], config_file=None)) as session:
         session.declare_subscriber(KEYS.event("bridge", "bridge"), lambda s: events.append(json.loads(s.payload.to_bytes())))
         alive = threading.Event()
