@@ -68,7 +68,8 @@ def start_offsets(bridge: Bridge, scenario: Scenario, usv_ids, timeout_s: float)
             return offsets
         if time.monotonic() > deadline_s:
             silent = [usv for usv in usv_ids if usv not in offsets]
-            raise HilConfigError(f"USV {silent}: no position telemetry within {timeout_s:g} s of the link's start")
+            raise HilConfigError(f"USV {', '.join(map(str, silent))}: no position telemetry (GLOBAL_POSITION_INT "
+                                 f"and ATTITUDE) within {timeout_s:g} s of the link's start")
         time.sleep(_MAX_WAIT_S)
 
 

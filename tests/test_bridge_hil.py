@@ -18,6 +18,7 @@ from bridge.params import PAPER_HULL_13M, RoverMode, VesselState
 from bridge.sim_autopilot import FakeAutopilot
 from bridge.tlog import read_tlog
 from usv_swarm.distributed import Cluster, DistributedRunError, run_distributed, start_run
+from usv_swarm.geo import GeoOrigin
 from usv_swarm.scenario import ScenarioError, load_scenario
 
 pytestmark = [pytest.mark.timeout(90), pytest.mark.slow]
@@ -46,6 +47,8 @@ def write_scenario(folder, urls, *, mavlink_ids=(2,), duration_s=2.0, links=True
 
 
 FMU_START = (45.0, 160.0)
+#: The scenario's [geo] origin: the fake boats report their GPS position in its frame.
+ORIGIN = GeoOrigin(43.0, 5.0)
 #: The fake boat of USV 1 when it is on mavlink too, away from USV 2's.
 BOAT_1 = VesselState(x=FMU_START[0], y=FMU_START[1], psi=0.9093)
 
@@ -54,7 +57,7 @@ BOAT_1 = VesselState(x=FMU_START[0], y=FMU_START[1], psi=0.9093)
 def test_realtime_run_closes_the_loop_on_the_autopilot(tmp_path, mavlink_ids):
     boats = {2: BOAT, 1: BOAT_1}
     with ExitStack() as stack:
-        autopilots = {uid: stack.enter_context(FakeAutopilot(system=uid, heartbeat_period_s=0.1,
+        autopilots = {uid: stack.enter_context(FakeAutopilot(system=uid, heartbeat_period_s=0.1, origin=ORIGIN,
                                                              telemetry_state=boats[uid], telemetry_period_s=0.05))
                       for uid in mavlink_ids}
         scenario = load_scenario(write_scenario(tmp_path, {u: a.url for u, a in autopilots.items()},
@@ -78,8 +81,10 @@ def test_realtime_run_closes_the_loop_on_the_autopilot(tmp_path, mavlink_ids):
         recorded = [r for r in rows if r["usv"] == str(uid)]
         assert len(recorded) == metrics["steps"]
         for row in recorded:
-            np.testing.assert_allclose([float(row[k]) for k in ("x", "y", "psi", "u", "v", "r")],
-                                       [boat.x, boat.y, boat.psi, boat.u, boat.v, boat.r], rtol=1e-5, atol=1e-6)
+            # Through GLOBAL_POSITION_INT: 1e-7 degree (1.1 cm), 1 cm/s.
+            np.testing.assert_allclose([float(row[k]) for k in ("x", "y", "u", "v")],
+                                       [boat.x, boat.y, boat.u, boat.v], atol=0.015)
+            np.testing.assert_allclose([float(row[k]) for k in ("psi", "r")], [boat.psi, boat.r], rtol=1e-5)
     if 1 not in mavlink_ids:
         assert any(float(r["x"]) != FMU_START[0] for r in rows if r["usv"] == "1")  # the FMU USV moved
     for uid, autopilot in autopilots.items():
