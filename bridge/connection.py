@@ -50,6 +50,10 @@ class NotConfirmed(LinkError, TimeoutError):
     """The vehicle accepted a command, but its HEARTBEAT does not show the result."""
 
 
+class SigningRequired(LinkError):
+    """The vehicle signs its frames and ignores the bridge's unsigned ones: the bridge has no key."""
+
+
 def connect(device: str, *, source_system: int, source_component: int, baud: int = 115200):
     """A pymavlink connection to `device` (mavutil syntax) that speaks MAVLink 2 with the ardupilotmega dialect."""
     conn = mavutil.mavlink_connection(device, baud=baud, source_system=source_system,

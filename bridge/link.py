@@ -236,6 +236,11 @@ class MavlinkLink:
     def signing_counts(self) -> SigningCounts | None:
         return self._signing.counts if self._signing is not None else None
 
+    @property
+    def signed_frames_unverified(self) -> int:
+        """Signed frames from the vehicle while this link has no key (it then ignores our unsigned ones)."""
+        return self._conn.mav.signing.sig_count if self._signing is None else 0
+
     def telemetry(self) -> Telemetry | None:
         """The vehicle's state from its latest telemetry, None before both messages have arrived."""
         position, attitude = (self._local_position if self.origin is None else self._global_position), self._attitude

@@ -27,7 +27,7 @@ import numpy as np
 
 from bridge.clock import PeriodicTimer
 from bridge.config import BridgeConfig
-from bridge.connection import LinkError, LinkOpenError
+from bridge.connection import LinkError, LinkOpenError, SigningRequired
 from bridge.link import HeartbeatTimeout, MavlinkLink
 from bridge.params import AT_REST, RoverMode, VesselState
 from bridge.profiles import Profile, get_profile
@@ -63,6 +63,19 @@ class BridgeStartError(LinkError):
 
 
 def _start_link(link: MavlinkLink, config: BridgeConfig, profile: Profile) -> None:
+    try:
+        _start_link_steps(link, config, profile)
+    except TimeoutError as exc:
+        # A vehicle with a signing key answers nothing unsigned but on its trusted channel 0:
+        # every request times out, and the only sign of why is that its own frames are signed.
+        if link.signed_frames_unverified:
+            raise SigningRequired(f"{exc}; the vehicle signs its frames ({link.signed_frames_unverified} signed "
+                                  "received) and ignores unsigned ones on this link: give the bridge its signing "
+                                  "key ([bridge] signing_key_file or --signing-key)") from None
+        raise
+
+
+def _start_link_steps(link: MavlinkLink, config: BridgeConfig, profile: Profile) -> None:
     link.wait_heartbeat(config.heartbeat_timeout_s)
     commands = dict(ack_timeout_s=config.command_ack_timeout_s, attempts=config.command_attempts)
     # Before the mode changes: a boat the scenario describes wrongly is left as it was.

@@ -30,7 +30,7 @@ from typing import Callable
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from bridge.link import connect
+from bridge.connection import connect
 
 ARDUROVER_ENV = "USV_SWARM_ARDUROVER"
 #: ArduPilot's SITL parameter defaults for each boat model, as its autotest uses them.

@@ -180,3 +180,26 @@ def test_a_heartbeat_time_out_without_refusals_says_nothing_of_signing():
                 link.wait_heartbeat(0.3)
         finally:
             link.close()
+
+
+def test_a_bridge_without_the_key_of_a_signing_vehicle_is_told_to_give_it():
+    """As ArduPilot does off its channel 0: the vehicle signs, ignores the unsigned requests, and every
+    start step times out; the error says why instead of blaming the vehicle's firmware."""
+    from bridge.config import BridgeConfig
+    from bridge.connection import SigningRequired
+    from bridge.stream import BridgeStartError, start_links
+
+    with FakeAutopilot(heartbeat_period_s=0.05, signing_key=KEY) as autopilot:
+        link = MavlinkLink.open(LinkConfig(usv=0, url=autopilot.url, target_system=1), clock=CLOCK)
+        config = BridgeConfig(profile="ardupilot-guided", links=(link.config,), command_ack_timeout_s=0.2,
+                              command_attempts=2, heartbeat_timeout_s=2.0)
+        try:
+            link.send_heartbeat()  # refused, but over UDP it tells the fake where the bridge is
+            with pytest.raises(BridgeStartError) as info:
+                start_links([link], config)
+        finally:
+            link.close()
+    error = info.value.errors[0]
+    assert isinstance(error, SigningRequired)
+    assert "the vehicle signs its frames" in str(error) and "give the bridge its signing key" in str(error)
+    assert autopilot.signing.counts.unsigned >= 2  # the parameter requests it refused

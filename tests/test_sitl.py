@@ -13,6 +13,7 @@ import csv
 import json
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -27,7 +28,7 @@ import pytest
 import zenoh
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from bridge.link import connect
+from bridge.connection import connect
 from bridge.params import RoverMode
 from bridge.signing import signing_timestamp_now
 from bridge.tlog import read_tlog
@@ -83,9 +84,9 @@ def skid_boat(namespace, ardurover, tmp_path_factory):
 def bridge_file(folder: Path, url: str, profile: str, **settings) -> Path:
     """A file with only a [bridge] section: one link to system 1 at `url`."""
     autopilot = settings.pop("autopilot", {})
-    lines = [f'profile = "{profile}"', "arm = true", "command_ack_timeout_s = 0.5", "heartbeat_timeout_s = 10.0"]
-    lines += [f"{key} = {json.dumps(value)}" for key, value in settings.items()]
-    text = "[bridge]\n" + "\n".join(lines) + "\n"
+    settings = {"profile": profile, "arm": True, "command_ack_timeout_s": 0.5, "heartbeat_timeout_s": 10.0,
+                **settings}
+    text = "[bridge]\n" + "".join(f"{key} = {json.dumps(value)}\n" for key, value in settings.items())
     if autopilot:
         text += "[bridge.autopilot]\n" + "".join(f"{k} = {json.dumps(v)}\n" for k, v in autopilot.items())
     text += f'[[bridge.links]]\nusv = 1\nurl = "{url}"\ntarget_system = 1\n'
@@ -99,11 +100,6 @@ class TauSource:
 
     def __init__(self, socket_path: Path):
         self.tau = None  # (tau_u, tau_r), or None: send nothing
-        deadline = time.monotonic() + 30.0
-        while not socket_path.exists():
-            if time.monotonic() > deadline:
-                pytest.fail(f"the bridge node never listened on {socket_path}")
-            time.sleep(0.05)
         self._session = zenoh.open(make_config([], [f"unixsock-stream/{socket_path}"], None))
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
@@ -133,6 +129,14 @@ def bridge_node(namespace, config: Path, out: Path):
     proc = subprocess.Popen(namespace.prefix + [sys.executable, "-m", "bridge.node", str(config), "--out", str(out),
                                                 "--listen", f"unixsock-stream/{socket_path}"],
                             stdout=subprocess.DEVNULL, stderr=stderr)
+    deadline = time.monotonic() + 30.0
+    while not socket_path.exists():
+        if proc.poll() is not None or time.monotonic() > deadline:
+            proc.kill()
+            proc.wait()
+            stderr.close()
+            pytest.fail(f"the bridge node never listened on {socket_path}: {stderr_of(out)}")
+        time.sleep(0.05)
     tau = TauSource(socket_path)
     try:
         yield proc, tau
@@ -313,7 +317,7 @@ def test_signed_links_right_key_works_wrong_or_no_key_is_refused(namespace, ardu
     code, said = results["wrong"]
     assert code == 3 and "signature" in said, said
     code, said = results["none"]
-    assert code == 4 and "COMMAND_ACK" in said, said
+    assert code == 4 and "the vehicle signs its frames" in said and "signing key" in said, said
 
 
 # -- hardware in the loop: three boats booted at their own homes, one geo-referenced scenario ------
@@ -374,6 +378,17 @@ def gps_track(observer) -> tuple[np.ndarray, np.ndarray]:
     return times, HIL_ORIGIN.north_east(lat, lon)
 
 
+def test_hil_refuses_boats_away_from_their_starts(hil_boats, namespace, tmp_path):
+    """Before the run below moves them: the boats are at their homes, but USV 2's start is 30 m off."""
+    boats, _ = hil_boats
+    starts = {**HIL_STARTS, 2: (HIL_STARTS[2][0] + 30.0, HIL_STARTS[2][1])}
+    proc = run_cli(namespace, "run", str(hil_scenario(tmp_path, boats, starts)), "--mode", "realtime",
+                   "--out", str(tmp_path / "far"), "--no-plots", "--quiet")
+    assert proc.returncode != 0
+    assert re.search(r"USV 2 is (29|30)\.\d m from its \[\[usv\]\] start", proc.stderr), proc.stderr
+    assert "USV 1 is" not in proc.stderr and "USV 3 is" not in proc.stderr
+
+
 def test_hil_boats_at_their_own_homes_are_placed_by_their_gps(hil_boats, namespace, tmp_path):
     boats, observers = hil_boats
     out = tmp_path / "hil"
@@ -408,12 +423,3 @@ def test_hil_boats_at_their_own_homes_are_placed_by_their_gps(hil_boats, namespa
     for usv, (north, east) in HIL_STARTS.items():
         first = next(r for r in rows if int(r["usv"]) == usv)
         assert math.dist((float(first["x"]), float(first["y"])), (north, east)) < 1.0
-
-
-def test_hil_refuses_boats_away_from_their_starts(hil_boats, namespace, tmp_path):
-    boats, _ = hil_boats
-    starts = {**HIL_STARTS, 2: (HIL_STARTS[2][0] + 30.0, HIL_STARTS[2][1])}
-    proc = run_cli(namespace, "run", str(hil_scenario(tmp_path, boats, starts)), "--mode", "realtime",
-                   "--out", str(tmp_path / "far"), "--no-plots", "--quiet")
-    assert proc.returncode != 0
-    assert "USV 2 is 30." in proc.stderr and "m from its [[usv]] start" in proc.stderr, proc.stderr
