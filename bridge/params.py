@@ -81,6 +81,9 @@ class AutopilotParams:
     rc_steering: RcChannel = RcChannel()
     #: The same of the throttle channel.
     rc_throttle: RcChannel = RcChannel()
+    #: PILOT_STEER_TYPE 0 or 2 (Rover's default): Rover turns the steering input's sign over
+    #: while the throttle input it reads is negative, as a car's steering reverses when backing up.
+    steering_flips_in_reverse: bool = True
     #: The mirroring fields the scenario set itself (not left to the vehicle or the defaults).
     explicit: frozenset[str] = frozenset()
 

@@ -105,6 +105,16 @@ def rc_pwm_us(command: float, channel: RcChannel) -> int:
     return channel.trim_us
 
 
+def rc_reads_negative(pwm_us: int, channel: RcChannel) -> bool:
+    """Whether ArduPilot reads `pwm_us` on a throttle channel as a negative whole per cent.
+
+    RC_Channel::pwm_to_angle_dz_trim scaled to +-100 and stored in an int16 truncates towards
+    zero: a pulse just below the deadzone reads 0, not negative.
+    """
+    edge_us = channel.trim_us - channel.deadzone_us
+    return 100 * (max(pwm_us, channel.min_us) - edge_us) <= -(edge_us - channel.min_us)
+
+
 def manual_control_axis(pwm_us: int, channel: RcChannel) -> int:
     """The MANUAL_CONTROL axis value in [-1000, 1000] that ArduPilot turns into `pwm_us` on `channel`.
 
@@ -165,9 +175,15 @@ def differential_thrust(tau_u_n: float, tau_r_n_m: float, state: VesselState, hu
     left_n, right_n = thruster_forces(tau_u_n, tau_r_n_m, autopilot)
     left = left_n / autopilot.thruster_max_force_n
     right = right_n / autopilot.thruster_max_force_n
+    throttle_us = rc_pwm_us((left + right) / 2.0, autopilot.rc_throttle)
+    steering = (left - right) / 2.0
+    if autopilot.steering_flips_in_reverse and rc_reads_negative(throttle_us, autopilot.rc_throttle):
+        # Rover will turn this sign over (PILOT_STEER_TYPE): without the flip here, the
+        # thrusters would swap their shares whenever both push astern on average.
+        steering = -steering
     channels = [RC_CHANNEL_UNUSED] * 18
-    channels[autopilot.rc_steering_channel - 1] = rc_pwm_us((left - right) / 2.0, autopilot.rc_steering)
-    channels[autopilot.rc_throttle_channel - 1] = rc_pwm_us((left + right) / 2.0, autopilot.rc_throttle)
+    channels[autopilot.rc_steering_channel - 1] = rc_pwm_us(steering, autopilot.rc_steering)
+    channels[autopilot.rc_throttle_channel - 1] = throttle_us
     return mavlink2.MAVLink_rc_channels_override_message(target_system, target_component, *channels)
 
 

@@ -31,7 +31,7 @@ _POLL_S = 0.01
 def _rover_defaults() -> dict[str, float]:
     defaults = {"WP_SPEED": 2.0, "ATC_STR_RAT_MAX": 120.0, "RCMAP_ROLL": 1, "RCMAP_THROTTLE": 3,
                 "MOT_STR_THR_MIX": 0.5, "MOT_THST_EXPO": 0.0, "MOT_THR_MIN": 0, "MOT_THR_MAX": 100,
-                "MOT_SLEWRATE": 100}
+                "MOT_SLEWRATE": 100, "PILOT_STEER_TYPE": 0}
     for n in range(1, 17):
         defaults.update({f"RC{n}_MIN": 1100, f"RC{n}_TRIM": 1500, f"RC{n}_MAX": 1900, f"RC{n}_DZ": 0,
                          f"SERVO{n}_FUNCTION": 0})

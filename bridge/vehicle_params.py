@@ -38,6 +38,9 @@ REQUESTS_IN_FLIGHT = 5
 THROTTLE_LEFT, THROTTLE_RIGHT = 73, 74
 #: SERVO1..SERVO16_FUNCTION: the outputs every ArduPilot build has.
 SERVO_OUTPUTS = 16
+#: PILOT_STEER_TYPE values the differential-thrust profile can drive: does Rover then turn the
+#: steering's sign over while the throttle it reads is negative (Rover/mode.cpp get_pilot_input)?
+PILOT_STEER_TYPES = {0: True, 2: True, 3: False}
 MIXER_PARAMETERS = ("MOT_STR_THR_MIX", "MOT_THST_EXPO", "MOT_THR_MIN", "MOT_THR_MAX", "MOT_SLEWRATE")
 _INTEGER_TYPES = {mavlink2.MAV_PARAM_TYPE_UINT8, mavlink2.MAV_PARAM_TYPE_INT8, mavlink2.MAV_PARAM_TYPE_UINT16,
                   mavlink2.MAV_PARAM_TYPE_INT16, mavlink2.MAV_PARAM_TYPE_UINT32, mavlink2.MAV_PARAM_TYPE_INT32}
@@ -218,6 +221,14 @@ def vehicle_autopilot(link: MavlinkLink, profile: Profile, *, ack_timeout_s: flo
             changes[f"rc_{role}"] = rc
     if "skid_steering" in profile.reads:
         _find_skid_steering(link, read)
+        steer_type = int(read(["PILOT_STEER_TYPE"])["PILOT_STEER_TYPE"])
+        if steer_type not in PILOT_STEER_TYPES:
+            raise VehicleParamsError(
+                f"{link.url}: vehicle {link.config.target_system} has PILOT_STEER_TYPE = {steer_type}"
+                + (" (two paddles: it reads the steering and throttle channels as the left and right thrusters)"
+                   if steer_type == 1 else "")
+                + ": the differential-thrust profile needs 0, 2 (steering reversed when reversing) or 3 (unchanged)")
+        observed.append(("steering_flips_in_reverse", "PILOT_STEER_TYPE", steer_type, PILOT_STEER_TYPES[steer_type]))
         mixer = read(MIXER_PARAMETERS)
         logger.info("USV %d: MOT_STR_THR_MIX = %g acts only when steering and throttle together exceed full "
                     "output, which the bridge never asks for", link.usv, mixer["MOT_STR_THR_MIX"])

@@ -271,3 +271,34 @@ def test_sitl_manual_stick_without_and_with_the_deadzones():
         assert pulses == [1577, 1577] and fractions == pytest.approx([0.1, 0.1], rel=1e-6)
         assert control_in(1577, 1000, 1500, 2000, 30, STEERING_HIGH) == 450
         assert control_in(1577, 1000, 1500, 2000, 30, THROTTLE_HIGH) == 10
+
+
+def pilot_input(steering_control_in, throttle_control_in, steer_type):
+    """Rover's Mode::get_pilot_input for PILOT_STEER_TYPE 0, 2 (steering turned over in reverse) or 3."""
+    flip = steer_type in (0, 2) and throttle_control_in < 0
+    return (-steering_control_in if flip else steering_control_in), throttle_control_in
+
+
+@pytest.mark.parametrize("steer_type", [0, 2, 3])
+@pytest.mark.parametrize("left, right", [(-0.6, -0.2), (-0.2, -0.6), (0.6, 0.2), (0.5, -0.51), (-0.5, 0.5),
+                                         (0.3, -0.32)])
+def test_differential_thrust_keeps_each_thruster_its_share_astern(steer_type, left, right):
+    """Rover turns the steering over while its throttle reads negative: without a flip in the mapping
+    the two thrusters swapped their shares whenever both pushed astern on average."""
+    with boat("differential-thrust", fake={"params": {**SITL, **TWIN_THRUSTERS, "PILOT_STEER_TYPE": steer_type}}
+              ) as (vehicle, link, config):
+        start_links([link], config)
+        assert link.autopilot.steering_flips_in_reverse is (steer_type != 3)
+        spacing_m, max_n = TWIN["thruster_spacing_m"], TWIN["thruster_max_force_n"]
+        tau_u, tau_r = (left + right) * max_n, (left - right) * max_n * spacing_m / 2
+        message = streamed(vehicle, link, "differential-thrust", tau_u, tau_r)
+        got = skid_steer(*pilot_input(*read_on_the_vehicle(message, SITL), steer_type))
+    # Rover reads throttle in whole per cent and steering in centidegrees.
+    assert got == pytest.approx((left, right), abs=0.011)
+
+
+def test_two_paddle_steering_is_refused_for_differential_thrust():
+    with boat("differential-thrust", fake={"params": {**SITL, **TWIN_THRUSTERS, "PILOT_STEER_TYPE": 1}}
+              ) as (_, link, config):
+        error = start_error(link, config)
+    assert "PILOT_STEER_TYPE = 1 (two paddles" in str(error)

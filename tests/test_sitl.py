@@ -275,12 +275,17 @@ def test_differential_thrust_gives_each_thruster_its_share(skid_boat, namespace,
         tau.tau = (40e3, 20e3)  # tau_u = T_L + T_R, tau_r = (T_L - T_R) B / 2
         time.sleep(6.0)
         since = time.monotonic() - 2.0
-        left_us, right_us = servo_means(observer, since)
+        ahead = servo_means(observer, since)
         yaw_rate = mean_of(observer, "ATTITUDE", "yawspeed", since)
+        tau.tau = (-40e3, 20e3)  # T_L = -10 kN, T_R = -30 kN: astern
+        time.sleep(6.0)
+        astern = servo_means(observer, time.monotonic() - 2.0)
     # Without the deadzone in the mapping these were 0.51 and 0.21.
-    assert (left_us - 1500) / 500 == pytest.approx(0.6, abs=0.01)
-    assert (right_us - 1500) / 500 == pytest.approx(0.2, abs=0.01)
+    assert [(us - 1500) / 500 for us in ahead] == pytest.approx([0.6, 0.2], abs=0.01)
     assert yaw_rate > 0.02  # more thrust to port turns the bow to starboard
+    # Rover turns the steering over in reverse (PILOT_STEER_TYPE 0): without the bridge's own
+    # flip the thrusters swapped, -0.6 to port and -0.2 to starboard.
+    assert [(us - 1500) / 500 for us in astern] == pytest.approx([-0.2, -0.6], abs=0.01)
     assert proc.returncode == 0, stderr_of(out)
 
 
