@@ -50,6 +50,15 @@ DU, DR = 215e2, 802e4
 
 
 @pytest.fixture(scope="module")
+def figures():
+    """What the tests measure on the vehicles, written as JSON to $USV_SWARM_SITL_FIGURES (bench/bench_sitl.py)."""
+    measured: dict[str, float] = {}
+    yield measured
+    if os.environ.get("USV_SWARM_SITL_FIGURES"):
+        Path(os.environ["USV_SWARM_SITL_FIGURES"]).write_text(json.dumps(measured, indent=1))
+
+
+@pytest.fixture(scope="module")
 def ardurover() -> Path:
     return ardurover_or_skip()
 
@@ -183,7 +192,7 @@ def sent_setpoints(out: Path, msg_type: str, since_s: float):
             if msg.get_type() == msg_type and t_us * 1e-6 >= since_s]
 
 
-def test_guided_tracks_speed_and_yaw_rate_and_holds_when_tau_stops(motorboat, namespace, tmp_path):
+def test_guided_tracks_speed_and_yaw_rate_and_holds_when_tau_stops(motorboat, namespace, tmp_path, figures):
     sitl, observer = motorboat
     out = tmp_path / "guided"
     config = bridge_file(tmp_path, sitl.url(0), "ardupilot-guided", staleness_timeout_s=1.0)
@@ -193,7 +202,8 @@ def test_guided_tracks_speed_and_yaw_rate_and_holds_when_tau_stops(motorboat, na
         time.sleep(20.0)
         assert proc.poll() is None, stderr_of(out)
         since, wall_since = time.monotonic() - 5.0, time.time() - 5.0
-        assert mean_of(observer, "VFR_HUD", "groundspeed", since) == pytest.approx(2.0, abs=0.05)
+        figures["guided_speed_m_s (2.0 asked)"] = mean_of(observer, "VFR_HUD", "groundspeed", since)
+        assert figures["guided_speed_m_s (2.0 asked)"] == pytest.approx(2.0, abs=0.05)
         # WP_SPEED read from the vehicle (5 m/s in SITL), not the bridge's default 2 m/s.
         thrusts = [m.thrust for m in sent_setpoints(out, "SET_ATTITUDE_TARGET", wall_since)]
         assert thrusts and np.mean(thrusts) == pytest.approx(2.0 / 5.0, abs=0.01)
@@ -203,17 +213,19 @@ def test_guided_tracks_speed_and_yaw_rate_and_holds_when_tau_stops(motorboat, na
             since, wall_since = time.monotonic() - 5.0, time.time() - 5.0
             asked = np.mean([m.body_yaw_rate for m in sent_setpoints(out, "SET_ATTITUDE_TARGET", wall_since)])
             assert asked == pytest.approx(sign * 0.2, abs=0.02)
+            figures[f"guided_yaw_rate_rad_s ({asked:+.3f} sent)"] = mean_of(observer, "ATTITUDE", "yawspeed", since)
             assert mean_of(observer, "ATTITUDE", "yawspeed", since) == pytest.approx(asked, abs=0.02)
         tau.tau = None
         stopped = time.monotonic()
         held = first_heartbeat_in(observer, RoverMode.HOLD, stopped, 10.0)
         # Stale after staleness_timeout_s = 1 s, HOLD confirmed by the next HEARTBEATs.
+        figures["hold_after_last_tau_s (staleness 1 s)"] = held - stopped
         assert 0.9 < held - stopped < 4.0
         assert proc.poll() is None  # the node goes on, holding, until it is stopped
     assert proc.returncode == 0, stderr_of(out)
 
 
-def test_sigterm_sends_the_boat_to_hold_and_exits_0(motorboat, namespace, tmp_path):
+def test_sigterm_sends_the_boat_to_hold_and_exits_0(motorboat, namespace, tmp_path, figures):
     sitl, observer = motorboat
     out = tmp_path / "sigterm"
     with bridge_node(namespace, bridge_file(tmp_path, sitl.url(0), "ardupilot-guided"), out) as (proc, tau):
@@ -223,7 +235,8 @@ def test_sigterm_sends_the_boat_to_hold_and_exits_0(motorboat, namespace, tmp_pa
         terminated = time.monotonic()
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(30) == 0, stderr_of(out)
-    assert first_heartbeat_in(observer, RoverMode.HOLD, terminated, 10.0) - terminated < 5.0
+    figures["hold_after_sigterm_s"] = first_heartbeat_in(observer, RoverMode.HOLD, terminated, 10.0) - terminated
+    assert figures["hold_after_sigterm_s"] < 5.0
 
 
 def test_a_nan_tau_gives_the_boat_the_zero_setpoint(motorboat, namespace, tmp_path):
@@ -249,7 +262,7 @@ def servo_means(observer, since):
     return (float(np.mean([s.msg.servo1_raw for s in outputs])), float(np.mean([s.msg.servo3_raw for s in outputs])))
 
 
-def test_manual_sticks_give_the_outputs_asked_through_the_deadzones(motorboat, namespace, tmp_path):
+def test_manual_sticks_give_the_outputs_asked_through_the_deadzones(motorboat, namespace, tmp_path, figures):
     """10 % steering and throttle (tau over its saturation): SERVO1 and SERVO3 at trim + 10 % of 500 us."""
     sitl, observer = motorboat
     out = tmp_path / "manual"
@@ -259,12 +272,13 @@ def test_manual_sticks_give_the_outputs_asked_through_the_deadzones(motorboat, n
         time.sleep(4.0)  # the throttle slews at MOT_SLEWRATE, 100 %/s
         steering_us, throttle_us = servo_means(observer, time.monotonic() - 2.0)
     # Without the deadzone in the mapping these were 1521 us (4.2 %).
+    figures["manual_servo1_us (1550 asked)"], figures["manual_servo3_us (1550 asked)"] = steering_us, throttle_us
     assert steering_us == pytest.approx(1550.0, abs=3.0)
     assert throttle_us == pytest.approx(1550.0, abs=3.0)
     assert proc.returncode == 0, stderr_of(out)
 
 
-def test_differential_thrust_gives_each_thruster_its_share(skid_boat, namespace, tmp_path):
+def test_differential_thrust_gives_each_thruster_its_share(skid_boat, namespace, tmp_path, figures):
     """T_L = 30 kN, T_R = 10 kN of 50 kN each: left 0.6, right 0.2 (SERVO1 = throttle left, SERVO3 = right)."""
     sitl, observer = skid_boat
     out = tmp_path / "skid"
@@ -281,6 +295,9 @@ def test_differential_thrust_gives_each_thruster_its_share(skid_boat, namespace,
         time.sleep(6.0)
         astern = servo_means(observer, time.monotonic() - 2.0)
     # Without the deadzone in the mapping these were 0.51 and 0.21.
+    figures["skid_ahead_left_right (0.6, 0.2 asked)"] = [(us - 1500) / 500 for us in ahead]
+    figures["skid_astern_left_right (-0.2, -0.6 asked)"] = [(us - 1500) / 500 for us in astern]
+    figures["skid_yaw_rate_rad_s (ahead)"] = yaw_rate
     assert [(us - 1500) / 500 for us in ahead] == pytest.approx([0.6, 0.2], abs=0.01)
     assert yaw_rate > 0.02  # more thrust to port turns the bow to starboard
     # Rover turns the steering over in reverse (PILOT_STEER_TYPE 0): without the bridge's own
@@ -373,6 +390,10 @@ def run_cli(namespace, *args, timeout_s=180):
                           text=True, timeout=timeout_s)
 
 
+#: How old the fix a HIL STATE holds may be: the bridge's 10 Hz stream, its link's latency, the tick's lateness [s].
+HOLD_WINDOW_S = 0.25
+
+
 def gps_track(observer) -> tuple[np.ndarray, np.ndarray]:
     """(wall time [s], (north, east) [m] in the HIL frame) of every GLOBAL_POSITION_INT the observer got."""
     offset_s = time.time() - time.monotonic()
@@ -394,7 +415,7 @@ def test_hil_refuses_boats_away_from_their_starts(hil_boats, namespace, tmp_path
     assert "USV 1 is" not in proc.stderr and "USV 3 is" not in proc.stderr
 
 
-def test_hil_boats_at_their_own_homes_are_placed_by_their_gps(hil_boats, namespace, tmp_path):
+def test_hil_boats_at_their_own_homes_are_placed_by_their_gps(hil_boats, namespace, tmp_path, figures):
     boats, observers = hil_boats
     out = tmp_path / "hil"
     proc = run_cli(namespace, "run", str(hil_scenario(tmp_path, boats, HIL_STARTS)), "--mode", "realtime",
@@ -411,17 +432,20 @@ def test_hil_boats_at_their_own_homes_are_placed_by_their_gps(hil_boats, namespa
         times, positions = gps_track(observer)
         for row in (r for r in rows if int(r["usv"]) == usv):
             t = float(row["t"])
-            # The bridge publishes the latest fix at each tick: the observer's latest at that instant,
-            # or the one before (the two links get the vehicle's stream at slightly different times).
-            k = int(np.searchsorted(times, t0_s + t, side="right")) - 1
+            # At tick t the bridge publishes the latest fix its own link got (10 Hz): one the boat
+            # sent up to HOLD_WINDOW_S before. The observer's fixes come at 50 Hz on another link.
+            near = (times >= t0_s + t - HOLD_WINDOW_S) & (times <= t0_s + t + 0.02)
+            assert near.any(), f"no GPS fix of USV {usv} around t = {t} s"
             xy = np.array([float(row["x"]), float(row["y"])])
-            error = min(np.linalg.norm(xy - positions[j]) for j in (k - 1, k) if j >= 0)
-            worst = max(worst, error)
-            recorded[usv][t] = positions[k]
+            worst = max(worst, float(np.min(np.linalg.norm(positions[near] - xy, axis=1))))
+            recorded[usv][t] = positions[int(np.searchsorted(times, t0_s + t, side="right")) - 1]
+    figures["hil_worst_recorded_vs_gps_m"] = worst
     assert worst < 0.5
     common = sorted(set.intersection(*(set(r) for r in recorded.values())))
     gps_min = min(np.linalg.norm(recorded[a][t] - recorded[b][t]) for t in common
                   for a, b in ((1, 2), (1, 3), (2, 3)))
+    figures["hil_min_separation_m (recorded, gps)"] = [metrics["min_separation_m"], float(gps_min)]
+    figures["hil_tracking_error_rms_m"] = metrics["tracking_error_rms_m"]
     assert metrics["min_separation_m"] == pytest.approx(gps_min, abs=0.5)
     assert metrics["min_separation_m"] > 5.0  # the boats are where their GPS says: 17.3 m apart at start
     # The first recorded positions are the boots' homes, each at its own place in one frame.
