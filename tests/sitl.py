@@ -175,7 +175,7 @@ class SitlBoat:
 #: What an Observer asks the boat to send, and how often [Hz].
 OBSERVED_MESSAGES = {
     # Dense fixes: a record is compared with the fixes around its time, not one held sample.
-    mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 50.0, mavlink2.MAVLINK_MSG_ID_ATTITUDE: 10.0,
+    mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 25.0, mavlink2.MAVLINK_MSG_ID_ATTITUDE: 10.0,
     mavlink2.MAVLINK_MSG_ID_VFR_HUD: 10.0, mavlink2.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: 10.0,
     mavlink2.MAVLINK_MSG_ID_RC_CHANNELS: 10.0, mavlink2.MAVLINK_MSG_ID_SYS_STATUS: 2.0,
     mavlink2.MAVLINK_MSG_ID_EKF_STATUS_REPORT: 2.0,

@@ -420,7 +420,8 @@ def test_hil_boats_at_their_own_homes_are_placed_by_their_gps(hil_boats, namespa
     out = tmp_path / "hil"
     proc = run_cli(namespace, "run", str(hil_scenario(tmp_path, boats, HIL_STARTS)), "--mode", "realtime",
                    "--out", str(out), "--no-plots", "--quiet")
-    assert proc.returncode == 0, proc.stderr
+    # 4: complete, but some realtime step came late (three SITL boats and five nodes on two cores).
+    assert proc.returncode in (0, 4), proc.stderr
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["complete"]
     with open(out / "trajectory.csv", newline="") as f:
@@ -433,7 +434,7 @@ def test_hil_boats_at_their_own_homes_are_placed_by_their_gps(hil_boats, namespa
         for row in (r for r in rows if int(r["usv"]) == usv):
             t = float(row["t"])
             # At tick t the bridge publishes the latest fix its own link got (10 Hz): one the boat
-            # sent up to HOLD_WINDOW_S before. The observer's fixes come at 50 Hz on another link.
+            # sent up to HOLD_WINDOW_S before. The observer's fixes come at 25 Hz on another link.
             near = (times >= t0_s + t - HOLD_WINDOW_S) & (times <= t0_s + t + 0.02)
             assert near.any(), f"no GPS fix of USV {usv} around t = {t} s"
             xy = np.array([float(row["x"]), float(row["y"])])
