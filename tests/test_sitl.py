@@ -237,6 +237,8 @@ def test_sigterm_sends_the_boat_to_hold_and_exits_0(motorboat, namespace, tmp_pa
         assert proc.wait(30) == 0, stderr_of(out)
     figures["hold_after_sigterm_s"] = first_heartbeat_in(observer, RoverMode.HOLD, terminated, 10.0) - terminated
     assert figures["hold_after_sigterm_s"] < 5.0
+    # Then disarmed (disarm_at_end), before the node exited.
+    assert not observer.latest("HEARTBEAT").base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
 
 
 def test_a_nan_tau_gives_the_boat_the_zero_setpoint(motorboat, namespace, tmp_path):
@@ -390,18 +392,12 @@ def run_cli(namespace, *args, timeout_s=180):
                           text=True, timeout=timeout_s)
 
 
-#: How old the fix a HIL STATE holds may be: the bridge's 10 Hz stream, its link's latency, the tick's lateness [s].
-HOLD_WINDOW_S = 0.25
-
-
-def gps_track(observer) -> tuple[np.ndarray, np.ndarray]:
-    """(wall time [s], (north, east) [m] in the HIL frame) of every GLOBAL_POSITION_INT the observer got."""
-    offset_s = time.time() - time.monotonic()
-    seen = observer.seen("GLOBAL_POSITION_INT")
-    times = np.array([s.received_s + offset_s for s in seen])
-    lat = np.array([s.msg.lat / 1e7 for s in seen])
-    lon = np.array([s.msg.lon / 1e7 for s in seen])
-    return times, HIL_ORIGIN.north_east(lat, lon)
+def gps_fixes(messages, system: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(time_boot_ms, (north, east) [m] in the HIL frame, arrival [wall s]) of a boat's GLOBAL_POSITION_INTs."""
+    fixes = [(m.time_boot_ms, m.lat / 1e7, m.lon / 1e7, arrived) for arrived, m in messages
+             if m.get_type() == "GLOBAL_POSITION_INT" and m.get_srcSystem() == system]
+    boot_ms, lat, lon, arrived = (np.array(column) for column in zip(*fixes))
+    return boot_ms, HIL_ORIGIN.north_east(lat, lon), arrived
 
 
 def test_hil_refuses_boats_away_from_their_starts(hil_boats, namespace, tmp_path):
@@ -428,20 +424,29 @@ def test_hil_boats_at_their_own_homes_are_placed_by_their_gps(hil_boats, namespa
         rows = list(csv.DictReader(f))
     t0_s = metrics["t0_wall_ns"] * 1e-9
     recorded: dict[int, dict[float, np.ndarray]] = {u: {} for u in boats}
-    worst = 0.0
+    worst = latest = 0.0
+    offset_s = time.time() - time.monotonic()
     for usv, observer in observers.items():
-        times, positions = gps_track(observer)
+        # Which fix each record holds: the one of the bridge's own link (its tlog) whose projection it
+        # is; then where the observer's link, an independent one, put the boat at that vehicle time.
+        held_ms, held_xy, held_at = gps_fixes(((t_us * 1e-6, m) for t_us, m in
+                                               read_tlog(out / "mavlink" / f"usv{usv}.tlog")), boats[usv].system)
+        seen_ms, seen_xy, _ = gps_fixes(((s.received_s + offset_s, s.msg) for s in
+                                         observer.seen("GLOBAL_POSITION_INT")), boats[usv].system)
         for row in (r for r in rows if int(r["usv"]) == usv):
             t = float(row["t"])
-            # At tick t the bridge publishes the latest fix its own link got (10 Hz): one the boat
-            # sent up to HOLD_WINDOW_S before. The observer's fixes come at 25 Hz on another link.
-            near = (times >= t0_s + t - HOLD_WINDOW_S) & (times <= t0_s + t + 0.02)
-            assert near.any(), f"no GPS fix of USV {usv} around t = {t} s"
             xy = np.array([float(row["x"]), float(row["y"])])
-            worst = max(worst, float(np.min(np.linalg.norm(positions[near] - xy, axis=1))))
-            recorded[usv][t] = positions[int(np.searchsorted(times, t0_s + t, side="right")) - 1]
+            j = int(np.argmin(np.linalg.norm(held_xy - xy, axis=1)))
+            assert np.linalg.norm(held_xy[j] - xy) < 0.005, f"USV {usv}, t = {t} s: no fix of the vehicle is there"
+            k = int(np.argmin(np.abs(seen_ms - held_ms[j])))
+            assert abs(seen_ms[k] - held_ms[j]) <= 40  # the observer's fixes come at 25 Hz
+            worst = max(worst, float(np.linalg.norm(seen_xy[k] - xy)))
+            latest = max(latest, t0_s + t - held_at[j])
+            recorded[usv][t] = seen_xy[k]
     figures["hil_worst_recorded_vs_gps_m"] = worst
+    figures["hil_oldest_fix_held_s"] = latest
     assert worst < 0.5
+    assert latest <= 1.0 + 0.1  # never older than staleness_timeout_s, plus one tick
     common = sorted(set.intersection(*(set(r) for r in recorded.values())))
     gps_min = min(np.linalg.norm(recorded[a][t] - recorded[b][t]) for t in common
                   for a, b in ((1, 2), (1, 3), (2, 3)))
