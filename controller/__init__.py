@@ -36,6 +36,7 @@ from .params import (
     HullModel,
     HullModelError,
     InsideSafeRadius,
+    PRESETS,
     VirtualControl,
     YawSwitching,
 )
@@ -76,6 +77,7 @@ __all__ = [
     "HullModelError",
     "InsideSafeRadius",
     "NeighbourSearch",
+    "PRESETS",
     "SwarmCollapsedError",
     "TaskCommand",
     "VirtualControl",

@@ -13,6 +13,7 @@ import dataclasses
 import enum
 import math
 from collections.abc import Mapping
+from types import MappingProxyType
 from typing import Any
 
 import numpy as np
@@ -23,6 +24,7 @@ __all__ = [
     "HullModel",
     "HullModelError",
     "InsideSafeRadius",
+    "PRESETS",
     "VirtualControl",
     "YawSwitching",
 ]
@@ -62,6 +64,20 @@ class InsideSafeRadius(enum.StrEnum):
     CLAMP = "clamp"
     """For d < r + clamp_margin_m the barrier gradient is the one at r + clamp_margin_m
     (same direction), so a step that crosses r keeps the largest repulsion."""
+
+
+#: Named sets of field values: `ControllerParams.from_preset` starts from one, a scenario
+#: selects one with ``[controller] preset = NAME``. Fields not named keep their defaults.
+PRESETS: Mapping[str, Mapping[str, Any]] = MappingProxyType({
+    # The law exactly as printed (with the Eq. 30 derivation fix, which any working
+    # implementation needs): none of the project's four additions.
+    "paper-printed": MappingProxyType({
+        "virtual_control": VirtualControl.PRINTED,
+        "yaw_switching": YawSwitching.SIGN,
+        "inside_safe_radius": InsideSafeRadius.VANISH,
+        "task_speed_limit_mps": None,
+    }),
+})
 
 
 def _positive_array(name: str, value: Any) -> np.ndarray:
@@ -260,6 +276,22 @@ class ControllerParams:
     def k5_value(self) -> float:
         """k5 in use: the given value, or 1/(4 k4) when k5 is None."""
         return 1.0 / (4.0 * self.k4) if self.k5 is None else self.k5
+
+    @classmethod
+    def from_preset(cls, preset: str, **values: Any) -> ControllerParams:
+        """The fields of `PRESETS[preset]`, overridden by `values`."""
+        if preset not in PRESETS:
+            known = ", ".join(repr(name) for name in PRESETS)
+            raise ControllerParamsError(f"ControllerParams preset must be one of {known}, got {preset!r}")
+        return cls(**{**PRESETS[preset], **values})
+
+    @property
+    def preset(self) -> str | None:
+        """The preset whose every field this controller has, None if none."""
+        for name, fields in PRESETS.items():
+            if all(getattr(self, key) == value for key, value in fields.items()):
+                return name
+        return None
 
     @classmethod
     def from_mapping(cls, values: Mapping[str, Any]) -> ControllerParams:

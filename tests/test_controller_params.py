@@ -110,3 +110,17 @@ def test_bad_hull_is_refused_by_name(override, pattern):
 def test_uniform_needs_a_positive_count():
     with pytest.raises(HullModelError, match="n must be a positive integer"):
         HullModel.uniform(0, **HULL)
+
+
+def test_paper_printed_preset_is_the_printed_law_and_names_itself():
+    p = ControllerParams.from_preset("paper-printed", k2=10.0)
+    assert p.virtual_control is VirtualControl.PRINTED and p.yaw_switching is YawSwitching.SIGN
+    assert p.inside_safe_radius is InsideSafeRadius.VANISH and p.task_speed_limit_mps is None
+    assert p.k2 == 10.0 and p.preset == "paper-printed"
+    assert ControllerParams().preset is None
+    assert dataclasses.replace(p, task_speed_limit_mps=5.0).preset is None
+
+
+def test_unknown_preset_is_refused_naming_it():
+    with pytest.raises(ControllerParamsError, match=r"preset must be one of 'paper-printed', got 'paper'"):
+        ControllerParams.from_preset("paper")

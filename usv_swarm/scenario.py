@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from controller import ControllerParams, ControllerParamsError
+from controller import PRESETS, ControllerParams, ControllerParamsError
 from usv_swarm.geo import GeoOrigin
 from usv_swarm.scenario_hulls import check_fmu, hull_to_dict, hulls_from
 from usv_swarm.scenario_model import (BUILTIN_FMU_PREFIX, DEFAULT_HULL, PLANT_KINDS, HullSpec, ObstacleSpec,
@@ -38,7 +38,7 @@ _OBSTACLE_KEYS = {"id", *_OBSTACLE_POSITION_KEYS, "radius_safe_m", "radius_avoid
 
 
 def _controller_from(reader: Reader, raw: Any) -> ControllerParams:
-    allowed = {f.name for f in dataclasses.fields(ControllerParams) if f.init}
+    allowed = {f.name for f in dataclasses.fields(ControllerParams) if f.init} | {"preset"}
     raw = reader.table(raw, "controller", allowed)
     values = {}
     for key, value in raw.items():
@@ -48,8 +48,19 @@ def _controller_from(reader: Reader, raw: Any) -> ControllerParams:
             reader.problem(f"controller.{key}", value, "must be finite")
             continue
         values[key] = value
+    preset = values.pop("preset", None)
+    if preset is not None and (not isinstance(preset, str) or preset not in PRESETS):
+        reader.problem("controller.preset", preset, f"unknown preset; known: {', '.join(map(repr, PRESETS))}")
+        preset = None
+    # TOML has no None: false is how a file turns the limit off.
+    limit = values.get("task_speed_limit_mps")
+    if limit is False:
+        values["task_speed_limit_mps"] = None
+    elif limit is True:
+        reader.problem("controller.task_speed_limit_mps", limit, "expected a speed in m/s, or false for no limit")
+        del values["task_speed_limit_mps"]
     try:
-        return ControllerParams(**values)
+        return ControllerParams(**values) if preset is None else ControllerParams.from_preset(preset, **values)
     except (ControllerParamsError, TypeError, ValueError) as exc:
         reader.problems.append(f"controller: {exc}")
         return ControllerParams()
@@ -255,10 +266,15 @@ def _track_rows(track: Track) -> list[list[float]]:
 
 def scenario_to_dict(s: Scenario) -> dict:
     """The resolved scenario (every default filled in) as a TOML-ready document."""
-    controller = {}
+    # Every field set is written, so the file reloads to this controller whatever the defaults
+    # become (an unset k5 follows k4 either way); the preset's name, when the fields match one, says which law it is at a glance.
+    preset = s.controller.preset
+    controller = {} if preset is None else {"preset": preset}
     for f in dataclasses.fields(s.controller):
         value = getattr(s.controller, f.name)
-        if f.init and value is not None:
+        if f.name == "task_speed_limit_mps" and value is None:
+            controller[f.name] = False
+        elif f.init and value is not None:
             controller[f.name] = value.value if hasattr(value, "value") else value
     doc = {"run": dataclasses.asdict(s.run)}
     if s.geo is not None:
