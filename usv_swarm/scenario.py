@@ -267,7 +267,8 @@ def _track_rows(track: Track) -> list[list[float]]:
 def scenario_to_dict(s: Scenario) -> dict:
     """The resolved scenario (every default filled in) as a TOML-ready document."""
     # Every field set is written, so the file reloads to this controller whatever the defaults
-    # become (an unset k5 follows k4 either way); the preset's name, when the fields match one, says which law it is at a glance.
+    # become (an unset k5 follows k4 either way); the preset's name, when the fields match
+    # one, says at a glance which law ran.
     preset = s.controller.preset
     controller = {} if preset is None else {"preset": preset}
     for f in dataclasses.fields(s.controller):
