@@ -25,7 +25,7 @@ import functools
 import numpy as np
 import scipy.linalg
 
-from .params import HullModel, YawSwitching
+from .params import HullModel, SigmaNormalisation, YawSwitching
 from .teleop import apply_task_jacobian_transpose
 
 __all__ = [
@@ -58,20 +58,34 @@ def earth_velocity(psi: np.ndarray, nu: np.ndarray) -> np.ndarray:
     return np.stack((c * u - s * v, s * u + c * v, nu[:, 2]), axis=1)
 
 
-def virtual_control(p: np.ndarray, e_h: np.ndarray, phi: np.ndarray, k4: float) -> np.ndarray:
+def virtual_control(
+    p: np.ndarray,
+    e_h: np.ndarray,
+    phi: np.ndarray,
+    k4: float,
+    *,
+    normalisation: SigmaNormalisation = SigmaNormalisation.PRINTED,
+) -> np.ndarray:
     """Virtual velocity eta_dot^a = -k4 (J_s^T e_h - phi), shape (n, 3) (Eq. 19).
 
     The feed-forward variant adds ``apply_task_jacobian_pinv(p, X_h_dot)``; the psi
-    column is zero because neither J_s nor phi depends on headings.
+    column is zero because neither J_s nor phi depends on headings. ``normalisation`` is
+    that of sigma in e_h (see :func:`controller.teleop.sigma_divisor`).
     """
-    out = apply_task_jacobian_transpose(p, e_h)
+    out = apply_task_jacobian_transpose(p, e_h, normalisation=normalisation)
     out[:, :2] -= phi
     out *= -k4
     return out
 
 
 def task_speed_limit_correction(
-    p: np.ndarray, e_h: np.ndarray, phi_dispersion: np.ndarray, k4: float, limit_mps: float
+    p: np.ndarray,
+    e_h: np.ndarray,
+    phi_dispersion: np.ndarray,
+    k4: float,
+    limit_mps: float,
+    *,
+    normalisation: SigmaNormalisation = SigmaNormalisation.PRINTED,
 ) -> np.ndarray:
     """Change to eta_dot^a, shape (n, 2), capping each task velocity at limit_mps (Eq. 19 addition).
 
@@ -79,7 +93,7 @@ def task_speed_limit_correction(
     limit it is scaled down to it, keeping its direction. Each USV's pull is scaled by a
     factor in (0, 1], so the obstacle and inner-USV barriers keep their full strength.
     """
-    task = -k4 * (apply_task_jacobian_transpose(p, e_h)[:, :2] - phi_dispersion)
+    task = -k4 * (apply_task_jacobian_transpose(p, e_h, normalisation=normalisation)[:, :2] - phi_dispersion)
     speed = np.hypot(task[:, 0], task[:, 1])
     scale = np.minimum(1.0, limit_mps / np.maximum(speed, np.finfo(float).tiny))
     return task * (scale - 1.0)[:, None]

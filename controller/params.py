@@ -23,6 +23,7 @@ __all__ = [
     "HullModel",
     "HullModelError",
     "InsideSafeRadius",
+    "SigmaNormalisation",
     "VirtualControl",
     "YawSwitching",
 ]
@@ -62,6 +63,17 @@ class InsideSafeRadius(enum.StrEnum):
     CLAMP = "clamp"
     """For d < r + clamp_margin_m the barrier gradient is the one at r + clamp_margin_m
     (same direction), so a step that crosses r keeps the largest repulsion."""
+
+
+class SigmaNormalisation(enum.StrEnum):
+    """Which normalisation the spread task variable sigma uses (Eq. 5), hence what sigma_d means."""
+
+    PRINTED = "printed"
+    """sigma = (1/n^2) sum |p_i - pbar|^2 as printed: sigma_d = R^2 / n for an RMS radius R, and
+    the dispersion field shifts the settled sigma by k3 n^3 / 2, so the spread grows with n."""
+    MEAN_SQUARE = "mean_square"
+    """sigma = (1/n) sum |p_i - pbar|^2, the squared RMS radius: sigma_d = R^2 for any n, and the
+    settled offset k3 n^2 / 2 stays small beside R^2."""
 
 
 def _positive_array(name: str, value: Any) -> np.ndarray:
@@ -136,6 +148,7 @@ _OPTION_FIELDS = {
     "virtual_control": VirtualControl,
     "yaw_switching": YawSwitching,
     "inside_safe_radius": InsideSafeRadius,
+    "sigma_normalisation": SigmaNormalisation,
 }
 
 
@@ -186,6 +199,8 @@ class ControllerParams:
         so avoidance keeps its priority. None is the printed law (no cap). A project
         addition: far from the task the printed pull grows with the cube of the spread and
         drives USVs into each other faster than the barriers can stop them.
+    sigma_normalisation : SigmaNormalisation or its string value
+        1/n^2 (the print) or 1/n in the spread task variable sigma and its row of J_s.
     """
 
     k1: float = 20.0
@@ -210,6 +225,7 @@ class ControllerParams:
     inside_safe_radius: InsideSafeRadius = InsideSafeRadius.CLAMP
     clamp_margin_m: float = 0.5
     task_speed_limit_mps: float | None = 5.0
+    sigma_normalisation: SigmaNormalisation = SigmaNormalisation.PRINTED
 
     def __post_init__(self) -> None:
         for name in _POSITIVE_FIELDS:

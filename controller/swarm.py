@@ -62,6 +62,9 @@ def initial_filter_state(eta: np.ndarray) -> FilterState:
 class TaskCommand:
     """Operator's command X_h = (xbar_d [m], ybar_d [m], sigma_d [m^2]) and its rate (Eq. 3).
 
+    sigma_d is in the normalisation of ``ControllerParams.sigma_normalisation``: R^2 / n
+    (printed) or R^2 (mean_square) for an RMS radius R.
+
     X_h_dot is used by VirtualControl.FEEDFORWARD only; the printed law assumes it is 0.
     """
 
@@ -212,17 +215,18 @@ def control_step(
     _check_inputs(eta, nu, command, obstacles, r_o, R_o, hull, params, filter_state, dt)
 
     p, psi, r = eta[:, :2], eta[:, 2], nu[:, 2]
-    X_s = swarm_task_state(p)
+    spread = params.sigma_normalisation
+    X_s = swarm_task_state(p, normalisation=spread)
     e_h = task_error(X_s, command.X_h)
     aux = combined_auxiliary_field(p, obstacles, r_o, R_o, params)
 
-    eta_dot_a = virtual_control(p, e_h, aux.phi, params.k4)
+    eta_dot_a = virtual_control(p, e_h, aux.phi, params.k4, normalisation=spread)
     if params.task_speed_limit_mps is not None:
         eta_dot_a[:, :2] += task_speed_limit_correction(
-            p, e_h, aux.phi_dispersion, params.k4, params.task_speed_limit_mps
+            p, e_h, aux.phi_dispersion, params.k4, params.task_speed_limit_mps, normalisation=spread
         )
     if params.virtual_control is VirtualControl.FEEDFORWARD:
-        eta_dot_a += apply_task_jacobian_pinv(p, command.X_h_dot)
+        eta_dot_a += apply_task_jacobian_pinv(p, command.X_h_dot, normalisation=spread)
     xi = velocity_error(psi, nu, eta_dot_a)
     tau_prime = preliminary_input(psi, nu, xi, hull, params.k5_value)
 

@@ -1,23 +1,29 @@
 """Tele-operated task layer (Eqs. 3-8): swarm centre and spread, their Jacobian.
 
 Positions ``p`` have shape (n, 2) with columns (x north, y east) in metres. The task
-state is X_s = (xbar, ybar, sigma) with sigma = (1/n^2) sum |p_i - pbar|^2 [m^2], the
-1/n^2 of the print (so sqrt(n sigma) is the RMS distance from the centre).
+state is X_s = (xbar, ybar, sigma) with sigma = (1/N_n) sum |p_i - pbar|^2 [m^2]. The print's
+divisor is N_n = n^2 (so sqrt(n sigma) is the RMS distance from the centre);
+SigmaNormalisation.MEAN_SQUARE uses N_n = n, so sqrt(sigma) is that RMS distance.
 
-J_s is 3 x 3n with columns ordered (x1, y1, psi1, x2, ...); its psi columns are zero.
-Rows of J_s are orthogonal, J_s J_s^T = diag(1/n, 1/n, 4 sigma / n^2), which gives the
-closed-form pseudo-inverse J_s^+ = J_s^T diag(n, n, n^2 / (4 sigma)). The control law
-uses the ``apply_*`` helpers, which never form the 3 x 3n matrix.
+J_s is 3 x 3n with columns ordered (x1, y1, psi1, x2, ...); its psi columns are zero and
+its sigma row is (2/N_n) (p_i - pbar). Rows of J_s are orthogonal,
+J_s J_s^T = diag(1/n, 1/n, 4 sigma / N_n), which gives the closed-form pseudo-inverse
+J_s^+ = J_s^T diag(n, n, N_n / (4 sigma)). The control law uses the ``apply_*`` helpers,
+which never form the 3 x 3n matrix. Every function takes the normalisation as the keyword
+``normalisation``, the print's by default.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from .params import SigmaNormalisation
+
 __all__ = [
     "SwarmCollapsedError",
     "apply_task_jacobian_pinv",
     "apply_task_jacobian_transpose",
+    "sigma_divisor",
     "swarm_task_state",
     "task_error",
     "task_jacobian",
@@ -29,23 +35,34 @@ class SwarmCollapsedError(ValueError):
     """sigma = 0 (all USVs at one point): J_s loses rank and J_s^+ does not exist."""
 
 
-def swarm_task_state(p: np.ndarray) -> np.ndarray:
+_PRINTED = SigmaNormalisation.PRINTED
+
+
+def sigma_divisor(n: int, normalisation: SigmaNormalisation = _PRINTED) -> int:
+    """N_n of sigma = (1/N_n) sum |p_i - pbar|^2: n^2 (Eq. 5) or n (Eq. 5, mean-square form)."""
+    # A divisor, not a weight 1/N_n: the printed form keeps the print's operations bit for bit.
+    return n * n if SigmaNormalisation(normalisation) is _PRINTED else n
+
+
+def swarm_task_state(p: np.ndarray, *, normalisation: SigmaNormalisation = _PRINTED) -> np.ndarray:
     """Swarm task state X_s = (xbar, ybar, sigma) (Eqs. 4-5).
 
     Parameters
     ----------
     p : ndarray, shape (n, 2)
         USV positions [m].
+    normalisation : SigmaNormalisation
+        The divisor N_n of sigma, see :func:`sigma_divisor`.
 
     Returns
     -------
     ndarray, shape (3,)
-        Centre [m, m] and sigma = (1/n^2) sum_i |p_i - pbar|^2 [m^2].
+        Centre [m, m] and sigma = (1/N_n) sum_i |p_i - pbar|^2 [m^2].
     """
     n = p.shape[0]
     pbar = p.sum(axis=0) / n
     dev = p - pbar
-    sigma = np.einsum("ij,ij->", dev, dev) / n**2
+    sigma = np.einsum("ij,ij->", dev, dev) / sigma_divisor(n, normalisation)
     return np.array([pbar[0], pbar[1], sigma])
 
 
@@ -54,8 +71,8 @@ def task_error(X_s: np.ndarray, X_h: np.ndarray) -> np.ndarray:
     return np.asarray(X_s, dtype=float) - np.asarray(X_h, dtype=float)
 
 
-def task_jacobian(p: np.ndarray) -> np.ndarray:
-    """Task Jacobian J_s = dX_s/deta, shape (3, 3n) (Eq. 8).
+def task_jacobian(p: np.ndarray, *, normalisation: SigmaNormalisation = _PRINTED) -> np.ndarray:
+    """Task Jacobian J_s = dX_s/deta, shape (3, 3n), sigma row (2/N_n) (p_i - pbar) (Eq. 8).
 
     For reference and tests; the control law uses :func:`apply_task_jacobian_transpose`.
     """
@@ -64,13 +81,12 @@ def task_jacobian(p: np.ndarray) -> np.ndarray:
     J = np.zeros((3, n, 3))
     J[0, :, 0] = 1.0 / n
     J[1, :, 1] = 1.0 / n
-    J[2, :, :2] = 2.0 / n**2 * dev
+    J[2, :, :2] = 2.0 / sigma_divisor(n, normalisation) * dev
     return J.reshape(3, 3 * n)
 
 
-def _sigma_or_raise(dev: np.ndarray) -> float:
-    n = dev.shape[0]
-    sigma = float(np.einsum("ij,ij->", dev, dev)) / n**2
+def _sigma_or_raise(dev: np.ndarray, divisor: int) -> float:
+    sigma = float(np.einsum("ij,ij->", dev, dev)) / divisor
     if not sigma > 0.0:
         raise SwarmCollapsedError(
             f"swarm spread sigma = {sigma:g} m^2: all USVs at one point, J_s^+ is undefined"
@@ -78,7 +94,7 @@ def _sigma_or_raise(dev: np.ndarray) -> float:
     return sigma
 
 
-def task_jacobian_pinv(p: np.ndarray) -> np.ndarray:
+def task_jacobian_pinv(p: np.ndarray, *, normalisation: SigmaNormalisation = _PRINTED) -> np.ndarray:
     """Pseudo-inverse J_s^+ = J_s^T (J_s J_s^T)^-1, shape (3n, 3), in closed form (Eq. 8).
 
     Raises
@@ -87,20 +103,25 @@ def task_jacobian_pinv(p: np.ndarray) -> np.ndarray:
         If sigma = 0.
     """
     n = p.shape[0]
-    sigma = _sigma_or_raise(p - p.sum(axis=0) / n)
-    return task_jacobian(p).T * np.array([n, n, n**2 / (4.0 * sigma)])
+    divisor = sigma_divisor(n, normalisation)
+    sigma = _sigma_or_raise(p - p.sum(axis=0) / n, divisor)
+    return task_jacobian(p, normalisation=normalisation).T * np.array([n, n, divisor / (4.0 * sigma)])
 
 
-def apply_task_jacobian_transpose(p: np.ndarray, w: np.ndarray) -> np.ndarray:
+def apply_task_jacobian_transpose(
+    p: np.ndarray, w: np.ndarray, *, normalisation: SigmaNormalisation = _PRINTED
+) -> np.ndarray:
     """J_s^T w for a 3-vector w, as per-USV rows (x, y, psi), shape (n, 3) (Eq. 8)."""
     n = p.shape[0]
     dev = p - p.sum(axis=0) / n
     out = np.zeros((n, 3))
-    out[:, :2] = w[:2] / n + (2.0 * w[2] / n**2) * dev
+    out[:, :2] = w[:2] / n + (2.0 * w[2] / sigma_divisor(n, normalisation)) * dev
     return out
 
 
-def apply_task_jacobian_pinv(p: np.ndarray, w: np.ndarray) -> np.ndarray:
+def apply_task_jacobian_pinv(
+    p: np.ndarray, w: np.ndarray, *, normalisation: SigmaNormalisation = _PRINTED
+) -> np.ndarray:
     """J_s^+ w for a 3-vector w, as per-USV rows (x, y, psi), shape (n, 3) (Eq. 8).
 
     Row i is (w1, w2, 0) + (p_i - pbar) w3 / (2 sigma): every USV moves with the
@@ -113,7 +134,7 @@ def apply_task_jacobian_pinv(p: np.ndarray, w: np.ndarray) -> np.ndarray:
     """
     n = p.shape[0]
     dev = p - p.sum(axis=0) / n
-    sigma = _sigma_or_raise(dev)
+    sigma = _sigma_or_raise(dev, sigma_divisor(n, normalisation))
     out = np.zeros((n, 3))
     out[:, :2] = w[:2] + (w[2] / (2.0 * sigma)) * dev
     return out

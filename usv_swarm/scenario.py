@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from controller import ControllerParams, ControllerParamsError
+from controller import ControllerParams, ControllerParamsError, sigma_divisor
 from usv_swarm.geo import GeoOrigin
 from usv_swarm.scenario_hulls import check_fmu, hull_to_dict, hulls_from
 from usv_swarm.scenario_model import (BUILTIN_FMU_PREFIX, DEFAULT_HULL, PLANT_KINDS, HullSpec, ObstacleSpec,
@@ -31,7 +31,7 @@ __all__ = ["BUILTIN_FMU_PREFIX", "DEFAULT_HULL", "PLANT_KINDS", "HullSpec", "Obs
 
 _TOP_KEYS = {"run", "geo", "hull", "hulls", "controller", "operator", "usv", "obstacle", "bridge"}
 _RUN_KEYS = {"name", "swarm", "step_s", "duration_s", "seed", "snapshot_times_s"}
-_OPERATOR_KEYS = {"sigma_m2", "target", "target_lat_lon"}
+_OPERATOR_KEYS = {"sigma_m2", "rms_radius_m", "target", "target_lat_lon"}
 _USV_KEYS = {"id", "x", "y", "lat_lon", "psi", "u", "v", "r", "hull", "plant"}
 _OBSTACLE_POSITION_KEYS = ("x", "y", "lat_lon", "track", "track_lat_lon")
 _OBSTACLE_KEYS = {"id", *_OBSTACLE_POSITION_KEYS, "radius_safe_m", "radius_avoid_m"}
@@ -95,14 +95,20 @@ def parse_scenario(raw: dict, source: str, base_dir: Path) -> Scenario:
 
     controller = _controller_from(rd, raw.get("controller", {}))
 
-    op_raw = rd.table(raw.get("operator", {}), "operator", _OPERATOR_KEYS, required={"sigma_m2"})
-    sigma = rd.number(op_raw, "sigma_m2", "operator", default=math.nan if "sigma_m2" in op_raw else 0.0,
-                      positive=True)
+    op_raw = rd.table(raw.get("operator", {}), "operator", _OPERATOR_KEYS)
+    spread_keys = {"sigma_m2", "rms_radius_m"} & set(op_raw)
+    if not spread_keys:
+        rd.problems.append("operator.sigma_m2: missing (required: sigma_m2 [m^2], or rms_radius_m [m] instead)")
+    elif len(spread_keys) == 2:
+        rd.problem("operator.rms_radius_m", op_raw["rms_radius_m"],
+                   f"give either sigma_m2 or rms_radius_m, not both (sigma_m2 = {op_raw['sigma_m2']!r})")
+    sigma = rd.number(op_raw, "sigma_m2", "operator", default=0.0, positive=True)
+    rms_radius = rd.number(op_raw, "rms_radius_m", "operator", default=0.0, positive=True) \
+        if "rms_radius_m" in op_raw else None
     target = rd.track_in(op_raw, "target", "operator")
     if not {"target", "target_lat_lon"} & set(op_raw):
         rd.problems.append("operator.target: missing (required: target = [[t_s, x_m, y_m], ...] or "
                            "target_lat_lon = [[t_s, lat_deg, lon_deg], ...])")
-    operator = OperatorSpec(target=target or Track.still(0.0, 0.0), sigma_m2=sigma)
 
     usvs = []
     usv_list = raw.get("usv", [])
@@ -134,6 +140,12 @@ def parse_scenario(raw: dict, source: str, base_dir: Path) -> Scenario:
         if plant not in PLANT_KINDS:
             rd.problem(f"{path}.plant", plant, f"unknown plant kind; known: {', '.join(PLANT_KINDS)}")
         usvs.append(UsvSpec(uid, state, hull or DEFAULT_HULL, plant))
+
+    if rms_radius is not None and usvs and len(spread_keys) == 1:
+        # sigma = (n / N_n) RMS^2: the variance that asks for this RMS radius in the controller's normalisation.
+        n = len(usvs)
+        sigma = rms_radius * rms_radius * (n / sigma_divisor(n, controller.sigma_normalisation))
+    operator = OperatorSpec(target=target or Track.still(0.0, 0.0), sigma_m2=sigma, rms_radius_m=rms_radius)
 
     obstacles = []
     obstacle_list = raw.get("obstacle", [])
@@ -268,7 +280,8 @@ def scenario_to_dict(s: Scenario) -> dict:
         "hull": hull_to_dict(s.hulls[DEFAULT_HULL]),
         "hulls": {name: hull_to_dict(h) for name, h in s.hulls.items() if name != DEFAULT_HULL},
         "controller": controller,
-        "operator": {"sigma_m2": s.operator.sigma_m2, "target": _track_rows(s.operator.target)},
+        "operator": ({"sigma_m2": s.operator.sigma_m2} if s.operator.rms_radius_m is None
+                     else {"rms_radius_m": s.operator.rms_radius_m}) | {"target": _track_rows(s.operator.target)},
         "usv": [dict(zip(("id", "x", "y", "psi", "u", "v", "r", "hull"), (u.id, *u.initial_state, u.hull)))
                 for u in s.usvs],
         "obstacle": [{"id": o.id, "track": _track_rows(o.track), "radius_safe_m": o.radius_safe_m,

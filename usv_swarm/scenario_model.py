@@ -93,7 +93,10 @@ class OperatorSpec:
     """The operator's task: the target the swarm's centre follows and the distance variance sigma_d."""
 
     target: Track
+    #: sigma_d in the controller's `sigma_normalisation` [m^2]; derived from `rms_radius_m` when that is given.
     sigma_m2: float
+    #: The RMS distance from the centre the file asked for instead of sigma_m2 (`[operator] rms_radius_m`) [m].
+    rms_radius_m: float | None = None
 
 
 @dataclass(frozen=True)

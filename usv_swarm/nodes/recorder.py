@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from controller import swarm_task_state, task_error
+from controller import SigmaNormalisation, swarm_task_state, task_error
 from usv_swarm.nodes import EXIT_RUN_FAILED
 from usv_swarm.nodes.common import (OFF_CRITICAL_PATH_NICENESS, OPERATOR_LEAD, PROGRESS_EVERY, Clock, InputTimeout,
                                     Node, PeerLost, RunAborted, RunEnded, Stats, Terminated, float_view)
@@ -155,13 +155,13 @@ class JitterMeter:
 
 
 def _record(writer: ResultsWriter, usv_ids, dt: float, k: int, states: np.ndarray, tau_msg: Message,
-            command: Message, obstacles: Message):
+            command: Message, obstacles: Message, spread: SigmaNormalisation):
     t = k * dt
     X_h, _ = command_arrays(command)
     obs_pos, obs_safe, obs_avoid = obstacle_arrays(obstacles)
     tau_rec = tau_msg.records
     tau = np.column_stack([tau_rec["tau_u"], tau_rec["tau_r"]])
-    e_h = task_error(swarm_task_state(states[:, :2]), X_h)
+    e_h = task_error(swarm_task_state(states[:, :2], normalisation=spread), X_h)
     flags = tau_rec["flags"]
     writer.record(t, usv_ids, states, tau, tau_rec["psi_err"], obstacles.records["obstacle"], obs_pos,
                   obs_safe, obs_avoid, e_h, X_h[:2], (flags & TauFlag.SATURATED_U) != 0,
@@ -315,7 +315,8 @@ def _write_ready(node: Node, assembler: StepAssembler, writer: ResultsWriter, ji
                  progress_lines: bool):
     dt = node.plan.step_s
     for k, states, tau, command, obstacles, arrival in assembler.ready():
-        _record(writer, assembler.usv_ids, dt, k, assembler.assemble_states(states), tau, command, obstacles)
+        _record(writer, assembler.usv_ids, dt, k, assembler.assemble_states(states), tau, command, obstacles,
+                node.scenario.controller.sigma_normalisation)
         if arrival is not None:
             jitter.add(k, arrival)
         written = k + 1

@@ -1,0 +1,51 @@
+"""Paper simulation 1's course flown by n USVs: the scenes that measure how the spread command scales with n.
+
+The target, obstacles, hull and gains are those of `scenarios/paper_sim1_static_obstacles.toml`;
+only the fleet (n USVs at rest on a square grid around the target's start), the operator's
+RMS radius, the sigma normalisation and the duration change. Used by
+`tests/test_controller_spread.py` and `bench/bench_spread.py` (docs/paper-reproduction.md,
+"sigma for any n").
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+
+from usv_swarm.scenario import Scenario, parse_scenario
+
+__all__ = ["SIM1_FILE", "paper_rms_radius_m", "sim1_course_with_n"]
+
+SIM1_FILE = Path(__file__).resolve().parents[1] / "scenarios" / "paper_sim1_static_obstacles.toml"
+#: Grid spacing of the start [m]: beyond R_r = 20 m, so no barrier acts at t = 0, and about the
+#: 22 m spacing of a swarm at the paper's density (sigma_d = 80 m^2 for n = 6).
+START_SPACING_M = 25.0
+
+
+def paper_rms_radius_m(n: int, sigma_m2: float = 80.0) -> float:
+    """RMS distance from the centre that the print's sigma_d asks of n USVs, sqrt(n sigma_d) (Eq. 5)."""
+    return math.sqrt(n * sigma_m2)
+
+
+def sim1_course_with_n(n: int, rms_radius_m: float, *, sigma_normalisation: str = "printed",
+                       duration_s: float = 80.0) -> Scenario:
+    """Simulation 1 with n >= 2 USVs asked for `rms_radius_m` [m] through `[operator] rms_radius_m`.
+
+    The USVs start at rest on a square grid of `START_SPACING_M` centred on the target's
+    start, heading along its first leg, as the paper's six do on their ring.
+    """
+    raw = tomllib.loads(SIM1_FILE.read_text(encoding="utf-8"))
+    (t0, x0, y0), (t1, x1, y1) = raw["operator"]["target"][:2]
+    heading = math.atan2(y1 - y0, x1 - x0)
+    cols = math.ceil(math.sqrt(n))
+    rows = math.ceil(n / cols)
+    cells = [(r, c) for r in range(rows) for c in range(cols)][:n]
+    raw["usv"] = [{"id": k + 1, "x": x0 + (r - (rows - 1) / 2) * START_SPACING_M,
+                   "y": y0 + (c - (cols - 1) / 2) * START_SPACING_M, "psi": heading}
+                  for k, (r, c) in enumerate(cells)]
+    raw["operator"] = {"rms_radius_m": rms_radius_m, "target": raw["operator"]["target"]}
+    raw["controller"]["sigma_normalisation"] = sigma_normalisation
+    raw["run"].update(name=f"sim1_n{n}_{sigma_normalisation}", duration_s=duration_s,
+                      snapshot_times_s=[duration_s])
+    return parse_scenario(raw, f"{SIM1_FILE} with n = {n}", SIM1_FILE.parent)
