@@ -20,8 +20,7 @@ from controller import (
     task_jacobian_pinv,
     virtual_control,
 )
-from usv_swarm.inprocess import make_plant, run_inprocess
-from usv_swarm.scenario_spread import paper_rms_radius_m, sim1_course_with_n
+from usv_swarm.scenario_spread import paper_rms_radius_m, settled_rms_radius, sim1_course_with_n
 
 MS = SigmaNormalisation.MEAN_SQUARE
 NO_OBSTACLES = (np.empty((0, 2)), np.empty(0), np.empty(0))
@@ -113,49 +112,28 @@ def test_mean_square_kinematic_loop_settles_k3_n2_over_2_above_sigma_d():
     assert d.min() > params.usv_avoid_radius_m, "repulsion must stay off for the closed form"
 
 
-class _RadiusProbe:
-    """The plant, recording the swarm's RMS distance from its centre at every state read."""
-
-    def __init__(self, plant):
-        self._plant = plant
-        self.rms_m = []
-
-    def __getattr__(self, name):
-        return getattr(self._plant, name)
-
-    def state(self):
-        states = self._plant.state()
-        dev = states[:, :2] - states[:, :2].mean(axis=0)
-        self.rms_m.append(math.sqrt(float(np.einsum("ij,ij->", dev, dev)) / len(dev)))
-        return states
-
-
 #: Long enough to settle from the grid start (about 5 s for every n), short of obstacle 1 (t ~ 20 s).
 DURATION_S = 16.0
 SETTLED_FROM_S = 8.0
 
 
-def settled_rms_radius(n, rms_radius_m, normalisation):
+def achieved_rms_radius(n, rms_radius_m, normalisation):
     scenario = sim1_course_with_n(n, rms_radius_m, sigma_normalisation=normalisation, duration_s=DURATION_S)
-    probe = _RadiusProbe(make_plant(scenario))
-    try:
-        metrics = run_inprocess(scenario, None, progress=False, plant=probe)
-    finally:
-        probe.close()
+    achieved, metrics = settled_rms_radius(scenario, SETTLED_FROM_S)
     assert metrics["complete"]
-    return float(np.mean(probe.rms_m[round(SETTLED_FROM_S / scenario.run.step_s):]))
+    return achieved
 
 
 @pytest.mark.parametrize("n", [6, 12, 24, 48])
 def test_rms_radius_command_holds_within_10_percent_for_any_n(usv3dof_fmu, n):
     commanded = paper_rms_radius_m(n)
-    achieved = settled_rms_radius(n, commanded, "mean_square")
+    achieved = achieved_rms_radius(n, commanded, "mean_square")
     assert achieved == pytest.approx(commanded, rel=0.10), (n, commanded, achieved)
 
 
 def test_printed_form_spreads_wider_than_asked_with_12(usv3dof_fmu):
     # The issue's measurement: sigma_d = R^2 / n asks for 31.0 m, the dispersion offset k3 n^3 / 2 adds more.
     commanded = paper_rms_radius_m(12)
-    achieved = settled_rms_radius(12, commanded, "printed")
+    achieved = achieved_rms_radius(12, commanded, "printed")
     assert achieved > 1.3 * commanded
     assert achieved == pytest.approx(math.sqrt(commanded**2 + 0.1 * 12**4 / 2), rel=0.05)

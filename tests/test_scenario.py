@@ -64,6 +64,22 @@ def test_resolved_scenario_round_trips(tmp_path):
     assert scenario_to_dict(again) == scenario_to_dict(s)
 
 
+@pytest.mark.parametrize("normalisation, sigma_m2", [("printed", 20.0**2 / 2), ("mean_square", 20.0**2)])
+def test_rms_radius_sets_sigma_d_in_the_controllers_normalisation(tmp_path, normalisation, sigma_m2):
+    import tomli_w
+
+    text = MINIMAL.replace("sigma_m2 = 80.0", "rms_radius_m = 20.0").replace(
+        "[operator]", f'[controller]\nsigma_normalisation = "{normalisation}"\n\n[operator]')
+    s = load_scenario(write(tmp_path, text))
+    assert s.operator.rms_radius_m == 20.0 and s.operator.sigma_m2 == sigma_m2
+    assert s.command(0.0)[0][2] == sigma_m2
+    doc = scenario_to_dict(s)
+    assert doc["operator"]["rms_radius_m"] == 20.0 and "sigma_m2" not in doc["operator"]
+    assert doc["controller"]["sigma_normalisation"] == normalisation
+    again = load_scenario(write(tmp_path, tomli_w.dumps(doc), "resolved.toml"))
+    assert again.operator == s.operator and again.controller == s.controller
+
+
 @pytest.mark.parametrize("edit, fragments", [
     (lambda t: t.replace("sigma_m2 = 80.0", "sigma_m2 = -4.0"), ["operator.sigma_m2 = -4.0", "> 0"]),
     (lambda t: t.replace("[2.0, 10.0, 0.0]", "[0.0, 10.0, 0.0]"),
@@ -76,6 +92,12 @@ def test_resolved_scenario_round_trips(tmp_path):
      ["usv[0]", "inside its safe radius"]),
     (lambda t: t.replace("duration_s = 2.0", "duration_s = nan"), ["run.duration_s = nan", "finite"]),
     (lambda t: t.replace('y = 20.0', 'y = "north"'), ["usv[0].y = 'north'", "number"]),
+    (lambda t: t.replace("sigma_m2 = 80.0", "rms_radius_m = -3.0"), ["operator.rms_radius_m = -3.0", "> 0"]),
+    (lambda t: t.replace("sigma_m2 = 80.0", "sigma_m2 = 80.0\nrms_radius_m = 20.0"),
+     ["operator.rms_radius_m = 20.0", "either sigma_m2 or rms_radius_m, not both", "sigma_m2 = 80.0"]),
+    (lambda t: t.replace("sigma_m2 = 80.0", ""), ["operator.sigma_m2: missing", "rms_radius_m"]),
+    (lambda t: t.replace("[operator]", '[controller]\nsigma_normalisation = "1/n"\n\n[operator]'),
+     ["sigma_normalisation must be one of", "'1/n'"]),
 ])
 def test_bad_values_are_named(tmp_path, edit, fragments):
     path = write(tmp_path, edit(MINIMAL))

@@ -13,9 +13,11 @@ import math
 import tomllib
 from pathlib import Path
 
+import numpy as np
+
 from usv_swarm.scenario import Scenario, parse_scenario
 
-__all__ = ["SIM1_FILE", "paper_rms_radius_m", "sim1_course_with_n"]
+__all__ = ["SIM1_FILE", "paper_rms_radius_m", "settled_rms_radius", "sim1_course_with_n"]
 
 SIM1_FILE = Path(__file__).resolve().parents[1] / "scenarios" / "paper_sim1_static_obstacles.toml"
 #: Grid spacing of the start [m]: beyond R_r = 20 m, so no barrier acts at t = 0, and about the
@@ -49,3 +51,32 @@ def sim1_course_with_n(n: int, rms_radius_m: float, *, sigma_normalisation: str 
     raw["run"].update(name=f"sim1_n{n}_{sigma_normalisation}", duration_s=duration_s,
                       snapshot_times_s=[duration_s])
     return parse_scenario(raw, f"{SIM1_FILE} with n = {n}", SIM1_FILE.parent)
+
+
+class _RadiusProbe:
+    """The plant, recording the swarm's RMS distance from its centre at every state the run reads."""
+
+    def __init__(self, plant):
+        self._plant = plant
+        self.rms_m: list[float] = []
+
+    def __getattr__(self, name):
+        return getattr(self._plant, name)
+
+    def state(self):
+        states = self._plant.state()
+        dev = states[:, :2] - states[:, :2].mean(axis=0)
+        self.rms_m.append(math.sqrt(float(np.einsum("ij,ij->", dev, dev)) / len(dev)))
+        return states
+
+
+def settled_rms_radius(scenario: Scenario, settled_from_s: float) -> tuple[float, dict]:
+    """Run `scenario` in process (no files): the mean RMS radius from `settled_from_s` on [m], and the metrics."""
+    from usv_swarm.inprocess import make_plant, run_inprocess
+
+    probe = _RadiusProbe(make_plant(scenario))
+    try:
+        metrics = run_inprocess(scenario, None, progress=False, plant=probe)
+    finally:
+        probe.close()
+    return float(np.mean(probe.rms_m[round(settled_from_s / scenario.run.step_s):])), metrics

@@ -75,7 +75,8 @@ def register_commands(subparsers):
     p.add_argument("--center", nargs=2, type=float, required=True, metavar=("X", "Y"),
                    help="swarm centre, north and east [m]")
     p.add_argument("--sigma", type=float, required=True, metavar="S",
-                   help="distance variance sigma_d [m^2] (> 0)")
+                   help="distance variance sigma_d [m^2] (> 0), in the run's [controller] sigma_normalisation: "
+                        "(RMS radius)^2 / n as printed, (RMS radius)^2 with mean_square")
     p.add_argument("--scenario", help="take the swarm name from this scenario (or give --swarm); "
                                       "without --connect/--zenoh-config: steer this user's one live local run "
                                       "(of this swarm, or --run-id)")
