@@ -63,6 +63,21 @@ def test_lockstep_equals_inprocess_bit_for_bit(short_run, plant_nodes):
 
 
 @pytest.mark.slow
+def test_lockstep_equals_inprocess_with_the_mean_square_sigma(tmp_path):
+    # The recorder recomputes e_h from the states: it must use the scenario's normalisation too.
+    path = write_scenario(tmp_path, 1.0)
+    path.write_text(path.read_text().replace("sigma_m2 = 80.0", "rms_radius_m = 22.0").replace(
+        "[operator]", '[controller]\nsigma_normalisation = "mean_square"\n\n[operator]'))
+    scenario = load_scenario(path)
+    assert scenario.operator.sigma_m2 == 22.0**2
+    run_inprocess(scenario, tmp_path / "inprocess", progress=False)
+    metrics = run_distributed(scenario, tmp_path / "lockstep", "lockstep",
+                              argparse.Namespace(plant_nodes=1, quiet=True))
+    assert metrics["complete"]
+    assert_same_results(tmp_path / "inprocess", tmp_path / "lockstep")
+
+
+@pytest.mark.slow
 def test_missing_node_times_out_naming_it(tmp_path):
     scenario_path = write_scenario(tmp_path, 1.0)
     with Cluster(scenario_path, "lockstep", tmp_path / "logs", options=["--start-timeout", "1.5"]) as cluster:
