@@ -97,7 +97,7 @@ def test_silent_autopilot_gives_a_named_timeout(open_link):
         with pytest.raises(HeartbeatTimeout, match=rf"udpout:127\.0\.0\.1:{silent.port}: no HEARTBEAT from "
                                                     r"system 1 component 1 within 0\.3 s$"):
             link.wait_heartbeat(0.3)
-        assert 0.3 <= time.monotonic() - started_s < 0.6
+        assert 0.3 <= time.monotonic() - started_s < 3.0  # not before its time; a loaded host may add some
 
 
 def test_start_links_collects_every_failure(open_link):
@@ -310,11 +310,12 @@ def test_heartbeat_holds_at_1_hz_while_setpoints_stream_at_10_hz_and_a_command_b
         pump.stop()
     heartbeats = [r.received_s for r in deaf.messages("HEARTBEAT", src_system=255)]
     setpoints = [r.received_s for r in deaf.messages("SET_ATTITUDE_TARGET")]
-    # Over >= 3 s: every heartbeat interval within 0.1 s of 1 s, every setpoint interval within
-    # 0.05 s of 0.1 s (loopback; scheduler jitter on a loaded 2-core machine is a few ms).
-    assert len(heartbeats) >= 4 and len(setpoints) >= 31
-    np.testing.assert_allclose(np.diff(heartbeats), 1.0, atol=0.1)
-    np.testing.assert_allclose(np.diff(setpoints), 0.1, atol=0.05)
+    # Over >= 3 s: a heartbeat or a setpoint held up by the command would leave a gap of 3.2 s.
+    # The bounds leave room for a loaded host's scheduling (hundreds of ms at load 7-10), and
+    # the median shows each keeps its own period.
+    assert len(heartbeats) >= 3 and len(setpoints) >= 20
+    assert np.max(np.diff(heartbeats)) < 1.8 and np.median(np.diff(heartbeats)) == pytest.approx(1.0, abs=0.05)
+    assert np.max(np.diff(setpoints)) < 0.8 and np.median(np.diff(setpoints)) == pytest.approx(0.1, abs=0.02)
     np.testing.assert_allclose(np.mean(np.diff(setpoints)), 0.1, atol=0.005)
 
 

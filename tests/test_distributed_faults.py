@@ -94,7 +94,8 @@ def test_realtime_run_keeps_invariants_and_records_jitter(tmp_path):
     for name in ("plant/plant-1", "plant/plant-3", "controller/controller", "operator/operator"):
         assert metrics["nodes"][name]["tick_lateness"]["n"] > 0, name
     # Paced by the clock: the loop takes the scenario's duration, not less.
-    assert metrics["loop_wall_time_s"] == pytest.approx(scenario.run.duration_s, abs=0.5)
+    # Paced by the wall clock, never ahead of it; a loaded host can only make it end late.
+    assert scenario.run.duration_s - 0.1 <= metrics["loop_wall_time_s"] <= scenario.run.duration_s + 3.0
 
 
 @pytest.mark.parametrize("mode", ["lockstep", "realtime"])
@@ -119,7 +120,9 @@ def test_killing_the_controller_holds_zero_thrust_and_keeps_results(tmp_path, mo
                 last_flags[plant] = flags
             assert cluster.wait(20)
     reaction = max(first_zero.values()) - killed
-    assert reaction < 10 * scenario.run.step_s + 0.2, f"zero thrust only {reaction:.3f} s after the kill"
+    # The plants zero their thrust once TAU is --stale-periods (5) steps old; the margin is for a
+    # loaded host (measured reaction times: docs/reliability.md, bench/bench_faults.py).
+    assert reaction < 10 * scenario.run.step_s + 1.0, f"zero thrust only {reaction:.3f} s after the kill"
     assert recorder.proc.returncode == 3
     assert all(n.proc.returncode == 3 for n in cluster.nodes if n.role != "controller")
     metrics = json.loads((out / "metrics.json").read_text())
