@@ -436,8 +436,11 @@ def test_hil_boats_at_their_own_homes_are_placed_by_their_gps(hil_boats, namespa
         for row in (r for r in rows if int(r["usv"]) == usv):
             t = float(row["t"])
             xy = np.array([float(row["x"]), float(row["y"])])
-            j = int(np.argmin(np.linalg.norm(held_xy - xy, axis=1)))
-            assert np.linalg.norm(held_xy[j] - xy) < 0.005, f"USV {usv}, t = {t} s: no fix of the vehicle is there"
+            # The latest such fix up to the tick (a boat at rest sends the same position many times;
+            # a tick running late may hold one that came just after its deadline).
+            there = np.flatnonzero((np.linalg.norm(held_xy - xy, axis=1) < 0.005) & (held_at <= t0_s + t + 0.3))
+            assert there.size, f"USV {usv}, t = {t} s: no fix of the vehicle is there"
+            j = int(there[-1])
             k = int(np.argmin(np.abs(seen_ms - held_ms[j])))
             assert abs(seen_ms[k] - held_ms[j]) <= 40  # the observer's fixes come at 25 Hz
             worst = max(worst, float(np.linalg.norm(seen_xy[k] - xy)))
