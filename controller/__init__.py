@@ -7,6 +7,8 @@ Layers and modules:
   potentials and fields combined per Remark 1 (Eqs. 9-16);
 - :mod:`controller.allocation`: virtual control, preliminary input tau', heading
   filter, sliding-mode yaw moment and saturation (Eqs. 17-31);
+- :mod:`controller.safety`: the safety layer, a braking-distance barrier on the surge
+  force between the task layer and the allocation (S1-S7, docs/safety.md);
 - :mod:`controller.swarm`: the controller's state and :func:`control_step`;
 - :mod:`controller.params`: hull model and validated parameters with the defaults.
 
@@ -36,6 +38,7 @@ from .params import (
     HullModel,
     HullModelError,
     InsideSafeRadius,
+    SafetyFilter,
     VirtualControl,
     YawSwitching,
 )
@@ -54,6 +57,18 @@ from .potentials import (
     usv_field,
     usv_pairs_within,
     usv_potential,
+)
+from .safety import (
+    SafetyResult,
+    barrier_rate,
+    braking_distance,
+    braking_distance_slope,
+    braking_reach,
+    braking_reach_rate,
+    safety_barrier,
+    safety_constraints,
+    safety_filter,
+    surge_correction,
 )
 from .swarm import ControlOutput, FilterState, TaskCommand, control_step, initial_filter_state
 from .teleop import (
@@ -76,6 +91,8 @@ __all__ = [
     "HullModelError",
     "InsideSafeRadius",
     "NeighbourSearch",
+    "SafetyFilter",
+    "SafetyResult",
     "SwarmCollapsedError",
     "TaskCommand",
     "VirtualControl",
@@ -85,6 +102,11 @@ __all__ = [
     "apply_task_jacobian_transpose",
     "barrier_gradient_factor",
     "barrier_potential",
+    "barrier_rate",
+    "braking_distance",
+    "braking_distance_slope",
+    "braking_reach",
+    "braking_reach_rate",
     "combined_auxiliary_field",
     "combined_potential",
     "control_step",
@@ -99,6 +121,10 @@ __all__ = [
     "obstacle_pairs_within",
     "obstacle_potential",
     "preliminary_input",
+    "safety_barrier",
+    "safety_constraints",
+    "safety_filter",
+    "surge_correction",
     "saturate",
     "sliding_surface",
     "swarm_task_state",

@@ -23,6 +23,7 @@ __all__ = [
     "HullModel",
     "HullModelError",
     "InsideSafeRadius",
+    "SafetyFilter",
     "VirtualControl",
     "YawSwitching",
 ]
@@ -62,6 +63,16 @@ class InsideSafeRadius(enum.StrEnum):
     CLAMP = "clamp"
     """For d < r + clamp_margin_m the barrier gradient is the one at r + clamp_margin_m
     (same direction), so a step that crosses r keeps the largest repulsion."""
+
+
+class SafetyFilter(enum.StrEnum):
+    """The safety layer between the task layer and the allocation (controller.safety, docs/safety.md)."""
+
+    BRAKING_BARRIER = "braking_barrier"
+    """The braking-distance barrier (S1-S7) caps each USV's surge force so that every pair and
+    every USV-obstacle pair keeps dh/dt >= -safety_alpha h; full reverse thrust where it cannot."""
+    OFF = "off"
+    """No safety layer: the paper's controller (and the project's results before the layer)."""
 
 
 def _positive_array(name: str, value: Any) -> np.ndarray:
@@ -131,11 +142,13 @@ _POSITIVE_FIELDS = (
     "k1", "k2", "k3", "k4", "k6", "lam", "zeta", "omega",
     "obstacle_avoid_radius_m", "obstacle_safe_radius_m", "usv_avoid_radius_m", "usv_safe_radius_m",
     "tau_u_max_n", "tau_r_max_nm", "boundary_layer_width", "clamp_margin_m",
+    "safety_alpha", "safety_margin_m",
 )  # fmt: skip
 _OPTION_FIELDS = {
     "virtual_control": VirtualControl,
     "yaw_switching": YawSwitching,
     "inside_safe_radius": InsideSafeRadius,
+    "safety_filter": SafetyFilter,
 }
 
 
@@ -186,6 +199,13 @@ class ControllerParams:
         so avoidance keeps its priority. None is the printed law (no cap). A project
         addition: far from the task the printed pull grows with the cube of the spread and
         drives USVs into each other faster than the barriers can stop them.
+    safety_filter : SafetyFilter or its string value
+        The safety layer (docs/safety.md); "off" gives the controller without it, exactly.
+    safety_alpha : float
+        Class-K gain of the barrier condition dh/dt >= -safety_alpha h [1/s] (S6).
+    safety_margin_m : float
+        Distance added to r_r and r_o inside the barrier h (S4) [m]; separations and
+        clearances are still judged against r_r and r_o themselves.
     """
 
     k1: float = 20.0
@@ -210,6 +230,9 @@ class ControllerParams:
     inside_safe_radius: InsideSafeRadius = InsideSafeRadius.CLAMP
     clamp_margin_m: float = 0.5
     task_speed_limit_mps: float | None = 5.0
+    safety_filter: SafetyFilter = SafetyFilter.BRAKING_BARRIER
+    safety_alpha: float = 1.0
+    safety_margin_m: float = 0.5
 
     def __post_init__(self) -> None:
         for name in _POSITIVE_FIELDS:

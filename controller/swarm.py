@@ -29,8 +29,9 @@ from .allocation import (
     wrap_angle,
     yaw_moment,
 )
-from .params import ControllerParams, HullModel, InsideSafeRadius, VirtualControl
+from .params import ControllerParams, HullModel, InsideSafeRadius, SafetyFilter, VirtualControl
 from .potentials import combined_auxiliary_field
+from .safety import safety_filter
 from .teleop import apply_task_jacobian_pinv, swarm_task_state, task_error
 
 __all__ = ["ControlOutput", "FilterState", "TaskCommand", "control_step", "initial_filter_state"]
@@ -103,6 +104,12 @@ class ControlOutput:
         Closest pair seen within the avoidance radius, inf if none [m].
     usv_pairs_inside_safe, obstacle_pairs_inside_safe : int
         Pairs at or inside their safe radius (violations).
+    safety_active, safety_braking : ndarray of bool, shape (n,)
+        Where the safety layer changed tau_u / commands full reverse thrust (all False when off).
+    safety_unavoidable_usv, safety_unavoidable_obstacle : ndarray of bool, shape (n,)
+        USVs whose barrier with another USV / an obstacle fails even at full braking (S6).
+    min_safety_barrier_m : float
+        Smallest barrier h (S4) of the step, inf without pairs or with the layer off [m].
     """
 
     tau_u: np.ndarray
@@ -118,9 +125,15 @@ class ControlOutput:
     min_obstacle_distance_m: float
     usv_pairs_inside_safe: int
     obstacle_pairs_inside_safe: int
+    safety_active: np.ndarray | None = None
+    safety_braking: np.ndarray | None = None
+    safety_unavoidable_usv: np.ndarray | None = None
+    safety_unavoidable_obstacle: np.ndarray | None = None
+    min_safety_barrier_m: float = math.inf
 
 
-def _check_inputs(eta, nu, command, obstacle_positions, r_o, R_o, hull, params, filter_state, dt):
+def _check_inputs(eta, nu, command, obstacle_positions, r_o, R_o, hull, params, filter_state, dt,
+                  obstacle_velocities):
     # Ten positional parameters: a swapped argument must fail here, not deep in the law.
     for name, value, kind in (
         ("command", command, TaskCommand),
@@ -155,6 +168,8 @@ def _check_inputs(eta, nu, command, obstacle_positions, r_o, R_o, hull, params, 
             f"each obstacle needs 0 < safe radius < avoid radius - {margin} m, "
             f"got safe {r_o.tolist()}, avoid {R_o.tolist()}"
         )
+    if obstacle_velocities.shape != (m, 2) or not np.all(np.isfinite(obstacle_velocities)):
+        raise ValueError(f"obstacle_velocities must be finite with shape ({m}, 2), got {obstacle_velocities.shape}")
     if not (math.isfinite(dt) and dt > 0.0):
         raise ValueError(f"dt must be a positive finite number of seconds, got {dt!r}")
 
@@ -170,6 +185,8 @@ def control_step(
     params: ControllerParams,
     filter_state: FilterState,
     dt: float,
+    *,
+    obstacle_velocities: np.ndarray | None = None,
 ) -> tuple[ControlOutput, FilterState]:
     """Swarm control law of Eqs. 3-31 for one step; returns the output and the next filter state.
 
@@ -196,6 +213,9 @@ def control_step(
         Heading filter state at this step.
     dt : float
         Time until the next call [s].
+    obstacle_velocities : ndarray, shape (m, 2), optional
+        NED velocities of the obstacles [m/s], used by the safety layer to predict moving
+        ships; None means every obstacle is at rest.
 
     Returns
     -------
@@ -209,7 +229,9 @@ def control_step(
     obstacles = np.asarray(obstacle_positions, dtype=float).reshape(-1, 2)
     r_o = np.asarray(obstacle_safe_radius_m, dtype=float).reshape(-1)
     R_o = np.asarray(obstacle_avoid_radius_m, dtype=float).reshape(-1)
-    _check_inputs(eta, nu, command, obstacles, r_o, R_o, hull, params, filter_state, dt)
+    obs_vel = (np.zeros_like(obstacles) if obstacle_velocities is None
+               else np.asarray(obstacle_velocities, dtype=float).reshape(-1, 2))
+    _check_inputs(eta, nu, command, obstacles, r_o, R_o, hull, params, filter_state, dt, obs_vel)
 
     p, psi, r = eta[:, :2], eta[:, 2], nu[:, 2]
     X_s = swarm_task_state(p)
@@ -236,6 +258,13 @@ def control_step(
     tau, saturated_u, saturated_r = allocated_body_force(
         tau_prime, tau_r, params.tau_u_max_n, params.tau_r_max_nm
     )
+    no = np.zeros(eta.shape[0], dtype=bool)
+    safety = None
+    if params.safety_filter is SafetyFilter.BRAKING_BARRIER:
+        # Between the task layer and the allocation: the heading keeps Eq. 25, the surge force is capped.
+        safety = safety_filter(eta, nu, tau[:, 0], obstacles, obs_vel, r_o, hull, params)
+        tau[:, 0] = safety.tau_u
+        saturated_u = np.where(safety.active, np.abs(safety.tau_u) >= params.tau_u_max_n, saturated_u)
 
     next_psi_a, next_psi_a_dot = heading_filter_step(
         psi_a, psi_a_dot, psi_ref, params.zeta, params.omega, dt
@@ -254,5 +283,10 @@ def control_step(
         min_obstacle_distance_m=aux.min_obstacle_distance_m,
         usv_pairs_inside_safe=aux.usv_pairs_inside_safe,
         obstacle_pairs_inside_safe=aux.obstacle_pairs_inside_safe,
+        safety_active=no if safety is None else safety.active,
+        safety_braking=no if safety is None else safety.braking,
+        safety_unavoidable_usv=no if safety is None else safety.unavoidable_usv,
+        safety_unavoidable_obstacle=no if safety is None else safety.unavoidable_obstacle,
+        min_safety_barrier_m=math.inf if safety is None else safety.min_barrier_m,
     )
     return output, FilterState(psi_a=next_psi_a, psi_a_dot=next_psi_a_dot)

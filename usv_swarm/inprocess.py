@@ -71,11 +71,13 @@ def run_inprocess(scenario: Scenario, out_dir: str | Path | None, *, progress: b
                 t = k * dt
                 states = plant.state()
                 X_h, X_h_dot = scenario.command(t)
-                obs_pos, _, obs_safe, obs_avoid = scenario.obstacle_arrays(t)
-                out = controller.step(states, X_h, X_h_dot, obs_pos, obs_safe, obs_avoid)
+                obs_pos, obs_vel, obs_safe, obs_avoid = scenario.obstacle_arrays(t)
+                out = controller.step(states, X_h, X_h_dot, obs_pos, obs_vel, obs_safe, obs_avoid)
                 tau = np.column_stack([out.tau_u, out.tau_r])
                 writer.record(t, plant.vehicle_ids, states, tau, out.psi_err, obstacle_ids, obs_pos,
-                              obs_safe, obs_avoid, out.e_h, X_h[:2], out.saturated_u, out.saturated_r)
+                              obs_safe, obs_avoid, out.e_h, X_h[:2], out.saturated_u, out.saturated_r,
+                              safety=(out.safety_active, out.safety_unavoidable_usv,
+                                      out.safety_unavoidable_obstacle))
                 if k < n_steps:
                     plant.step(tau, dt)
                     bar.update()

@@ -27,14 +27,18 @@ class SwarmController:
         self._filter = None
 
     def step(self, states: np.ndarray, X_h: np.ndarray, X_h_dot: np.ndarray,
-             obstacle_positions: np.ndarray, obstacle_safe_radius_m: np.ndarray,
-             obstacle_avoid_radius_m: np.ndarray) -> ControlOutput:
-        """tau for the states (n, 6) in STATE_FIELDS order; advances the filter by one step."""
+             obstacle_positions: np.ndarray, obstacle_velocities: np.ndarray,
+             obstacle_safe_radius_m: np.ndarray, obstacle_avoid_radius_m: np.ndarray) -> ControlOutput:
+        """tau for the states (n, 6) in STATE_FIELDS order; advances the filter by one step.
+
+        The obstacle arrays are those of `Scenario.obstacle_arrays` (positions, velocities,
+        radii), as the operator sends them.
+        """
         eta, nu = states[:, :3], states[:, 3:]
         if self._filter is None:
             self._filter = initial_filter_state(eta)
         out, self._filter = control_step(
             eta, nu, TaskCommand(X_h=np.asarray(X_h, float), X_h_dot=np.asarray(X_h_dot, float)),
             obstacle_positions, obstacle_safe_radius_m, obstacle_avoid_radius_m,
-            self.hull, self.params, self._filter, self.dt_s)
+            self.hull, self.params, self._filter, self.dt_s, obstacle_velocities=obstacle_velocities)
         return out

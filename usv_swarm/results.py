@@ -85,11 +85,21 @@ class RunMetrics:
     max_tracking_error_m: float = 0.0
     max_tracking_error_settled_m: float = 0.0
     final_e_h: list = field(default_factory=list)
+    safety_interventions: int = 0
+    safety_intervention_steps: int = 0
+    safety_unavoidable: int = 0
+    safety_unavoidable_steps: int = 0
+    safety_unavoidable_first: dict | None = None
     extra: dict = field(default_factory=dict)
 
     def add(self, t: float, positions: np.ndarray, obstacle_positions: np.ndarray,
             obstacle_safe_radius_m: np.ndarray, e_h: np.ndarray, target: np.ndarray,
-            saturated_u: np.ndarray, saturated_r: np.ndarray):
+            saturated_u: np.ndarray, saturated_r: np.ndarray, *, safety=None, usv_ids=None,
+            obstacle_ids=None):
+        """One step; `safety` = (active, unavoidable_usv, unavoidable_obstacle), bool (n,) each."""
+        if safety is not None:
+            self._add_safety(t, positions, obstacle_positions, obstacle_safe_radius_m, safety, usv_ids,
+                             obstacle_ids)
         self.steps += 1
         n = len(positions)
         if n >= 2:
@@ -115,6 +125,35 @@ class RunMetrics:
         self.usv_steps += n
         self.final_e_h = [float(v) for v in e_h]
 
+    def _add_safety(self, t, positions, obstacle_positions, obstacle_safe_radius_m, safety, usv_ids,
+                    obstacle_ids):
+        active, with_usv, with_obstacle = (np.asarray(a, dtype=bool) for a in safety)
+        self.safety_interventions += int(np.count_nonzero(active))
+        self.safety_intervention_steps += bool(active.any())
+        unavoidable = with_usv | with_obstacle
+        self.safety_unavoidable += int(np.count_nonzero(unavoidable))
+        self.safety_unavoidable_steps += bool(unavoidable.any())
+        if self.safety_unavoidable_first is not None or not unavoidable.any():
+            return
+        # The pair is read back from the flags: the nearest other flagged USV, or the obstacle
+        # with the least clearance (docs/safety.md, "What the results say").
+        ids = list(range(1, len(positions) + 1)) if usv_ids is None else [int(v) for v in usv_ids]
+        i = int(np.flatnonzero(unavoidable)[0])
+        first = {"t_s": t, "step": self.steps, "usv": ids[i]}
+        if with_usv[i] and np.count_nonzero(with_usv) > 1:
+            others = np.flatnonzero(with_usv & (np.arange(len(positions)) != i))
+            d = np.hypot(*(positions[others] - positions[i]).T)
+            first.update(other_usv=ids[int(others[d.argmin()])], distance_m=float(d.min()),
+                         reason="the barrier of this USV pair fails even with both at full reverse thrust")
+        elif with_obstacle[i] and len(obstacle_positions):
+            d = np.hypot(*(obstacle_positions - positions[i]).T)
+            o = int((d - obstacle_safe_radius_m).argmin())
+            oids = list(range(1, len(d) + 1)) if obstacle_ids is None else [int(v) for v in obstacle_ids]
+            first.update(obstacle=oids[o], distance_m=float(d[o]),
+                         reason="the barrier with this obstacle fails even at full reverse thrust "
+                                "(its closing speed is beyond what braking absorbs)")
+        self.safety_unavoidable_first = first
+
     def as_dict(self) -> dict:
         def finite(v):
             return None if not math.isfinite(v) else v
@@ -134,6 +173,11 @@ class RunMetrics:
             "final_e_h": self.final_e_h,
             "saturated_tau_u_fraction": self.saturated_u / self.usv_steps if self.usv_steps else 0.0,
             "saturated_tau_r_fraction": self.saturated_r / self.usv_steps if self.usv_steps else 0.0,
+            "safety_interventions": self.safety_interventions,
+            "safety_intervention_steps": self.safety_intervention_steps,
+            "safety_unavoidable": self.safety_unavoidable,
+            "safety_unavoidable_steps": self.safety_unavoidable_steps,
+            "safety_unavoidable_first": self.safety_unavoidable_first,
             **self.extra,
         }
 
@@ -199,9 +243,10 @@ class MetricsOnly:
         self._started = time.perf_counter()
 
     def record(self, t, usv_ids, states, tau, psi_err, obstacle_ids, obstacle_positions,
-               obstacle_safe_radius_m, obstacle_avoid_radius_m, e_h, target, saturated_u, saturated_r):
+               obstacle_safe_radius_m, obstacle_avoid_radius_m, e_h, target, saturated_u, saturated_r, *,
+               safety=None):
         self.metrics.add(t, states[:, :2], obstacle_positions, obstacle_safe_radius_m, e_h, target,
-                         saturated_u, saturated_r)
+                         saturated_u, saturated_r, safety=safety, usv_ids=usv_ids, obstacle_ids=obstacle_ids)
 
     def finish(self, **extra) -> dict:
         self.metrics.extra.update(extra)
@@ -261,8 +306,12 @@ class ResultsWriter:
     def record(self, t: float, usv_ids, states: np.ndarray, tau: np.ndarray, psi_err: np.ndarray,
                obstacle_ids, obstacle_positions: np.ndarray, obstacle_safe_radius_m: np.ndarray,
                obstacle_avoid_radius_m: np.ndarray, e_h: np.ndarray, target: np.ndarray,
-               saturated_u: np.ndarray, saturated_r: np.ndarray):
-        """Append one step: states (n, 6), tau (n, 2), psi_err (n,), obstacles (m, 2), e_h (3,)."""
+               saturated_u: np.ndarray, saturated_r: np.ndarray, *, safety=None):
+        """Append one step: states (n, 6), tau (n, 2), psi_err (n,), obstacles (m, 2), e_h (3,).
+
+        `safety` = (active, unavoidable_usv, unavoidable_obstacle), bool (n,) each: what the
+        safety layer did (the ``safety_*`` keys of metrics.json).
+        """
         self._t = t
         traj = "".join(f"{t!r},{int(uid)},{_fmt(states[i])},{_fmt(tau[i])},{float(psi_err[i])!r}\n"
                        for i, uid in enumerate(usv_ids))
@@ -278,7 +327,7 @@ class ResultsWriter:
             self._write_failed(exc)
         self._pending += len(traj) + len(obs) + len(errors)
         self.metrics.add(t, states[:, :2], obstacle_positions, obstacle_safe_radius_m, e_h, target,
-                         saturated_u, saturated_r)
+                         saturated_u, saturated_r, safety=safety, usv_ids=usv_ids, obstacle_ids=obstacle_ids)
         now = time.perf_counter()
         if now - self._last_flush > _FLUSH_PERIOD_S or self._pending > _FLUSH_BYTES:
             self.flush()

@@ -87,6 +87,12 @@ class TauFlag:
     SATURATED_R = 1 << 1
     #: The controller commands a safe stop (zero thrust); it is shutting down or lost its inputs.
     SAFE_STOP = 1 << 2
+    #: The safety layer changed tau_u (docs/safety.md).
+    SAFETY_ACTIVE = 1 << 3
+    #: The safety layer's barrier with another USV fails even at full braking (tau_u is full reverse).
+    SAFETY_UNAVOIDABLE_USV = 1 << 4
+    #: The same with an obstacle.
+    SAFETY_UNAVOIDABLE_OBSTACLE = 1 << 5
 
 
 class WireError(ValueError):

@@ -59,11 +59,23 @@ def command_arrays(msg: Message) -> tuple[np.ndarray, np.ndarray]:
     return (np.array([c["x"], c["y"], c["sigma"]]), np.array([c["x_dot"], c["y_dot"], c["sigma_dot"]]))
 
 
-def obstacle_arrays(msg: Message) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Positions (m, 2), safe and avoidance radii (m,) from an OBSTACLES message."""
+def obstacle_arrays(msg: Message) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Positions (m, 2), velocities (m, 2), safe and avoidance radii (m,) from an OBSTACLES message.
+
+    The same four arrays, in the same order, as `Scenario.obstacle_arrays` gives the in-process run.
+    """
     rec = msg.records
-    return (np.column_stack([rec["x"], rec["y"]]), np.array(rec["radius_safe_m"]),
-            np.array(rec["radius_avoid_m"]))
+    return (np.column_stack([rec["x"], rec["y"]]), np.column_stack([rec["vx"], rec["vy"]]),
+            np.array(rec["radius_safe_m"]), np.array(rec["radius_avoid_m"]))
+
+
+def tau_flags(out) -> np.ndarray:
+    """TAU.flags of each USV from a `ControlOutput`: saturation and what the safety layer did."""
+    return (np.where(out.saturated_u, TauFlag.SATURATED_U, 0)
+            | np.where(out.saturated_r, TauFlag.SATURATED_R, 0)
+            | np.where(out.safety_active, TauFlag.SAFETY_ACTIVE, 0)
+            | np.where(out.safety_unavoidable_usv, TauFlag.SAFETY_UNAVOIDABLE_USV, 0)
+            | np.where(out.safety_unavoidable_obstacle, TauFlag.SAFETY_UNAVOIDABLE_OBSTACLE, 0))
 
 
 class _TauPublisher:
@@ -78,8 +90,7 @@ class _TauPublisher:
         rec["tau_u"] = out.tau_u
         rec["tau_r"] = out.tau_r
         rec["psi_err"] = out.psi_err
-        rec["flags"] = (np.where(out.saturated_u, TauFlag.SATURATED_U, 0)
-                        | np.where(out.saturated_r, TauFlag.SATURATED_R, 0))
+        rec["flags"] = tau_flags(out)
         self._send(step)
 
     def safe_stop(self, step: int):
@@ -187,8 +198,8 @@ def _run_lockstep(node: Node, swarm: SwarmInputs, controller: SwarmController, t
         for plant, msg in states.pop(k).items():
             swarm.put(plant, msg)
         X_h, X_h_dot = command_arrays(commands.pop(k))
-        obs_pos, obs_safe, obs_avoid = obstacle_arrays(obstacles.pop(k))
-        out = controller.step(swarm.states, X_h, X_h_dot, obs_pos, obs_safe, obs_avoid)
+        obs_pos, obs_vel, obs_safe, obs_avoid = obstacle_arrays(obstacles.pop(k))
+        out = controller.step(swarm.states, X_h, X_h_dot, obs_pos, obs_vel, obs_safe, obs_avoid)
         tau.publish(k, out)
         compute.add((time.perf_counter() - started) * 1e6)
     return {"compute": compute.as_dict()}
@@ -218,8 +229,8 @@ def _run_realtime(node: Node, swarm: SwarmInputs, controller: SwarmController, t
                 if swarm.accepts(plant, msg):
                     swarm.put(plant, msg)
             X_h, X_h_dot = command_arrays(command)
-            obs_pos, obs_safe, obs_avoid = obstacle_arrays(obstacles)
-            out = controller.step(swarm.states, X_h, X_h_dot, obs_pos, obs_safe, obs_avoid)
+            obs_pos, obs_vel, obs_safe, obs_avoid = obstacle_arrays(obstacles)
+            out = controller.step(swarm.states, X_h, X_h_dot, obs_pos, obs_vel, obs_safe, obs_avoid)
             tau.publish(step, out)
             compute.add((time.perf_counter() - started) * 1e6)
             answered = node.step = step

@@ -158,14 +158,16 @@ def _record(writer: ResultsWriter, usv_ids, dt: float, k: int, states: np.ndarra
             command: Message, obstacles: Message):
     t = k * dt
     X_h, _ = command_arrays(command)
-    obs_pos, obs_safe, obs_avoid = obstacle_arrays(obstacles)
+    obs_pos, _, obs_safe, obs_avoid = obstacle_arrays(obstacles)
     tau_rec = tau_msg.records
     tau = np.column_stack([tau_rec["tau_u"], tau_rec["tau_r"]])
     e_h = task_error(swarm_task_state(states[:, :2]), X_h)
     flags = tau_rec["flags"]
     writer.record(t, usv_ids, states, tau, tau_rec["psi_err"], obstacles.records["obstacle"], obs_pos,
                   obs_safe, obs_avoid, e_h, X_h[:2], (flags & TauFlag.SATURATED_U) != 0,
-                  (flags & TauFlag.SATURATED_R) != 0)
+                  (flags & TauFlag.SATURATED_R) != 0,
+                  safety=((flags & TauFlag.SAFETY_ACTIVE) != 0, (flags & TauFlag.SAFETY_UNAVOIDABLE_USV) != 0,
+                          (flags & TauFlag.SAFETY_UNAVOIDABLE_OBSTACLE) != 0))
 
 
 def main(conf: zenoh.Config, node_args: dict, out_dir: str | Path, *, stale_periods: int = 5,

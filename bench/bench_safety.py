@@ -1,0 +1,135 @@
+"""The safety layer on the stress cases of issue 11: before (safety_filter = "off") and after (default).
+
+    python3 bench/bench_safety.py                  # 30 jittered sim 1 runs + the fixed stress files
+    python3 bench/bench_safety.py --jitter-runs 5  # fewer
+    python3 bench/bench_safety.py --write-scenarios  # (re)write scenarios/stress_*.toml and exit
+
+Stress cases (scenario files in scenarios/, written by `--write-scenarios` from the paper's):
+
+- stress_sim1_jitter_seed<K>.toml: sim 1 with every start moved by U(-15, 15) m in x and y and a
+  heading U(-pi, pi), numpy default_rng(K); the bench runs seeds 1..N through `jittered` directly;
+- stress_sim2_fast_target.toml: sim 2 with the target 1.5x faster (its waypoint times / 1.5);
+- stress_sim1_obstacle_on_path.toml: sim 1 plus an obstacle on the target's path (its position
+  at 15 s, (145, 315) m).
+
+Prints one line per case and mode: runs below r_r / inside r_o, worst separation and clearance,
+median centre RMS after 20 s, the safety layer's interventions and unavoidable USV-steps.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import tomli_w
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from usv_swarm.inprocess import run_inprocess  # noqa: E402
+from usv_swarm.scenario import load_scenario, scenario_to_dict  # noqa: E402
+
+SCENARIOS = ROOT / "scenarios"
+JITTER_M = 15.0
+FAST = 1.5
+ON_PATH = (145.0, 315.0)
+STRESS_HEADER = "# Stress case of issue 11 for the safety layer, written by bench/bench_safety.py --write-scenarios.\n"
+
+
+def jittered(scenario, seed: int):
+    """Sim 1 with starts moved by U(-15, 15) m and headings U(-pi, pi] (numpy default_rng(seed)).
+
+    A draw with two USVs closer than r_r (which the scenario loader refuses) is drawn again.
+    """
+    rng = np.random.default_rng(seed)
+    r_r = scenario.controller.usv_safe_radius_m
+    while True:
+        usvs = []
+        for u in scenario.usvs:
+            dx, dy = rng.uniform(-JITTER_M, JITTER_M, 2)
+            psi = rng.uniform(-math.pi, math.pi)
+            x, y, _, *rest = u.initial_state
+            usvs.append(dataclasses.replace(u, initial_state=(x + dx, y + dy, psi, *rest)))
+        p = np.array([u.initial_state[:2] for u in usvs])
+        d = np.hypot(*(p[:, None] - p[None]).transpose(2, 0, 1))
+        if d[np.triu_indices(len(p), 1)].min() > r_r:
+            break
+    run = dataclasses.replace(scenario.run, name=f"stress_sim1_jitter_seed{seed}", seed=seed)
+    return dataclasses.replace(scenario, usvs=tuple(usvs), run=run)
+
+
+def _doc(scenario) -> dict:
+    doc = scenario_to_dict(scenario)
+    # The stress files leave the safety layer at its default, so they run with it on.
+    for key in ("safety_filter", "safety_alpha", "safety_margin_m"):
+        doc["controller"].pop(key, None)
+    return doc
+
+
+def write_scenarios(seeds=(1, 2, 3)):
+    sim1 = load_scenario(SCENARIOS / "paper_sim1_static_obstacles.toml")
+    sim2 = load_scenario(SCENARIOS / "paper_sim2_moving_obstacles.toml")
+    files = {}
+    for seed in seeds:
+        files[f"stress_sim1_jitter_seed{seed}.toml"] = _doc(jittered(sim1, seed))
+    fast = _doc(sim2)
+    fast["run"]["name"] = "stress_sim2_fast_target"
+    fast["operator"]["target"] = [[t / FAST, x, y] for t, x, y in fast["operator"]["target"]]
+    files["stress_sim2_fast_target.toml"] = fast
+    path = _doc(sim1)
+    path["run"]["name"] = "stress_sim1_obstacle_on_path"
+    path["obstacle"].append({"id": 4, "track": [[0.0, *ON_PATH]], "radius_safe_m": 25.0, "radius_avoid_m": 50.0})
+    files["stress_sim1_obstacle_on_path.toml"] = path
+    for name, doc in files.items():
+        (SCENARIOS / name).write_text(STRESS_HEADER + tomli_w.dumps(doc), encoding="utf-8")
+        print("wrote", SCENARIOS / name)
+
+
+def with_safety(scenario, mode: str):
+    return dataclasses.replace(scenario, controller=dataclasses.replace(scenario.controller, safety_filter=mode))
+
+
+def summary(name: str, mode: str, runs: list[dict], r_r: float):
+    below = sum(m["separation_violations"] > 0 for m in runs)
+    inside = sum(m["clearance_violations"] > 0 for m in runs)
+    sep = min(m["min_separation_m"] for m in runs)
+    clear = min(m["min_obstacle_clearance_m"] for m in runs)
+    rms = float(np.median([m["tracking_error_rms_after_20s_m"] for m in runs]))
+    inter = sum(m.get("safety_interventions", 0) for m in runs)
+    unav = sum(m.get("safety_unavoidable", 0) for m in runs)
+    steps = sum(m["separation_violations"] for m in runs)
+    print(f"{name:34s} {mode:16s} runs {len(runs):2d}  below r_r {below:2d} ({steps:4d} steps)  "
+          f"inside r_o {inside:2d}  min sep {sep:6.2f} m  min clearance {clear:6.2f} m  "
+          f"median RMS>20s {rms:6.1f} m  interventions {inter:6d}  unavoidable {unav:5d}", flush=True)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--jitter-runs", type=int, default=30)
+    ap.add_argument("--write-scenarios", action="store_true")
+    args = ap.parse_args(argv)
+    if args.write_scenarios:
+        write_scenarios()
+        return 0
+    print(f"bench_safety.py, {datetime.date.today().isoformat()}")
+    sim1 = load_scenario(SCENARIOS / "paper_sim1_static_obstacles.toml")
+    r_r = sim1.controller.usv_safe_radius_m
+    fixed = ["paper_sim1_static_obstacles", "paper_sim2_moving_obstacles", "stress_sim2_fast_target",
+             "stress_sim1_obstacle_on_path"]
+    for mode in ("off", "braking_barrier"):
+        for name in fixed:
+            m = run_inprocess(with_safety(load_scenario(SCENARIOS / f"{name}.toml"), mode), None, progress=False)
+            summary(name, mode, [m], r_r)
+        runs = [run_inprocess(with_safety(jittered(sim1, seed), mode), None, progress=False)
+                for seed in range(1, args.jitter_runs + 1)]
+        summary(f"sim1 jittered, seeds 1-{args.jitter_runs}", mode, runs, r_r)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
