@@ -150,8 +150,8 @@ class RunMetrics:
             o = int((d - obstacle_safe_radius_m).argmin())
             oids = list(range(1, len(d) + 1)) if obstacle_ids is None else [int(v) for v in obstacle_ids]
             first.update(obstacle=oids[o], distance_m=float(d[o]),
-                         reason="the barrier with this obstacle fails even at full reverse thrust "
-                                "(its closing speed is beyond what braking absorbs)")
+                         reason="the barrier with this obstacle fails even at full reverse thrust: its closing "
+                                "rate (the obstacle's motion, the USV's turn or sway) is beyond what braking absorbs")
         self.safety_unavoidable_first = first
 
     def as_dict(self) -> dict:

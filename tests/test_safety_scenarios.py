@@ -1,0 +1,74 @@
+"""The safety layer in closed loop on the hull FMU: the stress cases of issue 11 (scenarios/stress_*.toml).
+
+With the layer on (the default) no run may go below r_r between USVs or inside r_o of an
+obstacle; with it off the controller is the one before the layer, byte for byte.
+"""
+
+import dataclasses
+import hashlib
+
+import pytest
+
+from conftest import SCENARIOS
+from usv_swarm.inprocess import run_inprocess
+from usv_swarm.scenario import load_scenario
+
+JITTER = ["stress_sim1_jitter_seed1", "stress_sim1_jitter_seed2", "stress_sim1_jitter_seed3"]
+
+
+def with_safety(scenario, mode, duration_s=None):
+    run = scenario.run if duration_s is None else dataclasses.replace(scenario.run, duration_s=duration_s)
+    return dataclasses.replace(scenario, run=run,
+                               controller=dataclasses.replace(scenario.controller, safety_filter=mode))
+
+
+def assert_safe(scenario, m):
+    assert m["complete"]
+    assert m["separation_violations"] == 0 and m["min_separation_m"] >= scenario.controller.usv_safe_radius_m
+    assert m["clearance_violations"] == 0 and m["min_obstacle_clearance_m"] >= 0.0
+
+
+@pytest.mark.parametrize("name", JITTER)
+def test_jittered_starts_keep_r_r_and_r_o_with_the_layer_on(name, usv3dof_fmu):
+    scenario = load_scenario(SCENARIOS / f"{name}.toml")
+    assert scenario.controller.safety_filter == "braking_barrier"  # the file runs the default
+    m = run_inprocess(scenario, None, progress=False)
+    assert_safe(scenario, m)
+
+
+def test_faster_target_in_sim2_no_longer_collides(usv3dof_fmu):
+    """Issue 11 measured 1.69 m (273 steps below r_r) and 19.2 m from a ship's centre with the layer off."""
+    scenario = load_scenario(SCENARIOS / "stress_sim2_fast_target.toml")
+    off = run_inprocess(with_safety(scenario, "off"), None, progress=False)
+    assert off["separation_violations"] == 273 and off["min_separation_m"] == pytest.approx(1.69, abs=0.01)
+    on = run_inprocess(scenario, None, progress=False)
+    assert on["separation_violations"] == 0 and on["min_separation_m"] >= scenario.controller.usv_safe_radius_m
+    assert on["safety_interventions"] > 0
+    # Known limit (docs/safety.md): surge alone cannot take a USV out of a ship's way; the
+    # clearance violations that remain are reported as unavoidable, naming the obstacle.
+    if on["clearance_violations"]:
+        assert on["safety_unavoidable"] > 0 and on["safety_unavoidable_first"]["reason"]
+
+
+def test_obstacle_on_the_target_path(usv3dof_fmu):
+    scenario = load_scenario(SCENARIOS / "stress_sim1_obstacle_on_path.toml")
+    m = run_inprocess(scenario, None, progress=False)
+    assert_safe(scenario, m)
+
+
+# sha256 of the first 20 s of trajectory.csv of the paper's simulations, recorded with the
+# controller before the safety layer (commit 5d39dfe). If you change the law on purpose,
+# record the new digests; the safety layer must never change them.
+BEFORE_THE_LAYER = {
+    "paper_sim1_static_obstacles": "770ec3ac7597058649ba46e71b1fdffc909b15ed70206d50d6f3546a24b5d87c",
+    "paper_sim2_moving_obstacles": "f8192a0677cc310eb8a41b47c6a56a5d56c207883bd311f43f1c492f68715240",
+}
+
+
+@pytest.mark.parametrize("name", sorted(BEFORE_THE_LAYER))
+def test_off_reproduces_the_results_before_the_layer_byte_for_byte(name, tmp_path, usv3dof_fmu):
+    scenario = with_safety(load_scenario(SCENARIOS / f"{name}.toml"), "off", duration_s=20.0)
+    m = run_inprocess(scenario, tmp_path, progress=False)
+    assert m["safety_interventions"] == 0 and m["safety_unavoidable_first"] is None
+    digest = hashlib.sha256((tmp_path / "trajectory.csv").read_bytes()).hexdigest()
+    assert digest == BEFORE_THE_LAYER[name]
