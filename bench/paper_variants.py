@@ -28,7 +28,8 @@ SCENES = ("paper_sim1_static_obstacles", "paper_sim2_moving_obstacles", "paper_s
 PRINTED = PRESETS["paper-printed"]
 #: The default's additions, each by the one key that turns it off.
 ADDITIONS = {"feed-forward": "virtual_control", "boundary layer": "yaw_switching",
-             "clamped barrier": "inside_safe_radius", "task speed limit": "task_speed_limit_mps"}
+             "clamped barrier": "inside_safe_radius", "task speed limit": "task_speed_limit_mps",
+             "safety layer": "safety_filter"}
 assert set(ADDITIONS.values()) == set(PRINTED), "every key of the printed-law preset is one addition"
 VARIANTS = {"printed law": dict(PRINTED), "default": {},
             **{f"default without {name}": {key: PRINTED[key]} for name, key in ADDITIONS.items()}}

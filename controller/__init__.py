@@ -7,6 +7,8 @@ Layers and modules:
   potentials and fields combined per Remark 1 (Eqs. 9-16);
 - :mod:`controller.allocation`: virtual control, preliminary input tau', heading
   filter, sliding-mode yaw moment and saturation (Eqs. 17-31);
+- :mod:`controller.safety`: the safety layer, a braking-distance barrier on the surge
+  force between the task layer and the allocation (S1-S7, docs/safety.md);
 - :mod:`controller.swarm`: the controller's state and :func:`control_step`;
 - :mod:`controller.params`: hull model and validated parameters with the defaults.
 
@@ -38,6 +40,7 @@ from .params import (
     InsideSafeRadius,
     PRESETS,
     SigmaNormalisation,
+    SafetyFilter,
     VirtualControl,
     YawSwitching,
 )
@@ -56,6 +59,18 @@ from .potentials import (
     usv_field,
     usv_pairs_within,
     usv_potential,
+)
+from .safety import (
+    SafetyResult,
+    barrier_rate,
+    braking_distance,
+    braking_distance_slope,
+    braking_reach,
+    braking_reach_rate,
+    safety_barrier,
+    safety_constraints,
+    safety_filter,
+    surge_correction,
 )
 from .swarm import ControlOutput, FilterState, TaskCommand, control_step, initial_filter_state
 from .teleop import (
@@ -81,6 +96,8 @@ __all__ = [
     "NeighbourSearch",
     "PRESETS",
     "SigmaNormalisation",
+    "SafetyFilter",
+    "SafetyResult",
     "SwarmCollapsedError",
     "TaskCommand",
     "VirtualControl",
@@ -90,6 +107,11 @@ __all__ = [
     "apply_task_jacobian_transpose",
     "barrier_gradient_factor",
     "barrier_potential",
+    "barrier_rate",
+    "braking_distance",
+    "braking_distance_slope",
+    "braking_reach",
+    "braking_reach_rate",
     "combined_auxiliary_field",
     "combined_potential",
     "control_step",
@@ -104,6 +126,10 @@ __all__ = [
     "obstacle_pairs_within",
     "obstacle_potential",
     "preliminary_input",
+    "safety_barrier",
+    "safety_constraints",
+    "safety_filter",
+    "surge_correction",
     "saturate",
     "sigma_divisor",
     "sliding_surface",

@@ -26,6 +26,7 @@ __all__ = [
     "InsideSafeRadius",
     "PRESETS",
     "SigmaNormalisation",
+    "SafetyFilter",
     "VirtualControl",
     "YawSwitching",
 ]
@@ -67,18 +68,6 @@ class InsideSafeRadius(enum.StrEnum):
     (same direction), so a step that crosses r keeps the largest repulsion."""
 
 
-#: Named sets of field values: `ControllerParams.from_preset` starts from one, a scenario
-#: selects one with ``[controller] preset = NAME``. Fields not named keep their defaults.
-PRESETS: Mapping[str, Mapping[str, Any]] = MappingProxyType({
-    # The law exactly as printed (with the Eq. 30 derivation fix, which any working
-    # implementation needs): none of the project's four additions.
-    "paper-printed": MappingProxyType({
-        "virtual_control": VirtualControl.PRINTED,
-        "yaw_switching": YawSwitching.SIGN,
-        "inside_safe_radius": InsideSafeRadius.VANISH,
-        "task_speed_limit_mps": None,
-    }),
-})
 class SigmaNormalisation(enum.StrEnum):
     """Which normalisation the spread task variable sigma uses (Eq. 5), hence what sigma_d means."""
 
@@ -88,6 +77,31 @@ class SigmaNormalisation(enum.StrEnum):
     MEAN_SQUARE = "mean_square"
     """sigma = (1/n) sum |p_i - pbar|^2, the squared RMS radius: sigma_d = R^2 for any n, and the
     settled offset k3 n^2 / 2 stays small beside R^2."""
+
+
+class SafetyFilter(enum.StrEnum):
+    """The safety layer between the task layer and the allocation (controller.safety, docs/safety.md)."""
+
+    BRAKING_BARRIER = "braking_barrier"
+    """The braking-distance barrier (S1-S7) caps each USV's surge force so that every pair and
+    every USV-obstacle pair keeps dh/dt >= -safety_alpha h; full reverse thrust where it cannot."""
+    OFF = "off"
+    """No safety layer: the paper's controller (and the project's results before the layer)."""
+
+
+#: Named sets of field values: `ControllerParams.from_preset` starts from one, a scenario
+#: selects one with ``[controller] preset = NAME``. Fields not named keep their defaults.
+PRESETS: Mapping[str, Mapping[str, Any]] = MappingProxyType({
+    # The law exactly as printed (with the Eq. 30 derivation fix, which any working
+    # implementation needs): none of the project's five additions.
+    "paper-printed": MappingProxyType({
+        "virtual_control": VirtualControl.PRINTED,
+        "yaw_switching": YawSwitching.SIGN,
+        "inside_safe_radius": InsideSafeRadius.VANISH,
+        "task_speed_limit_mps": None,
+        "safety_filter": SafetyFilter.OFF,
+    }),
+})
 
 
 def _positive_array(name: str, value: Any) -> np.ndarray:
@@ -157,12 +171,14 @@ _POSITIVE_FIELDS = (
     "k1", "k2", "k3", "k4", "k6", "lam", "zeta", "omega",
     "obstacle_avoid_radius_m", "obstacle_safe_radius_m", "usv_avoid_radius_m", "usv_safe_radius_m",
     "tau_u_max_n", "tau_r_max_nm", "boundary_layer_width", "clamp_margin_m",
+    "safety_alpha", "safety_margin_m",
 )  # fmt: skip
 _OPTION_FIELDS = {
     "virtual_control": VirtualControl,
     "yaw_switching": YawSwitching,
     "inside_safe_radius": InsideSafeRadius,
     "sigma_normalisation": SigmaNormalisation,
+    "safety_filter": SafetyFilter,
 }
 
 
@@ -215,6 +231,13 @@ class ControllerParams:
         drives USVs into each other faster than the barriers can stop them.
     sigma_normalisation : SigmaNormalisation or its string value
         1/n^2 (the print) or 1/n in the spread task variable sigma and its row of J_s.
+    safety_filter : SafetyFilter or its string value
+        The safety layer (docs/safety.md); "off" gives the controller without it, exactly.
+    safety_alpha : float
+        Class-K gain of the barrier condition dh/dt >= -safety_alpha h [1/s] (S6).
+    safety_margin_m : float
+        Distance added to r_r and r_o inside the barrier h (S4) [m]; separations and
+        clearances are still judged against r_r and r_o themselves.
     """
 
     k1: float = 20.0
@@ -240,6 +263,9 @@ class ControllerParams:
     clamp_margin_m: float = 0.5
     task_speed_limit_mps: float | None = 5.0
     sigma_normalisation: SigmaNormalisation = SigmaNormalisation.PRINTED
+    safety_filter: SafetyFilter = SafetyFilter.BRAKING_BARRIER
+    safety_alpha: float = 1.0
+    safety_margin_m: float = 0.5
 
     def __post_init__(self) -> None:
         for name in _POSITIVE_FIELDS:
