@@ -8,7 +8,7 @@ Layers and modules:
 - :mod:`controller.allocation`: virtual control, preliminary input tau', heading
   filter, sliding-mode yaw moment and saturation (Eqs. 17-31);
 - :mod:`controller.safety`: the safety layer, a braking-distance barrier on the surge
-  force between the task layer and the allocation (S1-S7, docs/safety.md);
+  force between the task layer and the allocation (S1-S8, docs/safety.md);
 - :mod:`controller.swarm`: the controller's state and :func:`control_step`;
 - :mod:`controller.params`: hull model and validated parameters with the defaults.
 
@@ -67,6 +67,8 @@ from .safety import (
     braking_distance_slope,
     braking_reach,
     braking_reach_rate,
+    candidate_pairs,
+    pair_cutoff_m,
     safety_barrier,
     safety_constraints,
     safety_filter,
@@ -112,6 +114,8 @@ __all__ = [
     "braking_distance_slope",
     "braking_reach",
     "braking_reach_rate",
+    "candidate_pairs",
+    "pair_cutoff_m",
     "combined_auxiliary_field",
     "combined_potential",
     "control_step",

@@ -28,6 +28,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from .params import ControllerParams, HullModel
 
@@ -38,6 +39,8 @@ __all__ = [
     "braking_distance_slope",
     "braking_reach",
     "braking_reach_rate",
+    "candidate_pairs",
+    "pair_cutoff_m",
     "safety_barrier",
     "safety_constraints",
     "safety_filter",
@@ -46,6 +49,8 @@ __all__ = [
 
 #: A constraint counts as met when its residual (S6) is above -_TOL [m/s].
 _TOL = 1e-9
+#: Up to this many USVs every pair is a constraint; beyond, only the pairs within `pair_cutoff_m`.
+ALL_PAIRS_UP_TO = 32
 
 
 def braking_distance(u: np.ndarray, m11: np.ndarray, du: np.ndarray, tau_u_max: float) -> np.ndarray:
@@ -117,18 +122,59 @@ class _Constraints:
     A_j: np.ndarray      # (k,) the same for USV j (0 for an obstacle)
 
 
+def pair_cutoff_m(eta: np.ndarray, nu: np.ndarray, obstacle_velocities: np.ndarray, hull: HullModel,
+                  params: ControllerParams) -> float:
+    """(S8) A distance beyond which no USV pair's condition (S6) can fail, whatever the surge forces.
+
+    For a pair at distance d: h >= d - r - margin - bmax_i - bmax_j with bmax = D + (m22/dv)|v|
+    (S3 with |c|, |s| <= 1), |n.w_rel| <= |w_i| + |w_j|, and |db/dt| <= B for any tau_u in
+    [-T, T] (S5 with |c|, |s| <= 1, |c'|, |s'| <= |r| + |n'|, |n'| <= |w_i| + |w_j| over d,
+    d at least r + margin). The residual (S6) is then positive when
+    d > r + margin + 2 bmax + 2 (W + B) / alpha, with the swarm's largest bmax, speed W and B.
+    """
+    u, v, r = nu[:, 0], nu[:, 1], nu[:, 2]
+    T = params.tau_u_max_n
+    speed = np.hypot(u, v)
+    w_max = max(float(speed.max(initial=0.0)),
+                float(np.hypot(obstacle_velocities[:, 0], obstacle_velocities[:, 1]).max(initial=0.0)))
+    near_m = params.usv_safe_radius_m + params.safety_margin_m
+    turn = np.abs(r) + 2.0 * w_max / near_m
+    D = braking_distance(u, hull.m11, hull.du, T)
+    Dp = braking_distance_slope(u, hull.m11, hull.du, T)
+    sway_run = hull.m22 / hull.dv
+    b_max = D + sway_run * np.abs(v)
+    rate_max = (Dp * (np.abs(hull.m22 * v * r) + hull.du * np.abs(u) + T) / hull.m11 + D * turn
+                + sway_run * (np.abs((hull.m11 * u * r + hull.dv * v) / hull.m22) + np.abs(v) * turn))
+    return float(near_m + 2.0 * b_max.max() + 2.0 * (w_max + rate_max.max()) / params.safety_alpha)
+
+
+def candidate_pairs(eta: np.ndarray, nu: np.ndarray, obstacle_velocities: np.ndarray, hull: HullModel,
+                    params: ControllerParams) -> tuple[np.ndarray, np.ndarray]:
+    """The USV pairs i < j the layer must consider: all for a small swarm, else those within (S8)."""
+    n_usv = eta.shape[0]
+    if n_usv <= ALL_PAIRS_UP_TO:
+        return np.triu_indices(n_usv, k=1)
+    # 1 % beyond the bound: the bound is exact arithmetic, the distances are floats.
+    cutoff_m = 1.01 * pair_cutoff_m(eta, nu, obstacle_velocities, hull, params)
+    pairs = cKDTree(eta[:, :2]).query_pairs(cutoff_m, output_type="ndarray")
+    pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
+    return pairs[:, 0], pairs[:, 1]
+
+
 def _velocity_earth(psi: np.ndarray, nu: np.ndarray) -> np.ndarray:
     cos, sin = np.cos(psi), np.sin(psi)
     return np.column_stack([nu[:, 0] * cos - nu[:, 1] * sin, nu[:, 0] * sin + nu[:, 1] * cos])
 
 
 def safety_constraints(eta: np.ndarray, nu: np.ndarray, obstacles: np.ndarray, obstacle_velocities: np.ndarray,
-                       r_o: np.ndarray, hull: HullModel, params: ControllerParams) -> _Constraints:
-    """Barrier (S4) and its rate (S6) of every USV pair i < j and every USV-obstacle pair, vectorised."""
+                       r_o: np.ndarray, hull: HullModel, params: ControllerParams,
+                       pairs: tuple[np.ndarray, np.ndarray] | None = None) -> _Constraints:
+    """Barrier (S4) and its rate (S6) of the USV pairs i < j (`candidate_pairs` by default) and every
+    USV-obstacle pair, vectorised."""
     n_usv = eta.shape[0]
     psi = eta[:, 2]
     w = _velocity_earth(psi, nu)
-    iu, ju = np.triu_indices(n_usv, k=1)
+    iu, ju = candidate_pairs(eta, nu, obstacle_velocities, hull, params) if pairs is None else pairs
     m = obstacles.shape[0]
     io = np.repeat(np.arange(n_usv), m)
     jo = np.tile(np.arange(m), n_usv)
@@ -204,12 +250,16 @@ class SafetyResult:
 
 def safety_filter(eta: np.ndarray, nu: np.ndarray, tau_u_nominal: np.ndarray, obstacles: np.ndarray,
                   obstacle_velocities: np.ndarray, r_o: np.ndarray, hull: HullModel,
-                  params: ControllerParams) -> SafetyResult:
-    """The safety layer: caps the nominal surge forces so that every constraint meets (S6), else brakes."""
+                  params: ControllerParams, pairs: tuple[np.ndarray, np.ndarray] | None = None) -> SafetyResult:
+    """The safety layer: caps the nominal surge forces so that every constraint meets (S6), else brakes.
+
+    `pairs` (USV rows i < j) defaults to `candidate_pairs`; the pairs it leaves out cannot fail (S8),
+    so the result is the same as over every pair, except `min_barrier_m`, taken over the pairs used.
+    """
     T = params.tau_u_max_n
     alpha = params.safety_alpha
     n_usv = eta.shape[0]
-    c = safety_constraints(eta, nu, obstacles, obstacle_velocities, r_o, hull, params)
+    c = safety_constraints(eta, nu, obstacles, obstacle_velocities, r_o, hull, params, pairs)
     tau0 = np.clip(tau_u_nominal, -T, T)
     # Every gain of USV i has the sign -sgn(u_i) (S5): a correction of i always points that way.
     brake_dir = -np.sign(nu[:, 0])

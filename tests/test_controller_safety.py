@@ -163,3 +163,35 @@ def test_filter_reports_an_unavoidable_ship():
     # The same ship at rest: no closing, nothing to do.
     res = safety_filter(eta, nu, np.zeros(2), ship, np.zeros((1, 2)), np.array([25.0]), hull(2), params)
     assert not res.unavoidable_obstacle.any() and not res.active.any()
+
+
+@pytest.mark.parametrize("n, spacing_m, seed, pruned", [(60, 6.0, 1, False), (200, 8.0, 2, True),
+                                                        (400, 25.0, 3, True)])
+def test_pairs_beyond_the_cutoff_never_change_the_filter(n, spacing_m, seed, pruned):
+    """(S8) Over every pair or only those within the cutoff, the layer gives the same forces and flags.
+
+    Dense, fast swarms with random headings, speeds and turn rates, where many pairs are active,
+    and a sparse one, where most pairs are left out.
+    """
+    from controller import candidate_pairs, pair_cutoff_m
+
+    rng = np.random.default_rng(seed)
+    params = ControllerParams()
+    side = int(math.ceil(math.sqrt(n)))
+    grid = np.array([(k % side, k // side) for k in range(n)], dtype=float) * spacing_m
+    eta = np.column_stack([grid + rng.uniform(-1.0, 1.0, (n, 2)), rng.uniform(-math.pi, math.pi, n)])
+    nu = np.column_stack([rng.uniform(-2.0, 8.0, n), rng.uniform(-1.0, 1.0, n), rng.uniform(-0.3, 0.3, n)])
+    tau = rng.uniform(-T, T, n)
+    ships = np.array([[grid[:, 0].mean(), -40.0], [-30.0, grid[:, 1].mean()]])
+    ship_v = np.array([[0.0, 9.0], [7.0, 0.0]])
+    r_o = np.array([25.0, 25.0])
+    every = np.triu_indices(n, k=1)
+    near = candidate_pairs(eta, nu, ship_v, hull(n), params)
+    assert (near[0].size < every[0].size) is pruned
+    assert np.all(np.hypot(*(eta[near[1], :2] - eta[near[0], :2]).T) <= 1.01 * pair_cutoff_m(
+        eta, nu, ship_v, hull(n), params))
+    full = safety_filter(eta, nu, tau, ships, ship_v, r_o, hull(n), params, pairs=every)
+    fast = safety_filter(eta, nu, tau, ships, ship_v, r_o, hull(n), params)
+    assert full.active.any()  # the case is one where the layer works
+    for field in ("tau_u", "active", "braking", "unavoidable_usv", "unavoidable_obstacle"):
+        assert np.array_equal(getattr(full, field), getattr(fast, field)), field
