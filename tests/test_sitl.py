@@ -161,15 +161,21 @@ def stderr_of(out: Path) -> str:
     return (out / "bridge.stderr").read_text()
 
 
-def first_heartbeat_in(observer, mode, since_s: float, timeout_s: float) -> float:
-    """When the vehicle's HEARTBEAT first showed `mode` after `since_s` [monotonic s]."""
+def first_heartbeat_where(observer, shows, what: str, since_s: float, timeout_s: float) -> float:
+    """When the vehicle's HEARTBEAT first `shows` (a predicate) after `since_s` [monotonic s]."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         for seen in observer.seen("HEARTBEAT", since_s):
-            if seen.msg.custom_mode == mode:
+            if shows(seen.msg):
                 return seen.received_s
         time.sleep(0.05)
-    pytest.fail(f"the vehicle never showed {RoverMode(mode).name} within {timeout_s} s")
+    pytest.fail(f"the vehicle never showed {what} within {timeout_s} s")
+
+
+def first_heartbeat_in(observer, mode, since_s: float, timeout_s: float) -> float:
+    """When the vehicle's HEARTBEAT first showed `mode` after `since_s` [monotonic s]."""
+    return first_heartbeat_where(observer, lambda m: m.custom_mode == mode, RoverMode(mode).name, since_s,
+                                 timeout_s)
 
 
 def mean_of(observer, msg_type, field, since_s):
@@ -237,8 +243,10 @@ def test_sigterm_sends_the_boat_to_hold_and_exits_0(motorboat, namespace, tmp_pa
         assert proc.wait(30) == 0, stderr_of(out)
     figures["hold_after_sigterm_s"] = first_heartbeat_in(observer, RoverMode.HOLD, terminated, 10.0) - terminated
     assert figures["hold_after_sigterm_s"] < 5.0
-    # Then disarmed (disarm_at_end), before the node exited.
-    assert not observer.latest("HEARTBEAT").base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
+    # Then disarmed (disarm_at_end; the node confirmed it on its own link before it exited, and
+    # this link hears the vehicle's next 1 Hz HEARTBEAT).
+    first_heartbeat_where(observer, lambda m: not m.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED, "disarmed",
+                          terminated, 5.0)
 
 
 def test_a_nan_tau_gives_the_boat_the_zero_setpoint(motorboat, namespace, tmp_path):
