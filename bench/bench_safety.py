@@ -4,10 +4,12 @@
     python3 bench/bench_safety.py --jitter-runs 5  # fewer
     python3 bench/bench_safety.py --write-scenarios  # (re)write scenarios/stress_*.toml and exit
 
-Stress cases (scenario files in scenarios/, written by `--write-scenarios` from the paper's):
+Stress cases (scenario files in scenarios/, written by `--write-scenarios` from the paper's with
+`usv_swarm.study_families`):
 
 - stress_sim1_jitter_seed<K>.toml: sim 1 with every start moved by U(-15, 15) m in x and y and a
-  heading U(-pi, pi), numpy default_rng(K); the bench runs seeds 1..N through `jittered` directly;
+  heading U(-pi, pi), numpy default_rng(K); the bench runs seeds 1..N through `jittered` (the study's
+  `jittered_starts` family, usv_swarm/study_families.py);
 - stress_sim2_fast_target.toml: sim 2 with the target 1.5x faster (its waypoint times / 1.5);
 - stress_sim1_obstacle_on_path.toml: sim 1 plus an obstacle on the target's path (its position
   at 15 s, (145, 315) m).
@@ -21,7 +23,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import datetime
-import math
 import sys
 from pathlib import Path
 
@@ -34,33 +35,20 @@ sys.path.insert(0, str(ROOT))
 from usv_swarm.inprocess import run_inprocess  # noqa: E402
 from usv_swarm.scenario import load_scenario, scenario_to_dict  # noqa: E402
 
-SCENARIOS = ROOT / "scenarios"
-JITTER_M = 15.0
+from usv_swarm.scenario import parse_scenario  # noqa: E402
+from usv_swarm.study_families import (SCENARIOS, family_document, target_position,  # noqa: E402
+                                      with_faster_target, with_obstacle_on_path)
+
 FAST = 1.5
-ON_PATH = (145.0, 315.0)
+ON_PATH_TIME_S = 15.0
 STRESS_HEADER = "# Stress case of issue 11 for the safety layer, written by bench/bench_safety.py --write-scenarios.\n"
 
 
-def jittered(scenario, seed: int):
-    """Sim 1 with starts moved by U(-15, 15) m and headings U(-pi, pi] (numpy default_rng(seed)).
-
-    A draw with two USVs closer than r_r (which the scenario loader refuses) is drawn again.
-    """
-    rng = np.random.default_rng(seed)
-    r_r = scenario.controller.usv_safe_radius_m
-    while True:
-        usvs = []
-        for u in scenario.usvs:
-            dx, dy = rng.uniform(-JITTER_M, JITTER_M, 2)
-            psi = rng.uniform(-math.pi, math.pi)
-            x, y, _, *rest = u.initial_state
-            usvs.append(dataclasses.replace(u, initial_state=(x + dx, y + dy, psi, *rest)))
-        p = np.array([u.initial_state[:2] for u in usvs])
-        d = np.hypot(*(p[:, None] - p[None]).transpose(2, 0, 1))
-        if d[np.triu_indices(len(p), 1)].min() > r_r:
-            break
-    run = dataclasses.replace(scenario.run, name=f"stress_sim1_jitter_seed{seed}", seed=seed)
-    return dataclasses.replace(scenario, usvs=tuple(usvs), run=run)
+def jittered(seed: int):
+    """The study's `jittered_starts` family (sim 1), named as the stress files are."""
+    doc = family_document("jittered_starts", seed)
+    doc["run"]["name"] = f"stress_sim1_jitter_seed{seed}"
+    return parse_scenario(doc, f"jittered sim 1, seed {seed}", SCENARIOS)
 
 
 def _doc(scenario) -> dict:
@@ -76,14 +64,13 @@ def write_scenarios(seeds=(1, 2, 3)):
     sim2 = load_scenario(SCENARIOS / "paper_sim2_moving_obstacles.toml")
     files = {}
     for seed in seeds:
-        files[f"stress_sim1_jitter_seed{seed}.toml"] = _doc(jittered(sim1, seed))
-    fast = _doc(sim2)
+        files[f"stress_sim1_jitter_seed{seed}.toml"] = _doc(jittered(seed))
+    fast = with_faster_target(_doc(sim2), FAST)
     fast["run"]["name"] = "stress_sim2_fast_target"
-    fast["operator"]["target"] = [[t / FAST, x, y] for t, x, y in fast["operator"]["target"]]
     files["stress_sim2_fast_target.toml"] = fast
-    path = _doc(sim1)
+    sim1_doc = _doc(sim1)
+    path = with_obstacle_on_path(sim1_doc, target_position(sim1_doc, ON_PATH_TIME_S))
     path["run"]["name"] = "stress_sim1_obstacle_on_path"
-    path["obstacle"].append({"id": 4, "track": [[0.0, *ON_PATH]], "radius_safe_m": 25.0, "radius_avoid_m": 50.0})
     files["stress_sim1_obstacle_on_path.toml"] = path
     for name, doc in files.items():
         (SCENARIOS / name).write_text(STRESS_HEADER + tomli_w.dumps(doc), encoding="utf-8")
@@ -125,7 +112,7 @@ def main(argv=None):
         for name in fixed:
             m = run_inprocess(with_safety(load_scenario(SCENARIOS / f"{name}.toml"), mode), None, progress=False)
             summary(name, mode, [m], r_r)
-        runs = [run_inprocess(with_safety(jittered(sim1, seed), mode), None, progress=False)
+        runs = [run_inprocess(with_safety(jittered(seed), mode), None, progress=False)
                 for seed in range(1, args.jitter_runs + 1)]
         summary(f"sim1 jittered, seeds 1-{args.jitter_runs}", mode, runs, r_r)
     return 0

@@ -17,7 +17,7 @@ import numpy as np
 
 from usv_swarm.scenario import Scenario, parse_scenario
 
-__all__ = ["SIM1_FILE", "paper_rms_radius_m", "settled_rms_radius", "sim1_course_with_n"]
+__all__ = ["SIM1_FILE", "paper_rms_radius_m", "settled_rms_radius", "sim1_course_document", "sim1_course_with_n"]
 
 SIM1_FILE = Path(__file__).resolve().parents[1] / "scenarios" / "paper_sim1_static_obstacles.toml"
 #: Grid spacing of the start [m]: beyond R_r = 20 m, so no barrier acts at t = 0, and about the
@@ -30,9 +30,9 @@ def paper_rms_radius_m(n: int, sigma_m2: float = 80.0) -> float:
     return math.sqrt(n * sigma_m2)
 
 
-def sim1_course_with_n(n: int, rms_radius_m: float, *, sigma_normalisation: str = "printed",
-                       duration_s: float = 80.0) -> Scenario:
-    """Simulation 1 with n >= 2 USVs asked for `rms_radius_m` [m] through `[operator] rms_radius_m`.
+def sim1_course_document(n: int, rms_radius_m: float, *, sigma_normalisation: str = "printed",
+                         duration_s: float = 80.0) -> dict:
+    """Simulation 1 with n >= 2 USVs asked for `rms_radius_m` [m], as the raw document a TOML file gives.
 
     The USVs start at rest on a square grid of `START_SPACING_M` centred on the target's
     start, heading along its first leg, as the paper's six do on their ring.
@@ -50,6 +50,13 @@ def sim1_course_with_n(n: int, rms_radius_m: float, *, sigma_normalisation: str 
     raw["controller"]["sigma_normalisation"] = sigma_normalisation
     raw["run"].update(name=f"sim1_n{n}_{sigma_normalisation}", duration_s=duration_s,
                       snapshot_times_s=[duration_s])
+    return raw
+
+
+def sim1_course_with_n(n: int, rms_radius_m: float, *, sigma_normalisation: str = "printed",
+                       duration_s: float = 80.0) -> Scenario:
+    """`sim1_course_document`, loaded."""
+    raw = sim1_course_document(n, rms_radius_m, sigma_normalisation=sigma_normalisation, duration_s=duration_s)
     return parse_scenario(raw, f"{SIM1_FILE} with n = {n}", SIM1_FILE.parent)
 
 
