@@ -91,6 +91,23 @@ def _cmd_plot(args) -> int:
     return 0
 
 
+def _cmd_study(args) -> int:
+    from usv_swarm.study import load_spec, markdown_table, run_study
+
+    if args.workers is not None and args.workers < 1:
+        print(f"usv-swarm study: --workers {args.workers}: expected an integer >= 1", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    spec = load_spec(args.spec)
+    out = Path(args.out)
+    rows, failures = run_study(spec, out, scheduler=args.scheduler, workers=args.workers, quiet=args.quiet,
+                               plots=not args.no_plots, command=f"usv-swarm study {args.spec} --out {args.out}")
+    print(markdown_table(rows), end="")
+    print(f"table in {out / 'study.csv'} and {out / 'study.md'}")
+    for failure in failures:
+        print(f"usv-swarm study: run failed: {failure}", file=sys.stderr)
+    return EXIT_RUN_FAILED if failures else 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from usv_swarm.preflight import MAX_RESULT_BYTES, MAX_STEPS
     from bridge.node import add_bridge_arguments, add_export_arguments, run_export_from_args, run_from_args
@@ -128,6 +145,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("results")
     p.set_defaults(func=_cmd_plot)
 
+    p = sub.add_parser("study", help="N seeded runs per stress family on Dask: a table and plots (docs/study.md)")
+    p.add_argument("spec", help="study spec TOML file")
+    p.add_argument("--out", required=True, help="study folder: one results folder per run, study.csv, study.md, plots/")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="a running Dask scheduler (tcp://host:8786); default: a LocalCluster on this machine")
+    p.add_argument("--workers", type=int, metavar="N",
+                   help="LocalCluster worker processes (default: one per core)")
+    p.add_argument("--no-plots", action="store_true", help="skip drawing plots/study.png")
+    p.add_argument("--quiet", action="store_true", help="no progress bar, no status line")
+    p.set_defaults(func=_cmd_study)
+
     node_roles = register_commands(sub)
     bridge_parser = node_roles.add_parser("bridge", help="MAVLink bridge: tau to a boat's autopilot, one link per USV")
     add_bridge_arguments(bridge_parser)
@@ -146,11 +174,12 @@ def main(argv: list[str] | None = None) -> int:
     from usv_swarm.preflight import RunRefused
     from usv_swarm.results import ResultsWriteError
     from usv_swarm.scenario import ScenarioError
+    from usv_swarm.study import StudySpecError
 
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ScenarioError, ResultsFolderError, RunRefused) as exc:
+    except (ScenarioError, ResultsFolderError, RunRefused, StudySpecError) as exc:
         print(f"usv-swarm: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except PlantError as exc:
