@@ -9,8 +9,8 @@ import pytest
 import tomli_w
 
 from conftest import PROJECT_ROOT
-from usv_swarm.scenario import scenario_to_dict
-from usv_swarm.study_families import FAMILIES, family_document, family_scenario
+from usv_swarm.scenario import load_scenario, scenario_to_dict
+from usv_swarm.study_families import FAMILIES, SCENARIOS, family_document, family_scenario
 
 TINY = """\
 [study]
@@ -45,6 +45,12 @@ def test_n_usvs_spans_6_to_48_and_other_hulls_flies_the_otter():
     sizes = {len(family_scenario("n_usvs", seed).usvs) for seed in range(40)}
     assert min(sizes) >= 6 and max(sizes) <= 48 and len(sizes) > 10
     assert {h.fmu for h in family_scenario("other_hulls", 1).hulls.values()} == {"builtin:otter"}
+
+
+def test_jittered_starts_draws_the_starts_of_the_safety_stress_files():
+    for seed in (1, 2, 3):
+        stress = load_scenario(SCENARIOS / f"stress_sim1_jitter_seed{seed}.toml")
+        assert family_scenario("jittered_starts", seed).initial_states().tolist() == stress.initial_states().tolist()
 
 
 def _table(out):
