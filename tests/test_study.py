@@ -116,3 +116,26 @@ def test_a_bad_spec_exits_2_naming_the_file_field_and_value(tmp_path, text, mess
     assert "Traceback" not in proc.stderr
     assert f"usv-swarm: {spec}" in proc.stderr and message in proc.stderr
     assert not (tmp_path / "out").exists()
+
+
+def test_a_study_runs_on_a_given_scheduler(tmp_path):
+    from dask.distributed import LocalCluster
+
+    spec = tmp_path / "one.toml"
+    spec.write_text(TINY.replace('"jittered_starts", "other_hulls"', '"ship_crossings"').replace("runs = 2", "runs = 1"),
+                    encoding="utf-8")
+    # Thread workers in this process: the scheduler is what is under test, not the workers' kind.
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, protocol="tcp",
+                      dashboard_address=None) as cluster:
+        proc = run_cli("study", str(spec), "--out", str(tmp_path / "out"), "--scheduler", cluster.scheduler_address)
+        assert proc.returncode == 0, proc.stderr
+        assert any(prefix.startswith("ship_crossings") for prefix in cluster.scheduler.task_prefixes)
+    assert _table(tmp_path / "out")["ship_crossings"]["runs"] == "1"
+
+
+def test_an_unreachable_scheduler_exits_2(tmp_path):
+    spec = tmp_path / "one.toml"
+    spec.write_text(TINY, encoding="utf-8")
+    proc = run_cli("study", str(spec), "--out", str(tmp_path / "out"), "--scheduler", "tcp://127.0.0.1:9")
+    assert proc.returncode == 2, proc.stderr
+    assert "--scheduler tcp://127.0.0.1:9: cannot connect" in proc.stderr and "Traceback" not in proc.stderr

@@ -36,6 +36,8 @@ COLUMNS = ("family", "runs", "runs_planned", "usv_safe_radius_m", "separation_vi
            "safety_unavoidable_steps")
 #: What a study's runs depend on beyond family and seed: a folder's runs must share them.
 SETTINGS_FILE = "study_settings.json"
+#: Long enough for a scheduler across a network, short enough that a wrong address fails soon.
+CONNECT_TIMEOUT_S = 10.0
 
 
 class StudySpecError(ValueError):
@@ -287,7 +289,10 @@ def _client(scheduler: str | None, workers: int | None):
     from dask.distributed import Client, LocalCluster
 
     if scheduler:
-        return Client(scheduler), None
+        try:
+            return Client(scheduler, timeout=CONNECT_TIMEOUT_S), None
+        except (OSError, ValueError) as exc:
+            raise StudySpecError(f"--scheduler {scheduler}: cannot connect: {exc}") from None
     # Processes, one thread each: a run is CPU-bound Python and its FMU is not shared across threads.
     cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1, processes=True,
                            dashboard_address=None, silence_logs=logging.ERROR)
