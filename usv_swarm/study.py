@@ -176,20 +176,25 @@ def _percentile(values, q):
     return float(np.percentile(values, q)) if values else None
 
 
+def finished_runs(out: Path, spec: StudySpec, family: str) -> list[tuple[dict, float]]:
+    """The metrics and r_r [m] of each finished run of `family` in `out`, by seed."""
+    runs = []
+    for seed in spec.seeds:
+        folder = run_folder(out, family, seed)
+        m = finished_metrics(folder)
+        if m is not None:
+            scenario = tomllib.loads((folder / "scenario.toml").read_text(encoding="utf-8"))
+            runs.append((m, scenario["controller"]["usv_safe_radius_m"]))
+    return runs
+
+
 def summarise(out: Path, spec: StudySpec) -> list[dict]:
     """One row per family (`COLUMNS`) from the finished runs in `out`."""
     rows = []
     for family in spec.families:
-        runs, r_r = [], None
-        for seed in spec.seeds:
-            folder = run_folder(out, family, seed)
-            m = finished_metrics(folder)
-            if m is None:
-                continue
-            runs.append(m)
-            if r_r is None:
-                scenario = tomllib.loads((folder / "scenario.toml").read_text(encoding="utf-8"))
-                r_r = scenario["controller"]["usv_safe_radius_m"]
+        found = finished_runs(out, spec, family)
+        runs = [m for m, _ in found]
+        r_r = found[0][1] if found else None
         n = len(runs)
         seps = [m["min_separation_m"] for m in runs if m["min_separation_m"] is not None]
         clears = [m["min_obstacle_clearance_m"] for m in runs if m["min_obstacle_clearance_m"] is not None]
@@ -252,13 +257,7 @@ def plot_study(out: Path, spec: StudySpec) -> Path:
               "centre RMS after 20 s [m]": []}
     for family in spec.families:
         sep, clear, rms = [], [], []
-        for seed in spec.seeds:
-            folder = run_folder(out, family, seed)
-            m = finished_metrics(folder)
-            if m is None:
-                continue
-            r_r = tomllib.loads((folder / "scenario.toml").read_text(encoding="utf-8"))["controller"][
-                "usv_safe_radius_m"]
+        for m, r_r in finished_runs(out, spec, family):
             if m["min_separation_m"] is not None:
                 sep.append(m["min_separation_m"] / r_r)
             if m["min_obstacle_clearance_m"] is not None:
