@@ -204,19 +204,20 @@ def yaw_moment(
     return hull.m33 * r_dot + hull.dr * r - (hull.m11 - hull.m22) * u * v
 
 
-def saturate(value: np.ndarray, limit: float) -> tuple[np.ndarray, np.ndarray]:
+def saturate(value: np.ndarray, limit: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
     """Clip to [-limit, limit]; also return where the limit was reached."""
     clipped = np.clip(value, -limit, limit)
     return clipped, np.abs(value) >= limit
 
 
 def allocated_body_force(
-    tau_prime: np.ndarray, tau_r: np.ndarray, tau_u_max_n: float, tau_r_max_nm: float
+    tau_prime: np.ndarray, tau_r: np.ndarray, tau_u_max_n: np.ndarray | float, tau_r_max_nm: np.ndarray | float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Allocated, saturated body force (tau_u, 0, tau_r), shape (n, 3) (after Eq. 25).
 
     The surge force keeps tau'_u and the sway force is dropped (the hull has no sway
     actuator); the heading loop turns the hull towards the dropped component instead.
+    The limits are one per USV (shape (n,)) or one for all.
 
     Returns
     -------

@@ -130,6 +130,9 @@ class HullModel:
         Linear surge and sway damping [kg/s].
     dr : ndarray, shape (n,)
         Linear yaw damping [kg m^2/s].
+    tau_u_max_n, tau_r_max_nm : ndarray, shape (n,), or None
+        Each USV's own saturation of surge force [N] and yaw moment [N m]; None means
+        the fleet's ControllerParams values. Read them through `surge_limit` and `yaw_limit`.
     """
 
     m11: np.ndarray
@@ -138,10 +141,14 @@ class HullModel:
     du: np.ndarray
     dv: np.ndarray
     dr: np.ndarray
+    tau_u_max_n: np.ndarray | None = None
+    tau_r_max_nm: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         shape = None
         for field in dataclasses.fields(self):
+            if getattr(self, field.name) is None and field.default is None:
+                continue
             arr = _positive_array(field.name, getattr(self, field.name))
             if shape is None:
                 shape = arr.shape
@@ -155,6 +162,14 @@ class HullModel:
     def n(self) -> int:
         """Number of USVs described."""
         return self.m11.shape[0]
+
+    def surge_limit(self, params: ControllerParams) -> np.ndarray:
+        """|tau_u| bound of each USV [N]: its own, else the fleet's `params.tau_u_max_n`."""
+        return np.full(self.n, params.tau_u_max_n) if self.tau_u_max_n is None else self.tau_u_max_n
+
+    def yaw_limit(self, params: ControllerParams) -> np.ndarray:
+        """|tau_r| bound of each USV [N m]: its own, else the fleet's `params.tau_r_max_nm`."""
+        return np.full(self.n, params.tau_r_max_nm) if self.tau_r_max_nm is None else self.tau_r_max_nm
 
     @classmethod
     def uniform(

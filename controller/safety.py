@@ -10,7 +10,8 @@ USV j (member j >= 0, which obeys the same filter) or an obstacle (j = -1, which
 n_k = (q_k - p_i)/d_k points from i to the other; USV j looks along -n_k.
 
 - (S1) braking distance D(|u|) of surge speed u under full reverse thrust T = tau_u_max
-  with the hull's linear damping du, heading held: m11 u' = -du u - T until u = 0.
+  with the hull's linear damping du, heading held: m11 u' = -du u - T until u = 0. T is
+  each USV's own limit (`HullModel.surge_limit`): a constraint uses T_i for USV i, T_j for j.
 - (S3) reach b(n): the largest advance along the unit vector n while braking with the
   heading held (sway decays freely: m22 v' = -dv v): D(|u|) max(0, sgn(u) e_psi.n)
   + (m22/dv) max(0, v e_perp.n).
@@ -53,13 +54,13 @@ _TOL = 1e-9
 ALL_PAIRS_UP_TO = 32
 
 
-def braking_distance(u: np.ndarray, m11: np.ndarray, du: np.ndarray, tau_u_max: float) -> np.ndarray:
+def braking_distance(u: np.ndarray, m11: np.ndarray, du: np.ndarray, tau_u_max: np.ndarray | float) -> np.ndarray:
     """(S1) Distance D(|u|) = m11 T/du^2 (x - ln(1 + x)), x = du |u|/T, run to rest at full reverse thrust T."""
     x = du * np.abs(u) / tau_u_max
     return m11 * tau_u_max / (du * du) * (x - np.log1p(x))
 
 
-def braking_distance_slope(u: np.ndarray, m11: np.ndarray, du: np.ndarray, tau_u_max: float) -> np.ndarray:
+def braking_distance_slope(u: np.ndarray, m11: np.ndarray, du: np.ndarray, tau_u_max: np.ndarray | float) -> np.ndarray:
     """(S2) dD/d|u| = m11 |u| / (T + du |u|), the slope of (S1)."""
     a = np.abs(u)
     return m11 * a / (tau_u_max + du * a)
@@ -72,7 +73,7 @@ def _heading_components(psi: np.ndarray, n: np.ndarray) -> tuple[np.ndarray, np.
 
 
 def braking_reach(psi: np.ndarray, nu: np.ndarray, n: np.ndarray, m11: np.ndarray, m22: np.ndarray,
-                  du: np.ndarray, dv: np.ndarray, tau_u_max: float) -> np.ndarray:
+                  du: np.ndarray, dv: np.ndarray, tau_u_max: np.ndarray | float) -> np.ndarray:
     """(S3) b(n) = D(|u|) max(0, sgn(u) e_psi.n) + (m22/dv) max(0, v e_perp.n): advance along n while braking."""
     u, v = nu[:, 0], nu[:, 1]
     c, s = _heading_components(psi, n)
@@ -82,7 +83,7 @@ def braking_reach(psi: np.ndarray, nu: np.ndarray, n: np.ndarray, m11: np.ndarra
 
 def braking_reach_rate(psi: np.ndarray, nu: np.ndarray, n: np.ndarray, n_dot: np.ndarray, m11: np.ndarray,
                        m22: np.ndarray, du: np.ndarray, dv: np.ndarray,
-                       tau_u_max: float) -> tuple[np.ndarray, np.ndarray]:
+                       tau_u_max: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
     """(S5) db/dt of (S3) along Eq. 1 as drift + gain tau_u; returns (drift [m/s], gain [m/s/N])."""
     u, v, r = nu[:, 0], nu[:, 1], nu[:, 2]
     c, s = _heading_components(psi, n)
@@ -133,7 +134,7 @@ def pair_cutoff_m(eta: np.ndarray, nu: np.ndarray, obstacle_velocities: np.ndarr
     d > r + margin + 2 bmax + 2 (W + B) / alpha, with the swarm's largest bmax, speed W and B.
     """
     u, v, r = nu[:, 0], nu[:, 1], nu[:, 2]
-    T = params.tau_u_max_n
+    T = hull.surge_limit(params)
     speed = np.hypot(u, v)
     w_max = max(float(speed.max(initial=0.0)),
                 float(np.hypot(obstacle_velocities[:, 0], obstacle_velocities[:, 1]).max(initial=0.0)))
@@ -191,17 +192,16 @@ def safety_constraints(eta: np.ndarray, nu: np.ndarray, obstacles: np.ndarray, o
     w_rel = w_q - w[i]
     n_dot = (w_rel - n * np.einsum("ij,ij->i", n, w_rel)[:, None]) / d_safe[:, None]
 
-    T = params.tau_u_max_n
-    H = (hull.m11, hull.m22, hull.du, hull.dv)
-    reach_i = braking_reach(psi[i], nu[i], n, *(h[i] for h in H), T)
-    rate_i = braking_reach_rate(psi[i], nu[i], n, n_dot, *(h[i] for h in H), T)
+    H = (hull.m11, hull.m22, hull.du, hull.dv, hull.surge_limit(params))
+    reach_i = braking_reach(psi[i], nu[i], n, *(h[i] for h in H))
+    rate_i = braking_reach_rate(psi[i], nu[i], n, n_dot, *(h[i] for h in H))
     k_pair = iu.shape[0]
     reach_j = np.zeros(i.shape)
     rate_j = (np.zeros(i.shape), np.zeros(i.shape))
     if k_pair:
         sl = slice(0, k_pair)
-        reach_j[sl] = braking_reach(psi[ju], nu[ju], -n[sl], *(h[ju] for h in H), T)
-        dj, gj = braking_reach_rate(psi[ju], nu[ju], -n[sl], -n_dot[sl], *(h[ju] for h in H), T)
+        reach_j[sl] = braking_reach(psi[ju], nu[ju], -n[sl], *(h[ju] for h in H))
+        dj, gj = braking_reach_rate(psi[ju], nu[ju], -n[sl], -n_dot[sl], *(h[ju] for h in H))
         rate_j[0][sl], rate_j[1][sl] = dj, gj
     h = safety_barrier(d, r_m, reach_i, reach_j)
     drift, A_i, A_j = barrier_rate(n, w_rel, rate_i, rate_j)
@@ -229,7 +229,7 @@ class SafetyResult:
     Attributes
     ----------
     tau_u : ndarray, shape (n,)
-        Surge force after the layer, within +-tau_u_max [N].
+        Surge force after the layer, within each USV's +-tau_u_max [N].
     active : ndarray of bool, shape (n,)
         Where the layer changed the (saturated) nominal surge force.
     braking : ndarray of bool, shape (n,)
@@ -256,7 +256,7 @@ def safety_filter(eta: np.ndarray, nu: np.ndarray, tau_u_nominal: np.ndarray, ob
     `pairs` (USV rows i < j) defaults to `candidate_pairs`; the pairs it leaves out cannot fail (S8),
     so the result is the same as over every pair, except `min_barrier_m`, taken over the pairs used.
     """
-    T = params.tau_u_max_n
+    T = hull.surge_limit(params)
     alpha = params.safety_alpha
     n_usv = eta.shape[0]
     c = safety_constraints(eta, nu, obstacles, obstacle_velocities, r_o, hull, params, pairs)

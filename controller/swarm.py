@@ -260,7 +260,7 @@ def control_step(
     switching = switching_term(S, params.yaw_switching, params.boundary_layer_width)
     tau_r = yaw_moment(nu, psi_a_dot, psi_a_ddot, switching, hull, params.lam, params.k6)
     tau, saturated_u, saturated_r = allocated_body_force(
-        tau_prime, tau_r, params.tau_u_max_n, params.tau_r_max_nm
+        tau_prime, tau_r, hull.surge_limit(params), hull.yaw_limit(params)
     )
     no = np.zeros(eta.shape[0], dtype=bool)
     safety = None
@@ -268,7 +268,7 @@ def control_step(
         # Between the task layer and the allocation: the heading keeps Eq. 25, the surge force is capped.
         safety = safety_filter(eta, nu, tau[:, 0], obstacles, obs_vel, r_o, hull, params)
         tau[:, 0] = safety.tau_u
-        saturated_u = np.where(safety.active, np.abs(safety.tau_u) >= params.tau_u_max_n, saturated_u)
+        saturated_u = np.where(safety.active, np.abs(safety.tau_u) >= hull.surge_limit(params), saturated_u)
 
     next_psi_a, next_psi_a_dot = heading_filter_step(
         psi_a, psi_a_dot, psi_ref, params.zeta, params.omega, dt

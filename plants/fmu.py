@@ -50,12 +50,17 @@ class FmuPlant(Plant):
     controller_model
         Hull parameters (role -> SI value) for the roles `interface.parameters`
         does not map; `hull_parameters` reports them for every vehicle.
+    tau_limits
+        The hull's bounds (|tau_u| [N], |tau_r| [N.m]), each possibly None: `step` clips tau to
+        them, so the hull never receives more than its actuators give whoever sends tau
+        (a teleoperator, a controller with another fleet's limits). None: tau as received.
     """
 
     def __init__(self, fmu_path: str | Path, vehicle_ids: Sequence[int],
                  interface: HullInterface = USV3DOF_INTERFACE,
                  parameter_values: Mapping[str, float] | Sequence[Mapping[str, float]] = (),
-                 controller_model: Mapping[str, float] | None = None):
+                 controller_model: Mapping[str, float] | None = None,
+                 tau_limits: tuple[float | None, float | None] = (None, None)):
         self.vehicle_ids = tuple(int(i) for i in vehicle_ids)
         if not self.vehicle_ids:
             raise ValueError("FmuPlant needs at least one vehicle id")
@@ -64,6 +69,10 @@ class FmuPlant(Plant):
         self.fmu_path = Path(fmu_path)
         self.interface = interface
         self._identity = interface.is_identity
+        for name, limit in zip(("tau_u", "tau_r"), tau_limits):
+            if limit is not None and not (math.isfinite(limit) and limit > 0):
+                raise ValueError(f"FmuPlant: the {name} limit must be positive and finite, got {limit!r}")
+        self._tau_limits = tau_limits
         k = len(self.vehicle_ids)
         if isinstance(parameter_values, Mapping):
             parameter_values = [parameter_values] * k
@@ -226,6 +235,7 @@ class FmuPlant(Plant):
             self._time_origin_s = self.time_s
             self._step_count = 0
             self._dt_s = float(dt_s)
+        tau = self._clip(tau)
         self._in_view[:] = tau if self._identity else self.interface.tau_to_fmu(tau)
         t_now = self.time_s
         self._last_outputs[:] = self._out_view
@@ -242,6 +252,15 @@ class FmuPlant(Plant):
                 self._call(i, "GetReal" if self.fmi_version == "2.0" else "GetFloat64", status)
         self._check_finite(t_now + dt_s, f"after the step from t = {t_now:.6g} s")
         self._step_count += 1
+
+    def _clip(self, tau: np.ndarray) -> np.ndarray:
+        if self._tau_limits == (None, None):
+            return tau
+        tau = np.array(tau, dtype=float)
+        for col, limit in enumerate(self._tau_limits):
+            if limit is not None:
+                tau[:, col] = np.clip(tau[:, col], -limit, limit)
+        return tau
 
     def state(self) -> np.ndarray:
         return self._out_view.copy() if self._identity else self.interface.state_from_fmu(self._out_view)

@@ -15,7 +15,7 @@ from usv_swarm.scenario import HullSpec, Scenario, scenario_to_dict
 
 def _fmu_plant(hull: HullSpec, ids: tuple[int, ...]) -> FmuPlant:
     return FmuPlant(hull.fmu_path(), ids, interface=hull.interface, parameter_values=hull.parameters,
-                    controller_model=hull.model)
+                    controller_model=hull.model, tau_limits=(hull.tau_u_max_n, hull.tau_r_max_nm))
 
 
 def make_plant(scenario: Scenario, usv_ids=None) -> Plant:
@@ -58,7 +58,8 @@ def run_inprocess(scenario: Scenario, out_dir: str | Path | None, *, progress: b
     plant = make_plant(scenario) if own_plant else plant
     try:
         plant.setup(scenario.initial_states(), start_time_s=0.0)
-        controller = SwarmController(scenario.controller, plant.hull_parameters(), dt)
+        controller = SwarmController(scenario.controller, plant.hull_parameters(), dt,
+                                     scenario.actuator_limits(plant.vehicle_ids))
         obstacle_ids = [ob.id for ob in scenario.obstacles]
         started = time.perf_counter()
         r_r = scenario.controller.usv_safe_radius_m

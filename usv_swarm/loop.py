@@ -17,9 +17,13 @@ from controller import (ControlOutput, ControllerParams, HullModel, TaskCommand,
 class SwarmController:
     """Holds the Eq. 31 filter state between steps; everything else is recomputed each step."""
 
-    def __init__(self, params: ControllerParams, hull_parameters: Mapping[str, np.ndarray], dt_s: float):
+    def __init__(self, params: ControllerParams, hull_parameters: Mapping[str, np.ndarray], dt_s: float,
+                 limits: tuple[np.ndarray, np.ndarray] | None = None):
+        """`limits`: each USV's (tau_u_max, tau_r_max) (`Scenario.actuator_limits`); None, the fleet's in `params`."""
         self.params = params
-        self.hull = HullModel(**{role: np.asarray(v, dtype=float) for role, v in hull_parameters.items()})
+        tau_u_max, tau_r_max = (None, None) if limits is None else limits
+        self.hull = HullModel(**{role: np.asarray(v, dtype=float) for role, v in hull_parameters.items()},
+                              tau_u_max_n=tau_u_max, tau_r_max_nm=tau_r_max)
         self.dt_s = float(dt_s)
         self._filter = None
 

@@ -17,7 +17,9 @@ from usv_swarm.scenario_reader import Reader
 REQUIRED_ROLES = ("tau_u", "tau_r", *STATE_ROLES, *INITIAL_STATE_ROLES)
 VARIABLE_ROLES = (*REQUIRED_ROLES[:2], "tau_v", *REQUIRED_ROLES[2:], *HULL_PARAMETER_ROLES)
 _HULL_NAME = re.compile(r"[A-Za-z0-9_-]+\Z")
-_HULL_KEYS = {"fmu", "frame", "angle_unit", "variables", "scale", "parameters", "model"}
+#: A hull's own actuator limits, named as the fleet's in [controller]; absent, the fleet's apply.
+LIMIT_KEYS = ("tau_u_max_n", "tau_r_max_nm")
+_HULL_KEYS = {"fmu", "frame", "angle_unit", "variables", "scale", "parameters", "model", *LIMIT_KEYS}
 
 
 def _builtin_models() -> list[str]:
@@ -80,6 +82,7 @@ def _hull_from(rd: Reader, raw: Any, name: str, base_dir: Path) -> HullSpec | No
         if factor == 0:
             rd.problem(f"{key}.scale.{role}", factor, "must not be 0")
     known = len(rd.problems) == before
+    limits = {k: rd.number(raw, k, key, positive=True) for k in LIMIT_KEYS if k in raw}
     parameters = _numbers(rd, raw.get("parameters", {}), f"{key}.parameters", None)
     model = _numbers(rd, raw.get("model", {}), f"{key}.model", set(HULL_PARAMETER_ROLES), positive=True)
     for role in sorted(set(model) & set(names)):
@@ -96,7 +99,7 @@ def _hull_from(rd: Reader, raw: Any, name: str, base_dir: Path) -> HullSpec | No
         state=tuple(names[r] for r in STATE_ROLES), initial_state=tuple(names[r] for r in INITIAL_STATE_ROLES),
         parameters={r: names[r] for r in HULL_PARAMETER_ROLES if r in names},
         frame=frame, angle_unit=angle_unit, scale=scale)
-    return HullSpec(fmu=fmu, interface=interface, parameters=parameters, model=model, name=name)
+    return HullSpec(fmu=fmu, interface=interface, parameters=parameters, model=model, name=name, **limits)
 
 
 def check_fmu(rd: Reader, hull: HullSpec, explicit_map: bool):
@@ -138,5 +141,8 @@ def hulls_from(rd: Reader, raw: dict, base_dir: Path) -> tuple[dict[str, HullSpe
 
 def hull_to_dict(hull: HullSpec) -> dict:
     itf = hull.interface
-    return {"fmu": hull.fmu, "frame": itf.frame, "angle_unit": itf.angle_unit, "variables": itf.names(),
-            "scale": dict(itf.scale), "parameters": dict(hull.parameters), "model": dict(hull.model)}
+    out = {"fmu": hull.fmu, "frame": itf.frame, "angle_unit": itf.angle_unit, "variables": itf.names(),
+           "scale": dict(itf.scale), "parameters": dict(hull.parameters), "model": dict(hull.model)}
+    # Only the limits the file gave: a hull without them keeps the scenario.toml it had.
+    out.update({k: getattr(hull, k) for k in LIMIT_KEYS if getattr(hull, k) is not None})
+    return out

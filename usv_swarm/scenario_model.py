@@ -114,6 +114,9 @@ class HullSpec:
     parameters: Mapping[str, float] = field(default_factory=dict)
     model: Mapping[str, float] = field(default_factory=dict)
     name: str = DEFAULT_HULL
+    #: The hull's own |tau_u| [N] and |tau_r| [N m] bounds; None: the fleet's `[controller]` values.
+    tau_u_max_n: float | None = None
+    tau_r_max_nm: float | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "parameters", MappingProxyType(dict(self.parameters)))
@@ -195,6 +198,18 @@ class Scenario:
         if len(used) != 1:
             raise ValueError(f"{self.source}: the fleet has several hulls ({', '.join(used)}); use hull_of(usv_id)")
         return self.hulls[used[0]]
+
+    def actuator_limits(self, usv_ids=None) -> tuple[np.ndarray, np.ndarray] | None:
+        """Each USV's (tau_u_max [N], tau_r_max [N m]) in `usv_ids` order (default the scenario's),
+        a hull without its own taking `[controller]`'s; None when no hull has its own, so that
+        such a run is the fleet-wide one exactly."""
+        ids = self.usv_ids if usv_ids is None else tuple(usv_ids)
+        hulls = [self.hull_of(i) for i in ids]
+        if all(h.tau_u_max_n is None and h.tau_r_max_nm is None for h in hulls):
+            return None
+        c = self.controller
+        return (np.array([c.tau_u_max_n if h.tau_u_max_n is None else h.tau_u_max_n for h in hulls]),
+                np.array([c.tau_r_max_nm if h.tau_r_max_nm is None else h.tau_r_max_nm for h in hulls]))
 
     def initial_states(self) -> np.ndarray:
         return np.array([u.initial_state for u in self.usvs], dtype=float)

@@ -133,7 +133,8 @@ def main(conf: zenoh.Config, node_args: dict, *, stale_periods: int = 5) -> int:
         try:
             plan, hulls = coordinate_start(node, expected_inputs, declare_state_rings)
             swarm = SwarmInputs(scenario.usv_ids, plan, hulls)
-            controller = SwarmController(scenario.controller, swarm.hull_parameters, scenario.run.step_s)
+            controller = SwarmController(scenario.controller, swarm.hull_parameters, scenario.run.step_s,
+                                         scenario.actuator_limits())
             if node.mode == "lockstep":
                 stats = _run_lockstep(node, swarm, controller, tau)
             else:
