@@ -10,6 +10,7 @@ Layers and modules:
 - :mod:`controller.safety`: the safety layer, a braking-distance barrier on the surge
   force between the task layer and the allocation (S1-S8, docs/safety.md);
 - :mod:`controller.swarm`: the controller's state and :func:`control_step`;
+- :mod:`controller.gains`: the yaw-law gains of a hull other than the paper's (G1-G4);
 - :mod:`controller.params`: hull model and validated parameters with the defaults.
 
 Units are SI, frames NED (x north, y east, psi from north towards east). Arrays:
@@ -32,9 +33,11 @@ from .allocation import (
     wrap_angle,
     yaw_moment,
 )
+from .gains import YawGains, hull_time_ratios, yaw_gains
 from .params import (
     ControllerParams,
     ControllerParamsError,
+    GainRule,
     HullModel,
     HullModelError,
     InsideSafeRadius,
@@ -92,6 +95,7 @@ __all__ = [
     "ControllerParams",
     "ControllerParamsError",
     "FilterState",
+    "GainRule",
     "HullModel",
     "HullModelError",
     "InsideSafeRadius",
@@ -103,6 +107,7 @@ __all__ = [
     "SwarmCollapsedError",
     "TaskCommand",
     "VirtualControl",
+    "YawGains",
     "YawSwitching",
     "allocated_body_force",
     "apply_task_jacobian_pinv",
@@ -125,6 +130,7 @@ __all__ = [
     "force_angle",
     "heading_filter_acceleration",
     "heading_filter_step",
+    "hull_time_ratios",
     "initial_filter_state",
     "obstacle_field",
     "obstacle_pairs_within",
@@ -149,5 +155,6 @@ __all__ = [
     "velocity_error",
     "virtual_control",
     "wrap_angle",
+    "yaw_gains",
     "yaw_moment",
 ]

@@ -155,7 +155,8 @@ def heading_filter_step(
     In error coordinates e = wrap(psi^a - psi_ref) the filter is the autonomous linear
     system (e, psi^a')' = A (e, psi^a') while psi_ref is held, so one step is the 2 x 2
     matrix exponential: exact for any dt, with the reference taken the short way
-    round. The transition matrix is cached per (dt, zeta, omega).
+    round. The transition matrix is cached per (dt, zeta, omega); zeta and omega are
+    one value for the fleet or one per USV.
 
     Returns
     -------
@@ -164,8 +165,14 @@ def heading_filter_step(
     psi_a_dot : ndarray, shape (n,)
         Its rate [rad/s].
     """
-    a00, a01, a10, a11 = _filter_transition(float(dt), float(zeta), float(omega))
     e = wrap_angle(psi_a - psi_ref)
+    if np.ndim(zeta) == 0 and np.ndim(omega) == 0:
+        a00, a01, a10, a11 = _filter_transition(float(dt), float(zeta), float(omega))
+    else:
+        # Per-USV gains (GainRule.FROM_HULL): one transition per USV, cached per distinct hull.
+        rows = [_filter_transition(float(dt), float(z), float(w))
+                for z, w in zip(np.broadcast_to(zeta, e.shape), np.broadcast_to(omega, e.shape))]
+        a00, a01, a10, a11 = np.array(rows).reshape(-1, 4).T
     e_next = a00 * e + a01 * psi_a_dot
     rate_next = a10 * e + a11 * psi_a_dot
     return wrap_angle(psi_a + (e_next - e)), rate_next

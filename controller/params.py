@@ -27,6 +27,7 @@ __all__ = [
     "PRESETS",
     "SigmaNormalisation",
     "SafetyFilter",
+    "GainRule",
     "VirtualControl",
     "YawSwitching",
 ]
@@ -87,6 +88,17 @@ class SafetyFilter(enum.StrEnum):
     every USV-obstacle pair keeps dh/dt >= -safety_alpha h; full reverse thrust where it cannot."""
     OFF = "off"
     """No safety layer: the paper's controller (and the project's results before the layer)."""
+
+
+class GainRule(enum.StrEnum):
+    """Where the yaw-law gains (lam, k6, boundary layer, zeta, omega) of each USV come from."""
+
+    GIVEN = "given"
+    """The fields as given, one set for the fleet (the paper's values by default)."""
+    FROM_HULL = "from_hull"
+    """The fields are the gains for the paper's 13 m hull; each USV's are derived from them by
+    its hull's time constants m33/dr and m11/du (controller.gains, G1-G4). The paper's hull
+    gets the fields exactly (for a step up to 25 ms)."""
 
 
 #: Named sets of field values: `ControllerParams.from_preset` starts from one, a scenario
@@ -194,6 +206,7 @@ _OPTION_FIELDS = {
     "inside_safe_radius": InsideSafeRadius,
     "sigma_normalisation": SigmaNormalisation,
     "safety_filter": SafetyFilter,
+    "gains": GainRule,
 }
 
 
@@ -253,6 +266,9 @@ class ControllerParams:
     safety_margin_m : float
         Distance added to r_r and r_o inside the barrier h (S4) [m]; separations and
         clearances are still judged against r_r and r_o themselves.
+    gains : GainRule or its string value
+        "given": lam, k6, boundary_layer_width, zeta, omega as they are, for every USV;
+        "from_hull": those are the paper's hull's, and each USV's follow from its M and D.
     """
 
     k1: float = 20.0
@@ -281,6 +297,7 @@ class ControllerParams:
     safety_filter: SafetyFilter = SafetyFilter.BRAKING_BARRIER
     safety_alpha: float = 1.0
     safety_margin_m: float = 0.5
+    gains: GainRule = GainRule.GIVEN
 
     def __post_init__(self) -> None:
         for name in _POSITIVE_FIELDS:

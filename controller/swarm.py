@@ -29,6 +29,7 @@ from .allocation import (
     wrap_angle,
     yaw_moment,
 )
+from .gains import yaw_gains
 from .params import ControllerParams, HullModel, InsideSafeRadius, SafetyFilter, VirtualControl
 from .potentials import combined_auxiliary_field
 from .safety import safety_filter
@@ -255,10 +256,11 @@ def control_step(
     theta = force_angle(tau_prime)
     psi_ref = psi + theta
     psi_a, psi_a_dot = filter_state.psi_a, filter_state.psi_a_dot
-    psi_a_ddot = heading_filter_acceleration(psi_a, psi_a_dot, psi_ref, params.zeta, params.omega)
-    S = sliding_surface(psi, r, psi_a, psi_a_dot, params.lam)
-    switching = switching_term(S, params.yaw_switching, params.boundary_layer_width)
-    tau_r = yaw_moment(nu, psi_a_dot, psi_a_ddot, switching, hull, params.lam, params.k6)
+    gains = yaw_gains(hull, params, dt)
+    psi_a_ddot = heading_filter_acceleration(psi_a, psi_a_dot, psi_ref, gains.zeta, gains.omega)
+    S = sliding_surface(psi, r, psi_a, psi_a_dot, gains.lam)
+    switching = switching_term(S, params.yaw_switching, gains.boundary_layer_width)
+    tau_r = yaw_moment(nu, psi_a_dot, psi_a_ddot, switching, hull, gains.lam, gains.k6)
     tau, saturated_u, saturated_r = allocated_body_force(
         tau_prime, tau_r, hull.surge_limit(params), hull.yaw_limit(params)
     )
@@ -271,7 +273,7 @@ def control_step(
         saturated_u = np.where(safety.active, np.abs(safety.tau_u) >= hull.surge_limit(params), saturated_u)
 
     next_psi_a, next_psi_a_dot = heading_filter_step(
-        psi_a, psi_a_dot, psi_ref, params.zeta, params.omega, dt
+        psi_a, psi_a_dot, psi_ref, gains.zeta, gains.omega, dt
     )
     output = ControlOutput(
         tau_u=tau[:, 0],
