@@ -30,7 +30,8 @@ def shortened(source, folder, duration_s=3.0):
     return path
 
 
-@pytest.mark.parametrize("name, plant_nodes", [("otter_sim1_static_obstacles", 1), ("mixed_fleet", 2)])
+@pytest.mark.parametrize("name, plant_nodes", [("otter_sim1_static_obstacles", 1), ("mixed_fleet", 2),
+                                              ("mixed_fleet_hull_limits", 2)])
 def test_swapped_and_mixed_hulls_run_over_zenoh_as_in_process(tmp_path, name, plant_nodes):
     scenario = load_scenario(shortened(SCENARIOS / f"{name}.toml", tmp_path))
     reference = run_inprocess(scenario, tmp_path / "inprocess", progress=False)
