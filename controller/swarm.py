@@ -210,7 +210,8 @@ def control_step(
     obstacle_safe_radius_m, obstacle_avoid_radius_m : ndarray, shape (m,)
         r_o and R_o of each obstacle [m].
     hull : HullModel
-        Inertia and damping of the n USVs, from the plant's hull parameters.
+        Inertia and damping of the n USVs, from the plant's hull parameters, and each
+        one's actuator limits where its hull gives them (else those of `params`).
     params : ControllerParams
         Gains, inner-USV radii, limits and options.
     filter_state : FilterState
