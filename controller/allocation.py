@@ -155,7 +155,8 @@ def heading_filter_step(
     In error coordinates e = wrap(psi^a - psi_ref) the filter is the autonomous linear
     system (e, psi^a')' = A (e, psi^a') while psi_ref is held, so one step is the 2 x 2
     matrix exponential: exact for any dt, with the reference taken the short way
-    round. The transition matrix is cached per (dt, zeta, omega).
+    round. The transition matrix is cached per (dt, zeta, omega); zeta and omega are
+    one value for the fleet or one per USV.
 
     Returns
     -------
@@ -164,8 +165,14 @@ def heading_filter_step(
     psi_a_dot : ndarray, shape (n,)
         Its rate [rad/s].
     """
-    a00, a01, a10, a11 = _filter_transition(float(dt), float(zeta), float(omega))
     e = wrap_angle(psi_a - psi_ref)
+    if np.ndim(zeta) == 0 and np.ndim(omega) == 0:
+        a00, a01, a10, a11 = _filter_transition(float(dt), float(zeta), float(omega))
+    else:
+        # Per-USV gains (GainRule.FROM_HULL): one transition per USV, cached per distinct hull.
+        rows = [_filter_transition(float(dt), float(z), float(w))
+                for z, w in zip(np.broadcast_to(zeta, e.shape), np.broadcast_to(omega, e.shape))]
+        a00, a01, a10, a11 = np.array(rows).reshape(-1, 4).T
     e_next = a00 * e + a01 * psi_a_dot
     rate_next = a10 * e + a11 * psi_a_dot
     return wrap_angle(psi_a + (e_next - e)), rate_next
@@ -204,19 +211,20 @@ def yaw_moment(
     return hull.m33 * r_dot + hull.dr * r - (hull.m11 - hull.m22) * u * v
 
 
-def saturate(value: np.ndarray, limit: float) -> tuple[np.ndarray, np.ndarray]:
+def saturate(value: np.ndarray, limit: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
     """Clip to [-limit, limit]; also return where the limit was reached."""
     clipped = np.clip(value, -limit, limit)
     return clipped, np.abs(value) >= limit
 
 
 def allocated_body_force(
-    tau_prime: np.ndarray, tau_r: np.ndarray, tau_u_max_n: float, tau_r_max_nm: float
+    tau_prime: np.ndarray, tau_r: np.ndarray, tau_u_max_n: np.ndarray | float, tau_r_max_nm: np.ndarray | float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Allocated, saturated body force (tau_u, 0, tau_r), shape (n, 3) (after Eq. 25).
 
     The surge force keeps tau'_u and the sway force is dropped (the hull has no sway
     actuator); the heading loop turns the hull towards the dropped component instead.
+    The limits are one per USV (shape (n,)) or one for all.
 
     Returns
     -------

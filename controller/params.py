@@ -27,6 +27,7 @@ __all__ = [
     "PRESETS",
     "SigmaNormalisation",
     "SafetyFilter",
+    "GainRule",
     "VirtualControl",
     "YawSwitching",
 ]
@@ -89,6 +90,17 @@ class SafetyFilter(enum.StrEnum):
     """No safety layer: the paper's controller (and the project's results before the layer)."""
 
 
+class GainRule(enum.StrEnum):
+    """Where the yaw-law gains (lam, k6, boundary layer, zeta, omega) of each USV come from."""
+
+    GIVEN = "given"
+    """The fields as given, one set for the fleet (the paper's values by default)."""
+    FROM_HULL = "from_hull"
+    """The fields are the gains for the paper's 13 m hull; each USV's are derived from them by
+    its hull's time constants m33/dr and m11/du (controller.gains, G1-G4). The paper's hull
+    gets the fields exactly (for a step up to 25 ms)."""
+
+
 #: Named sets of field values: `ControllerParams.from_preset` starts from one, a scenario
 #: selects one with ``[controller] preset = NAME``. Fields not named keep their defaults.
 PRESETS: Mapping[str, Mapping[str, Any]] = MappingProxyType({
@@ -130,6 +142,9 @@ class HullModel:
         Linear surge and sway damping [kg/s].
     dr : ndarray, shape (n,)
         Linear yaw damping [kg m^2/s].
+    tau_u_max_n, tau_r_max_nm : ndarray, shape (n,), or None
+        Each USV's own saturation of surge force [N] and yaw moment [N m]; None means
+        the fleet's ControllerParams values. Read them through `surge_limit` and `yaw_limit`.
     """
 
     m11: np.ndarray
@@ -138,10 +153,14 @@ class HullModel:
     du: np.ndarray
     dv: np.ndarray
     dr: np.ndarray
+    tau_u_max_n: np.ndarray | None = None
+    tau_r_max_nm: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         shape = None
         for field in dataclasses.fields(self):
+            if getattr(self, field.name) is None and field.default is None:
+                continue
             arr = _positive_array(field.name, getattr(self, field.name))
             if shape is None:
                 shape = arr.shape
@@ -155,6 +174,14 @@ class HullModel:
     def n(self) -> int:
         """Number of USVs described."""
         return self.m11.shape[0]
+
+    def surge_limit(self, params: ControllerParams) -> np.ndarray:
+        """|tau_u| bound of each USV [N]: its own, else the fleet's `params.tau_u_max_n`."""
+        return np.full(self.n, params.tau_u_max_n) if self.tau_u_max_n is None else self.tau_u_max_n
+
+    def yaw_limit(self, params: ControllerParams) -> np.ndarray:
+        """|tau_r| bound of each USV [N m]: its own, else the fleet's `params.tau_r_max_nm`."""
+        return np.full(self.n, params.tau_r_max_nm) if self.tau_r_max_nm is None else self.tau_r_max_nm
 
     @classmethod
     def uniform(
@@ -179,6 +206,7 @@ _OPTION_FIELDS = {
     "inside_safe_radius": InsideSafeRadius,
     "sigma_normalisation": SigmaNormalisation,
     "safety_filter": SafetyFilter,
+    "gains": GainRule,
 }
 
 
@@ -238,6 +266,9 @@ class ControllerParams:
     safety_margin_m : float
         Distance added to r_r and r_o inside the barrier h (S4) [m]; separations and
         clearances are still judged against r_r and r_o themselves.
+    gains : GainRule or its string value
+        "given": lam, k6, boundary_layer_width, zeta, omega as they are, for every USV;
+        "from_hull": those are the paper's hull's, and each USV's follow from its M and D.
     """
 
     k1: float = 20.0
@@ -266,6 +297,7 @@ class ControllerParams:
     safety_filter: SafetyFilter = SafetyFilter.BRAKING_BARRIER
     safety_alpha: float = 1.0
     safety_margin_m: float = 0.5
+    gains: GainRule = GainRule.GIVEN
 
     def __post_init__(self) -> None:
         for name in _POSITIVE_FIELDS:

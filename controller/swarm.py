@@ -29,6 +29,7 @@ from .allocation import (
     wrap_angle,
     yaw_moment,
 )
+from .gains import yaw_gains
 from .params import ControllerParams, HullModel, InsideSafeRadius, SafetyFilter, VirtualControl
 from .potentials import combined_auxiliary_field
 from .safety import safety_filter
@@ -209,7 +210,8 @@ def control_step(
     obstacle_safe_radius_m, obstacle_avoid_radius_m : ndarray, shape (m,)
         r_o and R_o of each obstacle [m].
     hull : HullModel
-        Inertia and damping of the n USVs, from the plant's hull parameters.
+        Inertia and damping of the n USVs, from the plant's hull parameters, and each
+        one's actuator limits where its hull gives them (else those of `params`).
     params : ControllerParams
         Gains, inner-USV radii, limits and options.
     filter_state : FilterState
@@ -255,12 +257,13 @@ def control_step(
     theta = force_angle(tau_prime)
     psi_ref = psi + theta
     psi_a, psi_a_dot = filter_state.psi_a, filter_state.psi_a_dot
-    psi_a_ddot = heading_filter_acceleration(psi_a, psi_a_dot, psi_ref, params.zeta, params.omega)
-    S = sliding_surface(psi, r, psi_a, psi_a_dot, params.lam)
-    switching = switching_term(S, params.yaw_switching, params.boundary_layer_width)
-    tau_r = yaw_moment(nu, psi_a_dot, psi_a_ddot, switching, hull, params.lam, params.k6)
+    gains = yaw_gains(hull, params, dt)
+    psi_a_ddot = heading_filter_acceleration(psi_a, psi_a_dot, psi_ref, gains.zeta, gains.omega)
+    S = sliding_surface(psi, r, psi_a, psi_a_dot, gains.lam)
+    switching = switching_term(S, params.yaw_switching, gains.boundary_layer_width)
+    tau_r = yaw_moment(nu, psi_a_dot, psi_a_ddot, switching, hull, gains.lam, gains.k6)
     tau, saturated_u, saturated_r = allocated_body_force(
-        tau_prime, tau_r, params.tau_u_max_n, params.tau_r_max_nm
+        tau_prime, tau_r, hull.surge_limit(params), hull.yaw_limit(params)
     )
     no = np.zeros(eta.shape[0], dtype=bool)
     safety = None
@@ -268,10 +271,10 @@ def control_step(
         # Between the task layer and the allocation: the heading keeps Eq. 25, the surge force is capped.
         safety = safety_filter(eta, nu, tau[:, 0], obstacles, obs_vel, r_o, hull, params)
         tau[:, 0] = safety.tau_u
-        saturated_u = np.where(safety.active, np.abs(safety.tau_u) >= params.tau_u_max_n, saturated_u)
+        saturated_u = np.where(safety.active, np.abs(safety.tau_u) >= hull.surge_limit(params), saturated_u)
 
     next_psi_a, next_psi_a_dot = heading_filter_step(
-        psi_a, psi_a_dot, psi_ref, params.zeta, params.omega, dt
+        psi_a, psi_a_dot, psi_ref, gains.zeta, gains.omega, dt
     )
     output = ControlOutput(
         tau_u=tau[:, 0],
