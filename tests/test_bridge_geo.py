@@ -10,13 +10,14 @@ import argparse
 import csv
 import json
 import math
+import time
 import uuid
 from contextlib import ExitStack
 
 import numpy as np
 import pytest
 
-from bridge.export import export_tlogs
+from bridge.export import ExportError, export_tlogs
 from bridge.params import VesselState
 from bridge.sim_autopilot import FakeAutopilot
 from bridge.telemetry import state_from_global_position, state_from_telemetry, telemetry_messages
@@ -94,6 +95,8 @@ def test_boats_booted_apart_are_recorded_apart(tmp_path):
         recorded = [(float(r["x"]), float(r["y"])) for r in rows if r["usv"] == str(usv)]
         assert recorded and max(math.dist(p, start) for p in recorded) < 0.02
     assert metrics["min_separation_m"] == pytest.approx(10 * math.sqrt(3), abs=0.03)
+    # Row t of trajectory.csv is at t0_wall_ns + t: step 0 was due just before the run's last minute.
+    assert 0 < time.time_ns() - metrics["t0_wall_ns"] < 60e9
     # The live tlogs carry the vehicles' GLOBAL_POSITION_INT, for a ground station's map.
     logged = {m.get_type() for _, m in read_tlog(tmp_path / "out" / "mavlink" / "usv2.tlog") if m.get_srcSystem() == 2}
     assert "GLOBAL_POSITION_INT" in logged
@@ -128,3 +131,13 @@ def test_export_puts_the_boats_on_the_map(tmp_path):
     assert fixes
     north_east = ORIGIN.north_east(fixes[0].lat / 1e7, fixes[0].lon / 1e7)
     np.testing.assert_allclose(north_east, [1200.0, -800.0], atol=0.02)
+
+
+def test_export_names_a_bad_origin_in_the_results(tmp_path):
+    path = write_scenario(tmp_path, {1: "udpout:127.0.0.1:14550"}, {1: STARTS[1]})
+    (tmp_path / "scenario.toml").write_text(path.read_text().replace(
+        f"origin = [{ORIGIN.lat_deg}, {ORIGIN.lon_deg}]", "origin = [95.0, 5.0]"))
+    (tmp_path / "trajectory.csv").write_text("t,usv,x,y,psi,u,v,r,tau_u,tau_r\n0,1,0,0,0,0,0,0,0,0\n")
+    with pytest.raises(ExportError, match=r"(?s)scenario\.toml.*geo\.origin = \[95\.0, 5\.0\]: latitude"):
+        export_tlogs(tmp_path, "ardupilot-guided")
+    assert not (tmp_path / "mavlink" / "usv1.tlog").exists()
