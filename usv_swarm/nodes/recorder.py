@@ -205,6 +205,10 @@ def main(conf: zenoh.Config, node_args: dict, out_dir: str | Path, *, stale_peri
                     reason = exc.reason
                     if isinstance(exc, PeerLost):
                         reason = _all_lost_members(node, plan, exc, aborted)
+                    elif isinstance(exc, InputTimeout) and aborted is not None:
+                        # The recorder is downstream of everyone: when a producer falls silent, the
+                        # node waiting on it times out at about the same moment and names it.
+                        reason = aborted.reason
                     _write_ready(node, assembler, writer, JitterMeter(plan.step_s), progress_lines)
                     node.log.error("%s; results so far kept in %s (incomplete)", reason, out_dir)
                     if not isinstance(exc, Terminated):
@@ -248,15 +252,17 @@ def _run(node: Node, assembler: StepAssembler, writer: ResultsWriter, progress_l
     others = [n for n in plan.members if n != node.name]
     producers = plan.names("plant") + [plan.controller]
     jitter = JitterMeter(plan.step_s)
+    # Downstream of every producer: the node waiting on a silent one times out first and names it.
+    silence_limit = node.input_timeout_s + _END_GATHER_S
     last_call = None
     started = None
     while assembler.next_step <= plan.n_steps:
-        wait = node.input_timeout_s if last_call is None else max(0.0, last_call - time.monotonic())
+        wait = silence_limit if last_call is None else max(0.0, last_call - time.monotonic())
         item = node.next(wait)
         if item is None and last_call is not None:
             assembler.newest_complete = plan.n_steps + assembler.grace
         elif item is None:
-            raise InputTimeout(f"step {assembler.next_step}: nothing received for {node.input_timeout_s:g} s; "
+            raise InputTimeout(f"step {assembler.next_step}: nothing received for {silence_limit:g} s; "
                                f"waiting for {', '.join(assembler.missing())}")
         elif item.msg is not None:
             refused = assembler.add(item.kind, item.source, item.msg)
