@@ -10,6 +10,9 @@ Stress cases (scenario files in scenarios/, written by `--write-scenarios` from 
 - stress_sim1_jitter_seed<K>.toml: sim 1 with every start moved by U(-15, 15) m in x and y and a
   heading U(-pi, pi), numpy default_rng(K); the bench runs seeds 1..N through `jittered` (the study's
   `jittered_starts` family, usv_swarm/study_families.py);
+- stress_sim2_ship_crossing_seed<K>.toml: sim 2 with its ships' tracks turned and shifted (the
+  study's `ship_crossings` family), seeds 1, 3, 5: the ones whose ships ran USVs down before the
+  layer steered out of their way;
 - stress_sim2_fast_target.toml: sim 2 with the target 1.5x faster (its waypoint times / 1.5);
 - stress_sim1_obstacle_on_path.toml: sim 1 plus an obstacle on the target's path (its position
   at 15 s, (145, 315) m).
@@ -41,6 +44,8 @@ from usv_swarm.study_families import (SCENARIOS, family_document, target_positio
 
 FAST = 1.5
 ON_PATH_TIME_S = 15.0
+#: Seeds of `ship_crossings` whose ships ran USVs down before the layer steered (issue 11).
+SHIP_SEEDS = (1, 3, 5)
 STRESS_HEADER = "# Stress case of issue 11 for the safety layer, written by bench/bench_safety.py --write-scenarios.\n"
 
 
@@ -54,9 +59,16 @@ def jittered(seed: int):
 def _doc(scenario) -> dict:
     doc = scenario_to_dict(scenario)
     # The stress files leave the safety layer at its default, so they run with it on.
-    for key in ("safety_filter", "safety_alpha", "safety_margin_m"):
-        doc["controller"].pop(key, None)
+    for key in [k for k in doc["controller"] if k.startswith("safety_")]:
+        doc["controller"].pop(key)
     return doc
+
+
+def ship_crossing(seed: int) -> dict:
+    """The study's `ship_crossings` family (sim 2, ships turned and shifted), named as the stress files are."""
+    doc = family_document("ship_crossings", seed)
+    doc["run"]["name"] = f"stress_sim2_ship_crossing_seed{seed}"
+    return _doc(parse_scenario(doc, f"ship crossings, seed {seed}", SCENARIOS))
 
 
 def write_scenarios(seeds=(1, 2, 3)):
@@ -65,6 +77,8 @@ def write_scenarios(seeds=(1, 2, 3)):
     files = {}
     for seed in seeds:
         files[f"stress_sim1_jitter_seed{seed}.toml"] = _doc(jittered(seed))
+    for seed in SHIP_SEEDS:
+        files[f"stress_sim2_ship_crossing_seed{seed}.toml"] = ship_crossing(seed)
     fast = with_faster_target(_doc(sim2), FAST)
     fast["run"]["name"] = "stress_sim2_fast_target"
     files["stress_sim2_fast_target.toml"] = fast

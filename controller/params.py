@@ -198,7 +198,7 @@ _POSITIVE_FIELDS = (
     "k1", "k2", "k3", "k4", "k6", "lam", "zeta", "omega",
     "obstacle_avoid_radius_m", "obstacle_safe_radius_m", "usv_avoid_radius_m", "usv_safe_radius_m",
     "tau_u_max_n", "tau_r_max_nm", "boundary_layer_width", "clamp_margin_m",
-    "safety_alpha", "safety_margin_m",
+    "safety_alpha", "safety_margin_m", "safety_ship_lead_s", "safety_ship_buffer_m", "safety_evasion_speed_mps",
 )  # fmt: skip
 _OPTION_FIELDS = {
     "virtual_control": VirtualControl,
@@ -266,6 +266,14 @@ class ControllerParams:
     safety_margin_m : float
         Distance added to r_r and r_o inside the barrier h (S4) [m]; separations and
         clearances are still judged against r_r and r_o themselves.
+    safety_ship_lead_s : float
+        Time added to a USV's run out of a moving ship's corridor before it starts (S11): the
+        turn onto the escape heading and the speed-up [s].
+    safety_ship_buffer_m : float
+        Width added to r_o + safety_margin_m on each side of a ship's corridor (S9): the
+        sway and overshoot of the escape [m].
+    safety_evasion_speed_mps : float
+        Speed of the escape velocity square to a ship's track (S12) [m/s]; within the hull's reach.
     gains : GainRule or its string value
         "given": lam, k6, boundary_layer_width, zeta, omega as they are, for every USV;
         "from_hull": those are the paper's hull's, and each USV's follow from its M and D.
@@ -297,6 +305,9 @@ class ControllerParams:
     safety_filter: SafetyFilter = SafetyFilter.BRAKING_BARRIER
     safety_alpha: float = 1.0
     safety_margin_m: float = 0.5
+    safety_ship_lead_s: float = 5.0
+    safety_ship_buffer_m: float = 5.0
+    safety_evasion_speed_mps: float = 5.0
     gains: GainRule = GainRule.GIVEN
 
     def __post_init__(self) -> None:

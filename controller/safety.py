@@ -169,9 +169,10 @@ def _velocity_earth(psi: np.ndarray, nu: np.ndarray) -> np.ndarray:
 
 def safety_constraints(eta: np.ndarray, nu: np.ndarray, obstacles: np.ndarray, obstacle_velocities: np.ndarray,
                        r_o: np.ndarray, hull: HullModel, params: ControllerParams,
-                       pairs: tuple[np.ndarray, np.ndarray] | None = None) -> _Constraints:
+                       pairs: tuple[np.ndarray, np.ndarray] | None = None,
+                       evaded: np.ndarray | None = None) -> _Constraints:
     """Barrier (S4) and its rate (S6) of the USV pairs i < j (`candidate_pairs` by default) and every
-    USV-obstacle pair, vectorised."""
+    USV-obstacle pair, vectorised, but for USV i and the ship evaded[i] it is escaping (S12)."""
     n_usv = eta.shape[0]
     psi = eta[:, 2]
     w = _velocity_earth(psi, nu)
@@ -179,6 +180,10 @@ def safety_constraints(eta: np.ndarray, nu: np.ndarray, obstacles: np.ndarray, o
     m = obstacles.shape[0]
     io = np.repeat(np.arange(n_usv), m)
     jo = np.tile(np.arange(m), n_usv)
+    if evaded is not None:
+        # Braking in a ship's path cannot keep clear of it; the escape square to its track does.
+        keep = jo != evaded[io]
+        io, jo = io[keep], jo[keep]
     i = np.concatenate([iu, io])
     j = np.concatenate([ju, np.full(io.shape, -1)])
     q = np.concatenate([eta[ju, :2], obstacles[jo]])
@@ -250,16 +255,18 @@ class SafetyResult:
 
 def safety_filter(eta: np.ndarray, nu: np.ndarray, tau_u_nominal: np.ndarray, obstacles: np.ndarray,
                   obstacle_velocities: np.ndarray, r_o: np.ndarray, hull: HullModel,
-                  params: ControllerParams, pairs: tuple[np.ndarray, np.ndarray] | None = None) -> SafetyResult:
+                  params: ControllerParams, pairs: tuple[np.ndarray, np.ndarray] | None = None,
+                  evaded: np.ndarray | None = None) -> SafetyResult:
     """The safety layer: caps the nominal surge forces so that every constraint meets (S6), else brakes.
 
     `pairs` (USV rows i < j) defaults to `candidate_pairs`; the pairs it leaves out cannot fail (S8),
     so the result is the same as over every pair, except `min_barrier_m`, taken over the pairs used.
+    `evaded` (n,): the obstacle each USV is escaping (S12), whose constraint with it is left out; -1 none.
     """
     T = hull.surge_limit(params)
     alpha = params.safety_alpha
     n_usv = eta.shape[0]
-    c = safety_constraints(eta, nu, obstacles, obstacle_velocities, r_o, hull, params, pairs)
+    c = safety_constraints(eta, nu, obstacles, obstacle_velocities, r_o, hull, params, pairs, evaded)
     tau0 = np.clip(tau_u_nominal, -T, T)
     # Every gain of USV i has the sign -sgn(u_i) (S5): a correction of i always points that way.
     brake_dir = -np.sign(nu[:, 0])

@@ -17,6 +17,7 @@ import numpy as np
 
 from .allocation import (
     allocated_body_force,
+    earth_velocity,
     force_angle,
     heading_filter_acceleration,
     heading_filter_step,
@@ -29,6 +30,7 @@ from .allocation import (
     wrap_angle,
     yaw_moment,
 )
+from .evasion import ship_evasion
 from .gains import yaw_gains
 from .params import ControllerParams, HullModel, InsideSafeRadius, SafetyFilter, VirtualControl
 from .potentials import combined_auxiliary_field
@@ -114,6 +116,9 @@ class ControlOutput:
         USVs whose barrier with another USV / an obstacle fails even at full braking (S6).
     min_safety_barrier_m : float
         Smallest barrier h (S4) of the step, inf without pairs or with the layer off [m].
+    safety_evading, safety_evasion_late : ndarray of bool, shape (n,)
+        USVs escaping a moving ship's corridor (S9-S12), and those of them whose escape starts
+        too late for the hull's reach to promise clearance (all False when off).
     """
 
     tau_u: np.ndarray
@@ -134,6 +139,8 @@ class ControlOutput:
     safety_unavoidable_usv: np.ndarray | None = None
     safety_unavoidable_obstacle: np.ndarray | None = None
     min_safety_barrier_m: float = math.inf
+    safety_evading: np.ndarray | None = None
+    safety_evasion_late: np.ndarray | None = None
 
 
 def _check_inputs(eta, nu, command, obstacle_positions, r_o, R_o, hull, params, filter_state, dt,
@@ -251,6 +258,14 @@ def control_step(
         )
     if params.virtual_control is VirtualControl.FEEDFORWARD:
         eta_dot_a += apply_task_jacobian_pinv(p, command.X_h_dot, normalisation=spread)
+    safety_on = params.safety_filter is SafetyFilter.BRAKING_BARRIER
+    evasion = None
+    if safety_on and obstacles.shape[0]:
+        # A ship closing on a USV is escaped by steering: the escape replaces the task's virtual velocity.
+        evasion = ship_evasion(p, earth_velocity(psi, nu)[:, :2], obstacles, obs_vel, r_o,
+                               hull.surge_limit(params) / hull.m11, params)
+        eta_dot_a[evasion.active, :2] = evasion.velocity[evasion.active]
+        eta_dot_a[evasion.active, 2] = 0.0
     xi = velocity_error(psi, nu, eta_dot_a)
     tau_prime = preliminary_input(psi, nu, xi, hull, params.k5_value)
 
@@ -267,9 +282,10 @@ def control_step(
     )
     no = np.zeros(eta.shape[0], dtype=bool)
     safety = None
-    if params.safety_filter is SafetyFilter.BRAKING_BARRIER:
+    if safety_on:
         # Between the task layer and the allocation: the heading keeps Eq. 25, the surge force is capped.
-        safety = safety_filter(eta, nu, tau[:, 0], obstacles, obs_vel, r_o, hull, params)
+        safety = safety_filter(eta, nu, tau[:, 0], obstacles, obs_vel, r_o, hull, params,
+                               evaded=None if evasion is None else evasion.ship)
         tau[:, 0] = safety.tau_u
         saturated_u = np.where(safety.active, np.abs(safety.tau_u) >= hull.surge_limit(params), saturated_u)
 
@@ -295,5 +311,7 @@ def control_step(
         safety_unavoidable_usv=no if safety is None else safety.unavoidable_usv,
         safety_unavoidable_obstacle=no if safety is None else safety.unavoidable_obstacle,
         min_safety_barrier_m=math.inf if safety is None else safety.min_barrier_m,
+        safety_evading=no if evasion is None else evasion.active,
+        safety_evasion_late=no if evasion is None else evasion.late,
     )
     return output, FilterState(psi_a=next_psi_a, psi_a_dot=next_psi_a_dot)

@@ -41,13 +41,22 @@ def test_faster_target_in_sim2_no_longer_collides(usv3dof_fmu):
     scenario = load_scenario(SCENARIOS / "stress_sim2_fast_target.toml")
     off = run_inprocess(with_safety(scenario, "off"), None, progress=False)
     assert off["separation_violations"] == 273 and off["min_separation_m"] == pytest.approx(1.69, abs=0.01)
+    assert off["clearance_violations"] > 0
     on = run_inprocess(scenario, None, progress=False)
-    assert on["separation_violations"] == 0 and on["min_separation_m"] >= scenario.controller.usv_safe_radius_m
-    assert on["safety_interventions"] > 0
-    # Known limit (docs/safety.md): surge alone cannot take a USV out of a ship's way; the
-    # clearance violations that remain are reported as unavoidable, naming the obstacle.
-    if on["clearance_violations"]:
-        assert on["safety_unavoidable"] > 0 and on["safety_unavoidable_first"]["reason"]
+    assert_safe(scenario, on)
+    # Braking alone left USVs in the ships' way (docs/safety.md): they are steered out of it.
+    assert on["safety_interventions"] > 0 and on["safety_evasions"] > 0
+
+
+@pytest.mark.parametrize("seed", [1, 3, 5])
+def test_ships_at_other_angles_and_timings_are_escaped(seed, usv3dof_fmu):
+    """The ship_crossings runs whose ships ran USVs down with braking alone (136-267 steps inside r_o)."""
+    scenario = load_scenario(SCENARIOS / f"stress_sim2_ship_crossing_seed{seed}.toml")
+    off = run_inprocess(with_safety(scenario, "off"), None, progress=False)
+    assert off["clearance_violations"] > 0
+    on = run_inprocess(scenario, None, progress=False)
+    assert_safe(scenario, on)
+    assert on["safety_evasions"] > 0
 
 
 def test_obstacle_on_the_target_path(usv3dof_fmu):

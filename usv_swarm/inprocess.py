@@ -78,7 +78,8 @@ def run_inprocess(scenario: Scenario, out_dir: str | Path | None, *, progress: b
                 writer.record(t, plant.vehicle_ids, states, tau, out.psi_err, obstacle_ids, obs_pos,
                               obs_safe, obs_avoid, out.e_h, X_h[:2], out.saturated_u, out.saturated_r,
                               safety=(out.safety_active, out.safety_unavoidable_usv,
-                                      out.safety_unavoidable_obstacle))
+                                      out.safety_unavoidable_obstacle, out.safety_evading,
+                                      out.safety_evasion_late))
                 if k < n_steps:
                     plant.step(tau, dt)
                     bar.update()

@@ -90,13 +90,16 @@ class RunMetrics:
     safety_unavoidable: int = 0
     safety_unavoidable_steps: int = 0
     safety_unavoidable_first: dict | None = None
+    safety_evasions: int = 0
+    safety_evasion_steps: int = 0
+    safety_evasions_late: int = 0
     extra: dict = field(default_factory=dict)
 
     def add(self, t: float, positions: np.ndarray, obstacle_positions: np.ndarray,
             obstacle_safe_radius_m: np.ndarray, e_h: np.ndarray, target: np.ndarray,
             saturated_u: np.ndarray, saturated_r: np.ndarray, *, safety=None, usv_ids=None,
             obstacle_ids=None):
-        """One step; `safety` = (active, unavoidable_usv, unavoidable_obstacle), bool (n,) each."""
+        """One step; `safety` = (active, unavoidable_usv, unavoidable_obstacle, evading, evasion_late), bool (n,) each."""
         if safety is not None:
             self._add_safety(t, positions, obstacle_positions, obstacle_safe_radius_m, safety, usv_ids,
                              obstacle_ids)
@@ -127,9 +130,12 @@ class RunMetrics:
 
     def _add_safety(self, t, positions, obstacle_positions, obstacle_safe_radius_m, safety, usv_ids,
                     obstacle_ids):
-        active, with_usv, with_obstacle = (np.asarray(a, dtype=bool) for a in safety)
+        active, with_usv, with_obstacle, evading, late = (np.asarray(a, dtype=bool) for a in safety)
         self.safety_interventions += int(np.count_nonzero(active))
         self.safety_intervention_steps += bool(active.any())
+        self.safety_evasions += int(np.count_nonzero(evading))
+        self.safety_evasion_steps += bool(evading.any())
+        self.safety_evasions_late += int(np.count_nonzero(late))
         unavoidable = with_usv | with_obstacle
         self.safety_unavoidable += int(np.count_nonzero(unavoidable))
         self.safety_unavoidable_steps += bool(unavoidable.any())
@@ -178,6 +184,9 @@ class RunMetrics:
             "safety_unavoidable": self.safety_unavoidable,
             "safety_unavoidable_steps": self.safety_unavoidable_steps,
             "safety_unavoidable_first": self.safety_unavoidable_first,
+            "safety_evasions": self.safety_evasions,
+            "safety_evasion_steps": self.safety_evasion_steps,
+            "safety_evasions_late": self.safety_evasions_late,
             **self.extra,
         }
 
@@ -309,7 +318,7 @@ class ResultsWriter:
                saturated_u: np.ndarray, saturated_r: np.ndarray, *, safety=None):
         """Append one step: states (n, 6), tau (n, 2), psi_err (n,), obstacles (m, 2), e_h (3,).
 
-        `safety` = (active, unavoidable_usv, unavoidable_obstacle), bool (n,) each: what the
+        `safety` = (active, unavoidable_usv, unavoidable_obstacle, evading, evasion_late), bool (n,) each: what the
         safety layer did (the ``safety_*`` keys of metrics.json).
         """
         self._t = t

@@ -93,6 +93,10 @@ class TauFlag:
     SAFETY_UNAVOIDABLE_USV = 1 << 4
     #: The same with an obstacle.
     SAFETY_UNAVOIDABLE_OBSTACLE = 1 << 5
+    #: The safety layer steers the USV out of a moving ship's corridor (docs/safety.md, S9-S14).
+    SAFETY_EVADING = 1 << 6
+    #: That escape started later than the hull's reach needs to promise clearance.
+    SAFETY_EVASION_LATE = 1 << 7
 
 
 class WireError(ValueError):

@@ -75,7 +75,9 @@ def tau_flags(out) -> np.ndarray:
             | np.where(out.saturated_r, TauFlag.SATURATED_R, 0)
             | np.where(out.safety_active, TauFlag.SAFETY_ACTIVE, 0)
             | np.where(out.safety_unavoidable_usv, TauFlag.SAFETY_UNAVOIDABLE_USV, 0)
-            | np.where(out.safety_unavoidable_obstacle, TauFlag.SAFETY_UNAVOIDABLE_OBSTACLE, 0))
+            | np.where(out.safety_unavoidable_obstacle, TauFlag.SAFETY_UNAVOIDABLE_OBSTACLE, 0)
+            | np.where(out.safety_evading, TauFlag.SAFETY_EVADING, 0)
+            | np.where(out.safety_evasion_late, TauFlag.SAFETY_EVASION_LATE, 0))
 
 
 class _TauPublisher:

@@ -167,7 +167,8 @@ def _record(writer: ResultsWriter, usv_ids, dt: float, k: int, states: np.ndarra
                   obs_safe, obs_avoid, e_h, X_h[:2], (flags & TauFlag.SATURATED_U) != 0,
                   (flags & TauFlag.SATURATED_R) != 0,
                   safety=((flags & TauFlag.SAFETY_ACTIVE) != 0, (flags & TauFlag.SAFETY_UNAVOIDABLE_USV) != 0,
-                          (flags & TauFlag.SAFETY_UNAVOIDABLE_OBSTACLE) != 0))
+                          (flags & TauFlag.SAFETY_UNAVOIDABLE_OBSTACLE) != 0,
+                          (flags & TauFlag.SAFETY_EVADING) != 0, (flags & TauFlag.SAFETY_EVASION_LATE) != 0))
 
 
 def main(conf: zenoh.Config, node_args: dict, out_dir: str | Path, *, stale_periods: int = 5,

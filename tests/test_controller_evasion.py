@@ -1,0 +1,100 @@
+"""Ship evasion (S9-S14, controller/evasion.py): each equation by hand, then the switch-in rule."""
+
+import numpy as np
+import pytest
+
+from controller import ControllerParams
+from controller.evasion import (REACTION_S, corridor_offset, cross_track_stop, escape_time, evasion_direction,
+                                ship_arrival_time, ship_evasion, ship_track_frame)
+
+PARAMS = ControllerParams()
+# r_o = 25 m: rho = 25 + 0.5 (margin) + 5 (buffer).
+RHO = 30.5
+NORTH_8 = np.array([[8.0, 0.0]])
+
+
+def test_track_frame_by_hand():
+    # A ship sailing north-east; a USV 30 m ahead of it along its track and 10 m to its right.
+    a = np.array([1.0, 1.0]) / np.sqrt(2.0)
+    c = np.array([-a[1], a[0]])
+    ship = np.array([[100.0, 50.0]])
+    usv = ship + 30.0 * a - 10.0 * c
+    s, y = ship_track_frame(usv, ship, 6.0 * a[None, :])
+    assert s[0, 0] == pytest.approx(30.0) and y[0, 0] == pytest.approx(-10.0)
+
+
+def test_arrival_time_by_hand():
+    s = np.array([[50.0, -31.0, 50.0, 10.0]])
+    closing = np.array([[8.0, 8.0, -1.0, 8.0]])
+    t = ship_arrival_time(s, closing, np.full((1, 4), RHO))
+    assert t[0, 0] == pytest.approx((50.0 - RHO) / 8.0)
+    assert np.isinf(t[0, 1]) and np.isinf(t[0, 2])  # passed; not closing
+    assert t[0, 3] == 0.0  # alongside: the corridor front is already there
+
+
+def test_escape_time_by_hand():
+    assert escape_time(np.array([-10.0]), np.array([RHO]), 5.0, 5.0)[0] == pytest.approx(20.5 / 5.0 + 5.0)
+    assert escape_time(np.array([40.0]), np.array([RHO]), 5.0, 2.0)[0] == 2.0
+
+
+def test_cross_track_stop_by_hand():
+    # 8 m/s towards the track from 26 m on its right, braking at 8 m/s^2 after the reaction time.
+    y_stop = cross_track_stop(np.array([[-26.0]]), np.array([[8.0]]), np.array([8.0]))
+    assert y_stop[0, 0] == pytest.approx(-26.0 + 8.0 * (REACTION_S + 8.0 / 16.0))
+
+
+def test_evasion_direction_is_square_to_the_track_away_from_it():
+    v = np.array([[0.0, -3.0]])  # sailing west: left normal c = (3, 0)/3 = north
+    d = evasion_direction(np.array([[-4.0], [4.0], [0.0]]), v)
+    np.testing.assert_allclose(d[:, 0], [[-1.0, 0.0], [1.0, 0.0], [1.0, 0.0]])
+    assert np.allclose(d[:, 0] @ (v[0] / 3.0), 0.0)
+
+
+def test_corridor_offset_by_hand():
+    y = np.array([-20.0, -20.0, 12.0])
+    y_stop = np.array([5.0, -35.0, 40.0])
+    np.testing.assert_array_equal(corridor_offset(y, y_stop), [0.0, 20.0, 12.0])
+
+
+def _evade(p, w=None, ships=np.array([[0.0, 0.0]]), ship_v=NORTH_8, accel=8.0):
+    p = np.atleast_2d(np.asarray(p, dtype=float))
+    w = np.zeros_like(p) if w is None else np.atleast_2d(np.asarray(w, dtype=float))
+    return ship_evasion(p, w, ships, ship_v, np.full(len(ships), 25.0), np.full(len(p), accel), PARAMS)
+
+
+def test_a_usv_at_rest_on_the_track_runs_out_sideways_at_the_evasion_speed():
+    # 60 m ahead: the corridor front arrives in (60 - 30.5)/8 = 3.7 s, the run out takes 30.5/5 = 6.1 s.
+    ev = _evade([[60.0, 0.0]])
+    assert ev.active[0] and ev.ship[0] == 0 and ev.late[0]
+    np.testing.assert_allclose(ev.velocity[0], [0.0, PARAMS.safety_evasion_speed_mps])
+    # 400 m ahead it has time: the nominal controller keeps it.
+    assert not _evade([[400.0, 0.0]]).active[0]
+
+
+def test_switch_in_is_at_the_last_comfortable_moment():
+    # At rest 10 m right of the track: out in 20.5/5 + 5 = 9.1 s. The ship arrives when s - rho = 8 t.
+    t_esc = (RHO - 10.0) / PARAMS.safety_evasion_speed_mps + PARAMS.safety_ship_lead_s
+    s_switch = RHO + 8.0 * t_esc
+    assert _evade([[s_switch - 0.1, -10.0]]).active[0]
+    assert not _evade([[s_switch + 0.1, -10.0]]).active[0]
+    ev = _evade([[s_switch - 0.1, -10.0]])
+    assert not ev.late[0] and ev.velocity[0, 1] < 0.0  # away from the track, on its own side
+
+
+def test_running_into_the_corridor_counts_and_the_side_is_where_the_run_stops():
+    # 40 m right of the track (outside rho), 8 m/s towards it: its stop lies inside the corridor.
+    ev = _evade([[60.0, -40.0]], w=[[0.0, 8.0]])
+    y_stop = -40.0 + 8.0 * (REACTION_S + 0.5)
+    assert -RHO < y_stop < 0.0 and ev.active[0] and ev.velocity[0, 1] < 0.0
+    # Moving away from the track, or a ship that has passed, or a static obstacle: nothing.
+    assert not _evade([[60.0, -40.0]], w=[[0.0, -8.0]]).active[0]
+    assert not _evade([[-40.0, 0.0]]).active[0]
+    assert not _evade([[60.0, 0.0]], ship_v=np.zeros((1, 2))).active[0]
+
+
+def test_the_first_arriving_ship_is_evaded():
+    ships = np.array([[0.0, 0.0], [50.0, 100.0]])
+    ship_v = np.array([[8.0, 0.0], [0.0, -8.0]])  # one northbound, one westbound, both towards (50, 0)
+    ev = _evade([[50.0, 0.0]], ships=ships, ship_v=ship_v)
+    # Arrivals: (50 - 30.5)/8 = 2.4 s and (100 - 30.5)/8 = 8.7 s.
+    assert ev.active[0] and ev.ship[0] == 0
