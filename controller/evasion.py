@@ -1,4 +1,4 @@
-"""Ship evasion (S9-S12): the safety layer's steering lever against moving obstacles.
+"""Ship evasion (S9-S16): the safety layer's steering lever against moving obstacles.
 
 Surge alone cannot take a USV out of a ship's way: a ship bearing down on a USV at rest
 closes whatever the USV's thrust (docs/safety.md, assumption 4). Evasion is a backup
@@ -6,9 +6,12 @@ manoeuvre with a switch-in test from the hull's reach: each ship sails a straigh
 its current velocity (predicted, not treated as static); a USV in the ship's corridor ahead
 of it, whose time to run out of that corridor sideways is not comfortably shorter than the
 ship's time to arrive, is given the virtual velocity of that escape, square to the ship's
-track, away from it, at the evasion speed. The allocation (Eqs. 24-31) then steers and
-drives it there like any other virtual velocity, and the braking barrier (S1-S8) still caps
-its surge against the other USVs and the static obstacles.
+track, away from it, at the evasion speed: its preliminary input (Eq. 24) is replaced by a
+force along that direction, and the angle of Eq. 25 by the bow's or (backing out) the
+stern's onto it (S16); the heading filter and yaw law (Eqs. 26-31) steer to it as to any other,
+and the braking barrier (S1-S8) still caps its surge against the other USVs and the static
+obstacles. (Through the virtual velocity instead, the sway terms of Eq. 24 swung the force
+angle of a hull under way by up to 3 rad, and it backed out of the corridor at 2 m/s.)
 
 Conventions: ship o at q_o with velocity w_o != 0, track direction a_o = w_o/|w_o|, its left
 normal c_o = (-a_y, a_x). For USV i at p_i: along-track s = (p_i - q_o).a_o (> 0 ahead of the
@@ -22,9 +25,11 @@ import dataclasses
 
 import numpy as np
 
+from .allocation import wrap_angle
 from .params import ControllerParams
 
-__all__ = ["Evasion", "corridor_offset", "cross_track_stop", "escape_time", "evasion_direction", "ship_arrival_time", "ship_evasion", "ship_track_frame"]
+__all__ = ["Evasion", "corridor_offset", "cross_track_stop", "closest_approach", "escape_time",
+           "escape_input", "evasion_direction", "ship_arrival_time", "ship_evasion", "ship_track_frame"]
 
 #: Below this speed an obstacle is static: the braking barrier alone keeps clear of it [m/s].
 MOVING_MPS = 0.1
@@ -75,6 +80,38 @@ def corridor_offset(y: np.ndarray, y_stop: np.ndarray) -> np.ndarray:
     return np.where(np.sign(y) * np.sign(y_stop) <= 0.0, 0.0, np.minimum(np.abs(y), np.abs(y_stop)))
 
 
+def closest_approach(rel: np.ndarray, velocity: np.ndarray, ship_velocity: np.ndarray) -> np.ndarray:
+    """(S15) Closest distance of a USV to a ship's centre, both running straight at their velocities [m].
+
+    rel = p_i - q_o (k, 2); the relative velocity is constant, so the distance is least at
+    t* = max(0, -rel.w / |w|^2), w = velocity - ship velocity.
+    """
+    w = velocity - ship_velocity
+    w2 = np.einsum("ij,ij->i", w, w)
+    t = np.maximum(0.0, -np.einsum("ij,ij->i", rel, w) / np.maximum(w2, np.finfo(float).tiny))
+    closest = rel + w * t[:, None]
+    return np.hypot(closest[:, 0], closest[:, 1])
+
+
+def escape_input(psi: np.ndarray, w: np.ndarray, escape_velocity: np.ndarray, m11: np.ndarray, du: np.ndarray,
+                 k5: float) -> tuple[np.ndarray, np.ndarray]:
+    """(S16) Preliminary input (tau'_u, tau'_v) of the escape, shape (k, 2), and the body angle to steer to [rad].
+
+    A force F = du max(v_e, w.e) + m11 k5 max(0, v_e - w.e) along the escape direction e: the
+    drag at the escape speed, or at the speed it already runs out at (an escape never slows
+    down), plus the speed-up the velocity gain asks for. The hull steers its bow
+    onto e, or, where e lies more than 90 deg off the bow, its stern (it backs out: no U-turn
+    in a ship's path), so the steering angle replaces Eq. 25's for these USVs.
+    """
+    v_e = np.hypot(escape_velocity[:, 0], escape_velocity[:, 1])
+    e = escape_velocity / np.maximum(v_e, np.finfo(float).tiny)[:, None]
+    along = np.einsum("ij,ij->i", w, e)
+    force = du * np.maximum(v_e, along) + m11 * k5 * np.maximum(0.0, v_e - along)
+    theta = wrap_angle(np.arctan2(e[:, 1], e[:, 0]) - psi)
+    steer = np.where(np.abs(theta) > 0.5 * np.pi, wrap_angle(theta - np.pi), theta)
+    return force[:, None] * np.stack((np.cos(theta), np.sin(theta)), axis=1), steer
+
+
 @dataclasses.dataclass(frozen=True)
 class Evasion:
     """Which USVs evade and how.
@@ -88,8 +125,8 @@ class Evasion:
     ship : ndarray of int, shape (n,)
         The ship each evades (the one arriving first), -1 where not active.
     late : ndarray of bool, shape (n,)
-        Active USVs whose run out of the corridor, without the lead, takes longer than the
-        ship needs to arrive: the hull's reach does not promise clearance.
+        Active USVs whose escape, were it at full speed from now, would still pass within
+        r_o + safety_margin_m of the ship's centre (S15): clearance is not promised.
     """
 
     active: np.ndarray
@@ -100,11 +137,12 @@ class Evasion:
 
 def ship_evasion(p: np.ndarray, w: np.ndarray, obstacles: np.ndarray, obstacle_velocities: np.ndarray,
                  r_o: np.ndarray, accel_mps2: np.ndarray, params: ControllerParams) -> Evasion:
-    """The evasion of every USV from every moving obstacle (S9-S14).
+    """The evasion of every USV from every moving obstacle (S9-S16).
 
     `w` are the USVs' NED velocities [m/s], `accel_mps2` each one's full-thrust acceleration T/m11.
-    A USV evades ship o when its cross-track run (S14) reaches into the corridor, |y| < rho_o, and
-    the ship arrives (S10) before the USV could be out of it with the lead (S11); it evades the
+    A USV evades ship o when, both keeping their velocities, they would pass within rho_o (S15),
+    its cross-track run (S14) reaches into the corridor, and the ship arrives (S10) before the
+    USV could be out of it with the lead (S11); it evades the
     ship that arrives first, towards the side where its cross-track run ends (S12, S13).
     """
     n = p.shape[0]
@@ -125,13 +163,16 @@ def ship_evasion(p: np.ndarray, w: np.ndarray, obstacles: np.ndarray, obstacle_v
     y_near = corridor_offset(y, y_stop)
     t_arr = ship_arrival_time(s, speed[None, :] - along_mps, rho)
     lead, v_e = params.safety_ship_lead_s, params.safety_evasion_speed_mps
-    threat = (y_near < rho) & (t_arr <= escape_time(y_near, rho, v_e, lead))
+    rel = p[:, None, :] - ships[None, :, :]
+    on_course = closest_approach(rel.reshape(-1, 2), np.repeat(w, len(index), axis=0),
+                                 np.tile(ship_v, (n, 1))).reshape(n, -1) < rho
+    threat = on_course & (y_near < rho) & (t_arr <= escape_time(y_near, rho, v_e, lead))
     if not threat.any():
         return none
     first = np.argmin(np.where(threat, t_arr, np.inf), axis=1)
     active = threat.any(axis=1)
     rows = np.arange(n)
-    direction = evasion_direction(y_stop, ship_v)[rows, first]
-    late = active & (t_arr[rows, first] < escape_time(y_near, rho, v_e, 0.0)[rows, first])
-    return Evasion(active=active, velocity=np.where(active[:, None], v_e * direction, 0.0),
-                   ship=np.where(active, index[first], -1), late=late)
+    velocity = np.where(active[:, None], v_e * evasion_direction(y_stop, ship_v)[rows, first], 0.0)
+    closest = closest_approach(p - ships[first], velocity, ship_v[first])
+    late = active & (closest < r_o[index][first] + params.safety_margin_m)
+    return Evasion(active=active, velocity=velocity, ship=np.where(active, index[first], -1), late=late)

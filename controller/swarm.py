@@ -30,7 +30,7 @@ from .allocation import (
     wrap_angle,
     yaw_moment,
 )
-from .evasion import ship_evasion
+from .evasion import escape_input, ship_evasion
 from .gains import yaw_gains
 from .params import ControllerParams, HullModel, InsideSafeRadius, SafetyFilter, VirtualControl
 from .potentials import combined_auxiliary_field
@@ -261,15 +261,16 @@ def control_step(
     safety_on = params.safety_filter is SafetyFilter.BRAKING_BARRIER
     evasion = None
     if safety_on and obstacles.shape[0]:
-        # A ship closing on a USV is escaped by steering: the escape replaces the task's virtual velocity.
-        evasion = ship_evasion(p, earth_velocity(psi, nu)[:, :2], obstacles, obs_vel, r_o,
-                               hull.surge_limit(params) / hull.m11, params)
-        eta_dot_a[evasion.active, :2] = evasion.velocity[evasion.active]
-        eta_dot_a[evasion.active, 2] = 0.0
+        w = earth_velocity(psi, nu)[:, :2]
+        evasion = ship_evasion(p, w, obstacles, obs_vel, r_o, hull.surge_limit(params) / hull.m11, params)
     xi = velocity_error(psi, nu, eta_dot_a)
     tau_prime = preliminary_input(psi, nu, xi, hull, params.k5_value)
-
     theta = force_angle(tau_prime)
+    if evasion is not None and evasion.active.any():
+        # A ship closing on a USV is escaped by steering: the escape replaces the task's input.
+        on = evasion.active
+        tau_prime[on], theta[on] = escape_input(psi[on], w[on], evasion.velocity[on], hull.m11[on], hull.du[on],
+                                                params.k5_value)
     psi_ref = psi + theta
     psi_a, psi_a_dot = filter_state.psi_a, filter_state.psi_a_dot
     gains = yaw_gains(hull, params, dt)

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from controller import ControllerParams
-from controller.evasion import (REACTION_S, corridor_offset, cross_track_stop, escape_time, evasion_direction,
-                                ship_arrival_time, ship_evasion, ship_track_frame)
+from controller.evasion import (REACTION_S, closest_approach, corridor_offset, cross_track_stop, escape_input, escape_time,
+                                evasion_direction, ship_arrival_time, ship_evasion, ship_track_frame)
 
 PARAMS = ControllerParams()
 # r_o = 25 m: rho = 25 + 0.5 (margin) + 5 (buffer).
@@ -62,11 +62,22 @@ def _evade(p, w=None, ships=np.array([[0.0, 0.0]]), ship_v=NORTH_8, accel=8.0):
     return ship_evasion(p, w, ships, ship_v, np.full(len(ships), 25.0), np.full(len(p), accel), PARAMS)
 
 
+def test_closest_approach_by_hand():
+    # Relative motion is straight: the least distance is |rel x w| / |w|, w = escape - ship velocity.
+    rel = np.array([[60.0, 0.0], [-10.0, 0.0]])
+    d = closest_approach(rel, np.array([[0.0, 5.0], [0.0, 5.0]]), np.array([[8.0, 0.0], [8.0, 0.0]]))
+    assert d[0] == pytest.approx(60.0 * 5.0 / np.sqrt(89.0))
+    assert d[1] == pytest.approx(10.0)  # already opening: now is the closest
+
+
 def test_a_usv_at_rest_on_the_track_runs_out_sideways_at_the_evasion_speed():
     # 60 m ahead: the corridor front arrives in (60 - 30.5)/8 = 3.7 s, the run out takes 30.5/5 = 6.1 s.
     ev = _evade([[60.0, 0.0]])
-    assert ev.active[0] and ev.ship[0] == 0 and ev.late[0]
+    assert ev.active[0] and ev.ship[0] == 0
     np.testing.assert_allclose(ev.velocity[0], [0.0, PARAMS.safety_evasion_speed_mps])
+    # Its escape passes 31.8 m from the ship's centre (beyond 25.5 m); from 40 m ahead only 21.2 m: late.
+    assert not ev.late[0]
+    assert _evade([[40.0, 0.0]]).late[0]
     # 400 m ahead it has time: the nominal controller keeps it.
     assert not _evade([[400.0, 0.0]]).active[0]
 
@@ -98,3 +109,31 @@ def test_the_first_arriving_ship_is_evaded():
     ev = _evade([[50.0, 0.0]], ships=ships, ship_v=ship_v)
     # Arrivals: (50 - 30.5)/8 = 2.4 s and (100 - 30.5)/8 = 8.7 s.
     assert ev.active[0] and ev.ship[0] == 0
+
+
+def test_escape_input_by_hand():
+    m11, du, k5 = np.array([120e3, 120e3]), np.array([21.5e3, 21.5e3]), 0.5
+    # At rest, heading north: escape east (bow onto it) and south (stern first, the heading held).
+    tau, steer = escape_input(np.zeros(2), np.zeros((2, 2)), np.array([[0.0, 5.0], [-5.0, 0.0]]), m11, du, k5)
+    force = 21.5e3 * 5.0 + 120e3 * 0.5 * 5.0
+    np.testing.assert_allclose(tau, [[0.0, force], [-force, 0.0]], atol=1e-6)
+    np.testing.assert_allclose(steer, [np.pi / 2, 0.0], atol=1e-12)
+    # Already running out at 8 m/s: the drag at 8 m/s, no slowing down to 5.
+    tau, _ = escape_input(np.zeros(1), np.array([[0.0, 8.0]]), np.array([[0.0, 5.0]]), m11[:1], du[:1], k5)
+    np.testing.assert_allclose(tau, [[0.0, 21.5e3 * 8.0]], atol=1e-6)
+
+
+def test_control_step_steers_an_evading_usv_and_leaves_the_others():
+    from controller import HullModel, TaskCommand, control_step, initial_filter_state
+    eta = np.array([[60.0, 0.0, 0.0], [60.0, 300.0, 0.0]])  # USV 1 on the ship's track, USV 2 far off it
+    hull = HullModel.uniform(2, m11=120e3, m22=177.9e3, m33=636e5, du=215e2, dv=147e3, dr=802e4)
+    args = (eta, np.zeros((2, 3)), TaskCommand(X_h=[60.0, 150.0, 80.0]), np.array([[0.0, 0.0]]),
+            np.array([25.0]), np.array([50.0]), hull)
+    kw = dict(obstacle_velocities=NORTH_8)
+    on, _ = control_step(*args, PARAMS, initial_filter_state(eta), 0.01, **kw)
+    off_params = ControllerParams(safety_filter="off")
+    off, _ = control_step(*args, off_params, initial_filter_state(eta), 0.01, **kw)
+    np.testing.assert_array_equal(on.safety_evading, [True, False])
+    assert not off.safety_evading.any()
+    assert on.theta[0] == pytest.approx(np.pi / 2)  # east, square to the northbound ship's track
+    assert on.theta[1] == off.theta[1] and on.tau_r[1] == off.tau_r[1]
