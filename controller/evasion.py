@@ -63,12 +63,12 @@ def escape_time(y: np.ndarray, rho: np.ndarray, speed_mps: float, lead_s: float)
 
 
 def cross_track_stop(y: np.ndarray, cross_mps: np.ndarray, accel_mps2: np.ndarray) -> np.ndarray:
-    """(S12) y_stop = y + v_c (t_react + |v_c| / 2a): where the USV's cross-track run ends if it reacts and brakes [m]."""
+    """(S12) y_stop = y + v_c (t_react + |v_c| / 2a): where a cross-track run ends if the USV reacts and brakes [m]."""
     return y + cross_mps * (REACTION_S + np.abs(cross_mps) / (2.0 * accel_mps2[:, None]))
 
 
 def evasion_direction(y_stop: np.ndarray, ship_velocities: np.ndarray) -> np.ndarray:
-    """(S13) Unit escape direction sgn(y_stop) c_o, square to the track, away from it; ties go to +c_o. Shape (n, m, 2)."""
+    """(S13) Unit escape direction sgn(y_stop) c_o, square to the track, away from it (ties: +c_o), shape (n, m, 2)."""
     speed = np.hypot(ship_velocities[:, 0], ship_velocities[:, 1])
     a = ship_velocities / np.maximum(speed, MOVING_MPS)[:, None]
     side = np.where(y_stop < 0.0, -1.0, 1.0)

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from controller import ControllerParams
-from controller.evasion import (REACTION_S, closest_approach, corridor_offset, cross_track_stop, escape_input, escape_time,
-                                evasion_direction, ship_arrival_time, ship_evasion, ship_track_frame)
+from controller.evasion import (REACTION_S, closest_approach, corridor_offset, cross_track_stop, escape_input,
+                                escape_time, evasion_direction, ship_arrival_time, ship_evasion, ship_track_frame)
 
 PARAMS = ControllerParams()
 # r_o = 25 m: rho = 25 + 0.5 (margin) + 5 (buffer).
