@@ -103,10 +103,12 @@ def summary(name: str, mode: str, runs: list[dict], r_r: float):
     rms = float(np.median([m["tracking_error_rms_after_20s_m"] for m in runs]))
     inter = sum(m.get("safety_interventions", 0) for m in runs)
     unav = sum(m.get("safety_unavoidable", 0) for m in runs)
+    evasions = sum(m.get("safety_evasions", 0) for m in runs)
     steps = sum(m["separation_violations"] for m in runs)
     print(f"{name:34s} {mode:16s} runs {len(runs):2d}  below r_r {below:2d} ({steps:4d} steps)  "
           f"inside r_o {inside:2d}  min sep {sep:6.2f} m  min clearance {clear:6.2f} m  "
-          f"median RMS>20s {rms:6.1f} m  interventions {inter:6d}  unavoidable {unav:5d}", flush=True)
+          f"median RMS>20s {rms:6.1f} m  interventions {inter:6d}  unavoidable {unav:5d}  evasions {evasions:5d}",
+          flush=True)
 
 
 def main(argv=None):
@@ -121,7 +123,7 @@ def main(argv=None):
     sim1 = load_scenario(SCENARIOS / "paper_sim1_static_obstacles.toml")
     r_r = sim1.controller.usv_safe_radius_m
     fixed = ["paper_sim1_static_obstacles", "paper_sim2_moving_obstacles", "stress_sim2_fast_target",
-             "stress_sim1_obstacle_on_path"]
+             "stress_sim1_obstacle_on_path"] + [f"stress_sim2_ship_crossing_seed{seed}" for seed in SHIP_SEEDS]
     for mode in ("off", "braking_barrier"):
         for name in fixed:
             m = run_inprocess(with_safety(load_scenario(SCENARIOS / f"{name}.toml"), mode), None, progress=False)
