@@ -33,7 +33,7 @@ RMS_KEY = f"tracking_error_rms_after_{SETTLED_AFTER_S:g}s_m"
 COLUMNS = ("family", "runs", "runs_planned", "usv_safe_radius_m", "separation_violation_rate",
            "clearance_violation_rate", "worst_separation_m", "worst_clearance_m", "centre_rms_after_20s_median_m",
            "centre_rms_after_20s_p95_m", "saturated_tau_u_fraction", "saturated_tau_r_fraction",
-           "safety_unavoidable_steps")
+           "safety_unavoidable_steps", "worst_separation_over_r_r", "safety_evasion_steps")
 #: What a study's runs depend on beyond family and seed: a folder's runs must share them.
 SETTINGS_FILE = "study_settings.json"
 #: Long enough for a scheduler across a network, short enough that a wrong address fails soon.
@@ -194,7 +194,9 @@ def summarise(out: Path, spec: StudySpec) -> list[dict]:
     for family in spec.families:
         found = finished_runs(out, spec, family)
         runs = [m for m, _ in found]
-        r_r = found[0][1] if found else None
+        # A family may mix hulls of other sizes (other_hulls): the table gives the least r_r.
+        r_r = min(r for _, r in found) if found else None
+        ratios = [m["min_separation_m"] / r for m, r in found if m["min_separation_m"] is not None]
         n = len(runs)
         seps = [m["min_separation_m"] for m in runs if m["min_separation_m"] is not None]
         clears = [m["min_obstacle_clearance_m"] for m in runs if m["min_obstacle_clearance_m"] is not None]
@@ -208,6 +210,8 @@ def summarise(out: Path, spec: StudySpec) -> list[dict]:
             "saturated_tau_u_fraction": float(np.mean([m["saturated_tau_u_fraction"] for m in runs])) if n else None,
             "saturated_tau_r_fraction": float(np.mean([m["saturated_tau_r_fraction"] for m in runs])) if n else None,
             "safety_unavoidable_steps": sum(m.get("safety_unavoidable_steps", 0) for m in runs),
+            "worst_separation_over_r_r": min(ratios, default=None),
+            "safety_evasion_steps": sum(m.get("safety_evasion_steps", 0) for m in runs),
         })
     return rows
 
@@ -219,7 +223,7 @@ def _fmt(v, digits=2) -> str:
 
 
 def markdown_table(rows: list[dict]) -> str:
-    head = ("| family | runs | runs below r_r | runs inside r_o | worst separation [m] (r_r) "
+    head = ("| family | runs | runs below r_r | runs inside r_o | worst separation [m] (least r_r) / r_r "
             "| worst clearance beyond r_o [m] | centre RMS after 20 s [m]: median / p95 "
             "| saturated tau_u / tau_r | unavoidable steps |\n"
             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |\n")
@@ -229,7 +233,8 @@ def markdown_table(rows: list[dict]) -> str:
             return "n/a" if r[key] is None else f"{100 * r[key]:.0f} %"
         lines.append(f"| {r['family']} | {r['runs']}/{r['runs_planned']} | {pct('separation_violation_rate')} "
                      f"| {pct('clearance_violation_rate')} | {_fmt(r['worst_separation_m'])} "
-                     f"({_fmt(r['usv_safe_radius_m'], 1)}) | {_fmt(r['worst_clearance_m'])} "
+                     f"({_fmt(r['usv_safe_radius_m'], 1)}) / {_fmt(r['worst_separation_over_r_r'])} "
+                     f"| {_fmt(r['worst_clearance_m'])} "
                      f"| {_fmt(r['centre_rms_after_20s_median_m'], 1)} / {_fmt(r['centre_rms_after_20s_p95_m'], 1)} "
                      f"| {pct('saturated_tau_u_fraction')} / {pct('saturated_tau_r_fraction')} "
                      f"| {r['safety_unavoidable_steps']} |")

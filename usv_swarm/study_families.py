@@ -13,7 +13,7 @@ validated as a file's would be). Used by `usv-swarm study` (docs/study.md) and
 | `obstacle_on_path` | sim 1 | obstacle 4 (r_o 25 m, R_o 50 m) at the target's position at U(10, 70) s |
 | `ship_crossings` | sim 2 | each ship's track turned by U(-60, 60) deg about its crossing point, passing it U(-10, 10) s off |
 | `n_usvs` | sim 1 course | n = U{6..48} USVs on a 25 m grid, moved by U(-5, 5) m, RMS radius sqrt(n 80 m^2), `mean_square` |
-| `other_hulls` | sim 1, six 2 m Otters (scaled x 0.2) | starts moved by U(-3, 3) m, heading U(-pi, pi) |
+| `other_hulls` | sim 1, six 2 m Otters (scaled x 0.2; odd seeds) or six 4 m hulls with their own limits (x 4/13; even seeds) | starts moved by U(-3, 3) m / U(-4.6, 4.6) m, heading U(-pi, pi) |
 """
 
 from __future__ import annotations
@@ -34,8 +34,11 @@ __all__ = ["FAMILIES", "SCENARIOS", "family_document", "family_scenario", "jitte
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
 JITTER_M = 15.0
-#: The Otter scene is sim 1 scaled by L = 0.2 (scenarios/otter_sim1_static_obstacles.toml).
+#: The Otter scene is sim 1 scaled by L = 0.2 (scenarios/otter_sim1_static_obstacles.toml), the
+#: 4 m hull's by L = 4/13 (scenarios/hull4m_sim1_limits.toml): the jitter scales with them.
 OTTER_JITTER_M = JITTER_M * 0.2
+HULL4M_JITTER_M = JITTER_M * 4.0 / 13.0
+OTHER_HULL_SCENES = {1: ("otter_sim1_static_obstacles", OTTER_JITTER_M), 0: ("hull4m_sim1_limits", HULL4M_JITTER_M)}
 #: Below half the 25 m start grid, so the grid's cells never swap or touch.
 N_USVS_JITTER_M = 5.0
 FAST_RANGE = (1.5, 2.0)
@@ -146,8 +149,9 @@ def n_usvs(seed: int) -> dict:
 
 
 def other_hulls(seed: int) -> dict:
-    return _named(jitter_starts(_scene("otter_sim1_static_obstacles"), np.random.default_rng(seed), OTTER_JITTER_M),
-                  "other_hulls", seed)
+    """Odd seeds: six 2 m Otters; even seeds: six 4 m hulls with their own actuator limits."""
+    scene, jitter_m = OTHER_HULL_SCENES[seed % 2]
+    return _named(jitter_starts(_scene(scene), np.random.default_rng(seed), jitter_m), "other_hulls", seed)
 
 
 FAMILIES: dict[str, Callable[[int], dict]] = {f.__name__: f for f in (
