@@ -2,16 +2,17 @@
 
 Surge alone cannot take a USV out of a ship's way: a ship bearing down on a USV at rest
 closes whatever the USV's thrust (docs/safety.md, assumption 4). Evasion is a backup
-manoeuvre with a switch-in test from the hull's reach: each ship sails a straight track at
-its current velocity (predicted, not treated as static); a USV in the ship's corridor ahead
-of it, whose time to run out of that corridor sideways is not comfortably shorter than the
-ship's time to arrive, is given the virtual velocity of that escape, square to the ship's
-track, away from it, at the evasion speed: its preliminary input (Eq. 24) is replaced by a
-force along that direction, and the angle of Eq. 25 by the bow's or (backing out) the
-stern's onto it (S16); the heading filter and yaw law (Eqs. 26-31) steer to it as to any other,
-and the braking barrier (S1-S8) still caps its surge against the other USVs and the static
-obstacles. (Through the virtual velocity instead, the sway terms of Eq. 24 swung the force
-angle of a hull under way by up to 3 rad, and it backed out of the corridor at 2 m/s.)
+manoeuvre with a switch-in test from the hull's reach. Each ship is predicted on a straight
+track at its current velocity. A USV in a ship's corridor ahead of it, whose time to run
+out sideways is not comfortably shorter than the ship's time to arrive, either escapes
+square to the track, away from it, at the evasion speed, or, when its own course already
+clears the ship's bow, stands on (holds that course and speed). Either way its preliminary
+input (Eq. 24) is replaced by a force along that direction and the angle of Eq. 25 by the
+bow's or (backing out) the stern's onto it (S16); the heading filter and yaw law (Eqs.
+26-31) steer to it as to any other, and the braking barrier (S1-S8) still caps its surge
+against the other USVs and the static obstacles. (Through the virtual velocity instead, the
+sway terms of Eq. 24 swung the force angle of a hull under way by up to 3 rad, and it
+backed out of the corridor at 2 m/s.)
 
 Conventions: ship o at q_o with velocity w_o != 0, track direction a_o = w_o/|w_o|, its left
 normal c_o = (-a_y, a_x). For USV i at p_i: along-track s = (p_i - q_o).a_o (> 0 ahead of the
@@ -121,18 +122,23 @@ class Evasion:
     active : ndarray of bool, shape (n,)
         USVs given an escape velocity this step.
     velocity : ndarray, shape (n, 2)
-        Their escape velocity in NED [m/s] (zero rows where not active).
+        Their escape velocity in NED [m/s]: square to the ship's track, or, standing on, the
+        USV's own velocity (zero rows where not active).
     ship : ndarray of int, shape (n,)
-        The ship each evades (the one arriving first), -1 where not active.
+        The ship each evades (the one arriving first), -1 where not active; the braking barrier
+        leaves out the USV's constraint with it.
     late : ndarray of bool, shape (n,)
         Active USVs whose escape, were it at full speed from now, would still pass within
         r_o + safety_margin_m of the ship's centre (S15): clearance is not promised.
+    standing_on : ndarray of bool, shape (n,)
+        Active USVs that hold their own course and speed across the ship's bow.
     """
 
     active: np.ndarray
     velocity: np.ndarray
     ship: np.ndarray
     late: np.ndarray
+    standing_on: np.ndarray
 
 
 def ship_evasion(p: np.ndarray, w: np.ndarray, obstacles: np.ndarray, obstacle_velocities: np.ndarray,
@@ -140,15 +146,16 @@ def ship_evasion(p: np.ndarray, w: np.ndarray, obstacles: np.ndarray, obstacle_v
     """The evasion of every USV from every moving obstacle (S9-S16).
 
     `w` are the USVs' NED velocities [m/s], `accel_mps2` each one's full-thrust acceleration T/m11.
-    A USV evades ship o when, both keeping their velocities, they would pass within rho_o (S15),
-    its cross-track run (S14) reaches into the corridor, and the ship arrives (S10) before the
-    USV could be out of it with the lead (S11); it evades the
-    ship that arrives first, towards the side where its cross-track run ends (S12, S13).
+    Ship o concerns USV i when i's cross-track run (S14) reaches into the corridor and the ship
+    arrives (S10) before i could be out of it with the lead (S11). If, both keeping their
+    velocities, they would pass within rho_o (S15), i escapes the first such ship towards the
+    side where its run ends (S12, S13); else i stands on: it holds its course and speed, which
+    clear the ship's bow, and is not braked for that ship.
     """
     n = p.shape[0]
     moving = np.hypot(obstacle_velocities[:, 0], obstacle_velocities[:, 1]) >= MOVING_MPS
     none = Evasion(active=np.zeros(n, dtype=bool), velocity=np.zeros((n, 2)), ship=np.full(n, -1),
-                   late=np.zeros(n, dtype=bool))
+                   late=np.zeros(n, dtype=bool), standing_on=np.zeros(n, dtype=bool))
     if not moving.any():
         return none
     index = np.flatnonzero(moving)
@@ -166,13 +173,20 @@ def ship_evasion(p: np.ndarray, w: np.ndarray, obstacles: np.ndarray, obstacle_v
     rel = p[:, None, :] - ships[None, :, :]
     on_course = closest_approach(rel.reshape(-1, 2), np.repeat(w, len(index), axis=0),
                                  np.tile(ship_v, (n, 1))).reshape(n, -1) < rho
-    threat = on_course & (y_near < rho) & (t_arr <= escape_time(y_near, rho, v_e, lead))
-    if not threat.any():
+    near = (y_near < rho) & (t_arr <= escape_time(y_near, rho, v_e, lead))
+    threat = on_course & near
+    # Across the ship's bow on a course that clears it: braking (S6) would stop it in the way.
+    stand_on = near & ~on_course
+    if not near.any():
         return none
-    first = np.argmin(np.where(threat, t_arr, np.inf), axis=1)
-    active = threat.any(axis=1)
     rows = np.arange(n)
-    velocity = np.where(active[:, None], v_e * evasion_direction(y_stop, ship_v)[rows, first], 0.0)
+    escapes = threat.any(axis=1)
+    first = np.where(escapes, np.argmin(np.where(threat, t_arr, np.inf), axis=1),
+                     np.argmin(np.where(stand_on, t_arr, np.inf), axis=1))
+    active = near.any(axis=1)
+    velocity = np.where(escapes[:, None], v_e * evasion_direction(y_stop, ship_v)[rows, first],
+                        np.where(active[:, None], w, 0.0))
     closest = closest_approach(p - ships[first], velocity, ship_v[first])
     late = active & (closest < r_o[index][first] + params.safety_margin_m)
-    return Evasion(active=active, velocity=velocity, ship=np.where(active, index[first], -1), late=late)
+    return Evasion(active=active, velocity=velocity, ship=np.where(active, index[first], -1), late=late,
+                   standing_on=active & ~escapes)

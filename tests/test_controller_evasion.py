@@ -137,3 +137,17 @@ def test_control_step_steers_an_evading_usv_and_leaves_the_others():
     assert not off.safety_evading.any()
     assert on.theta[0] == pytest.approx(np.pi / 2)  # east, square to the northbound ship's track
     assert on.theta[1] == off.theta[1] and on.tau_r[1] == off.tau_r[1]
+
+
+def test_a_usv_clearing_the_bow_on_its_own_course_stands_on():
+    # 15 m/s east, 20 m right of a northbound ship's track, 60 m ahead: its run crosses the
+    # track (S14) in the ship's time, but on this course it passes 43.5 m from the ship (S15).
+    ev = _evade([[60.0, -20.0]], w=[[0.0, 15.0]])
+    rel, w_rel = np.array([60.0, -20.0]), np.array([-8.0, 15.0])
+    closest = rel + w_rel * (-(rel @ w_rel) / (w_rel @ w_rel))
+    assert np.hypot(*closest) == pytest.approx(43.5, abs=0.05)
+    assert ev.active[0] and ev.standing_on[0] and ev.ship[0] == 0 and not ev.late[0]
+    np.testing.assert_array_equal(ev.velocity[0], [0.0, 15.0])  # course and speed held
+    # Slower, the same course meets the corridor: it escapes instead.
+    slow = _evade([[60.0, -20.0]], w=[[0.0, 4.0]])
+    assert slow.active[0] and not slow.standing_on[0]
