@@ -172,7 +172,7 @@ def safety_constraints(eta: np.ndarray, nu: np.ndarray, obstacles: np.ndarray, o
                        pairs: tuple[np.ndarray, np.ndarray] | None = None,
                        evaded: np.ndarray | None = None) -> _Constraints:
     """Barrier (S4) and its rate (S6) of the USV pairs i < j (`candidate_pairs` by default) and every
-    USV-obstacle pair, vectorised, but for USV i and the ship evaded[i] it is escaping (S12)."""
+    USV-obstacle pair, vectorised, but USV i with the ship evaded[i] it is evading (S9-S16)."""
     n_usv = eta.shape[0]
     psi = eta[:, 2]
     w = _velocity_earth(psi, nu)
@@ -261,7 +261,7 @@ def safety_filter(eta: np.ndarray, nu: np.ndarray, tau_u_nominal: np.ndarray, ob
 
     `pairs` (USV rows i < j) defaults to `candidate_pairs`; the pairs it leaves out cannot fail (S8),
     so the result is the same as over every pair, except `min_barrier_m`, taken over the pairs used.
-    `evaded` (n,): the obstacle each USV is escaping (S12), whose constraint with it is left out; -1 none.
+    `evaded` (n,): the obstacle each USV is evading (S9-S16), whose constraint with it is left out; -1 none.
     """
     T = hull.surge_limit(params)
     alpha = params.safety_alpha

@@ -117,8 +117,8 @@ class ControlOutput:
     min_safety_barrier_m : float
         Smallest barrier h (S4) of the step, inf without pairs or with the layer off [m].
     safety_evading, safety_evasion_late : ndarray of bool, shape (n,)
-        USVs escaping a moving ship's corridor (S9-S12), and those of them whose escape starts
-        too late for the hull's reach to promise clearance (all False when off).
+        USVs the layer steers out of a moving ship's way (S9-S16), and those of them whose
+        escape passes within r_o + margin of the ship's centre (S15) (all False when off).
     """
 
     tau_u: np.ndarray
@@ -284,7 +284,7 @@ def control_step(
     no = np.zeros(eta.shape[0], dtype=bool)
     safety = None
     if safety_on:
-        # Between the task layer and the allocation: the heading keeps Eq. 25, the surge force is capped.
+        # Between the task layer and the hull: every USV's surge force is capped, evading or not.
         safety = safety_filter(eta, nu, tau[:, 0], obstacles, obs_vel, r_o, hull, params,
                                evaded=None if evasion is None else evasion.ship)
         tau[:, 0] = safety.tau_u

@@ -99,7 +99,7 @@ class RunMetrics:
             obstacle_safe_radius_m: np.ndarray, e_h: np.ndarray, target: np.ndarray,
             saturated_u: np.ndarray, saturated_r: np.ndarray, *, safety=None, usv_ids=None,
             obstacle_ids=None):
-        """One step; `safety` = (active, unavoidable_usv, unavoidable_obstacle, evading, evasion_late), bool (n,) each."""
+        """One step; `safety` = (active, unavoidable_usv, unavoidable_obstacle, evading, evasion_late), bool (n,)."""
         if safety is not None:
             self._add_safety(t, positions, obstacle_positions, obstacle_safe_radius_m, safety, usv_ids,
                              obstacle_ids)
