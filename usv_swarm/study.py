@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from usv_swarm.results import SETTLED_AFTER_S
+from usv_swarm.run_metrics import SETTLED_AFTER_S
 from usv_swarm.scenario import ScenarioError
 from usv_swarm.study_families import FAMILIES, family_scenario
 

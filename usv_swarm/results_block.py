@@ -1,0 +1,105 @@
+"""Steps gathered into blocks: what `usv_swarm.results` writes and measures a block at a time.
+
+A block holds consecutive steps of one swarm and one obstacle set as arrays with a leading
+step axis, and gives them as the columns of the three CSV files and as CSV text. The text is
+the one a row-by-row ``repr`` of each value gives, so files compare bit for bit whatever the
+block boundaries were.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+TRAJECTORY_COLUMNS = ("t", "usv", "x", "y", "psi", "u", "v", "r", "tau_u", "tau_r", "psi_err")
+OBSTACLE_COLUMNS = ("t", "obstacle", "x", "y", "radius_safe_m", "radius_avoid_m")
+TASK_ERROR_COLUMNS = ("t", "e1", "e2", "e3", "target_x", "target_y")
+CSV_COLUMNS = {"trajectory.csv": TRAJECTORY_COLUMNS, "obstacles.csv": OBSTACLE_COLUMNS,
+               "task_errors.csv": TASK_ERROR_COLUMNS}
+_ID_COLUMNS = ("usv", "obstacle")
+#: Rows of trajectory.csv and obstacles.csv in a block: about 200 kB of text, so an abort
+#: or a failed write loses no more than that (docs/reliability.md).
+BLOCK_ROWS = 1024
+
+
+def csv_text(columns: dict[str, np.ndarray]) -> str:
+    """The CSV rows of equal-length `columns`, in their order; ids as integers, floats by repr.
+
+    repr gives the shortest text that reads back to the same double; one %-format over the
+    whole block does in C what a format call per value did in Python.
+    """
+    lists = [values.tolist() for values in columns.values()]
+    rows = len(lists[0])
+    if not rows:
+        return ""
+    row = ",".join("%d" if name in _ID_COLUMNS else "%r" for name in columns) + "\n"
+    return (row * rows) % tuple([v for values in zip(*lists) for v in values])
+
+
+class StepBlock:
+    """Up to `capacity` consecutive steps of the USVs `usv_ids` among the obstacles `obstacle_ids`."""
+
+    def __init__(self, usv_ids, obstacle_ids):
+        self.usv_ids = np.array(usv_ids, dtype=np.int64)
+        self.obstacle_ids = np.array(obstacle_ids, dtype=np.int64)
+        n, m = len(self.usv_ids), len(self.obstacle_ids)
+        self.capacity = c = max(1, BLOCK_ROWS // max(1, n + m))
+        self.size = 0
+        self.t_s = np.empty(c)
+        self.states = np.empty((c, n, 6))
+        self.tau = np.empty((c, n, 2))
+        self.psi_err = np.empty((c, n))
+        self.obstacle_positions = np.empty((c, m, 2))
+        self.obstacle_safe_radius_m = np.empty((c, m))
+        self.obstacle_avoid_radius_m = np.empty((c, m))
+        self.e_h = np.empty((c, 3))
+        self.target = np.empty((c, 2))
+        self.saturated = np.empty((2, c, n), dtype=bool)
+        self.safety = np.empty((3, c, n), dtype=bool)
+
+    def holds(self, usv_ids, obstacle_ids) -> bool:
+        """Whether steps of these USVs and obstacles belong in this block."""
+        return np.array_equal(self.usv_ids, usv_ids) and np.array_equal(self.obstacle_ids, obstacle_ids)
+
+    def put(self, at, t_s, states, tau, psi_err, obstacle_positions, obstacle_safe_radius_m,
+            obstacle_avoid_radius_m, e_h, target, saturated_u, saturated_r, safety):
+        """Store at index `at` (one step) or slice `at` (as many steps as the arrays' first axis)."""
+        self.t_s[at] = t_s
+        self.states[at] = states
+        self.tau[at] = tau
+        self.psi_err[at] = psi_err
+        self.obstacle_positions[at] = obstacle_positions
+        self.obstacle_safe_radius_m[at] = obstacle_safe_radius_m
+        self.obstacle_avoid_radius_m[at] = obstacle_avoid_radius_m
+        self.e_h[at] = e_h
+        self.target[at] = target
+        self.saturated[0, at] = saturated_u
+        self.saturated[1, at] = saturated_r
+        if safety is None:
+            self.safety[:, at] = False
+        else:
+            for j in range(3):
+                self.safety[j, at] = safety[j]
+
+    def metrics_arguments(self) -> tuple:
+        """The arguments of `RunMetrics.add_block` for the steps held."""
+        k = self.size
+        return (self.t_s[:k], self.states[:k, :, :2], self.obstacle_positions[:k], self.obstacle_safe_radius_m[:k],
+                self.e_h[:k], self.target[:k], self.saturated[0, :k], self.saturated[1, :k], self.safety[:, :k],
+                self.usv_ids, self.obstacle_ids)
+
+    def tables(self) -> dict[str, dict[str, np.ndarray]]:
+        """The steps held as the columns of each CSV file, rows in file order."""
+        k = self.size
+        n, m = len(self.usv_ids), len(self.obstacle_ids)
+        t_s = self.t_s[:k]
+        trajectory = {"t": np.repeat(t_s, n), "usv": np.tile(self.usv_ids, k)}
+        trajectory.update((c, self.states[:k, :, j].ravel()) for j, c in enumerate(TRAJECTORY_COLUMNS[2:8]))
+        trajectory.update(tau_u=self.tau[:k, :, 0].ravel(), tau_r=self.tau[:k, :, 1].ravel(),
+                          psi_err=self.psi_err[:k].ravel())
+        obstacles = {"t": np.repeat(t_s, m), "obstacle": np.tile(self.obstacle_ids, k),
+                     "x": self.obstacle_positions[:k, :, 0].ravel(), "y": self.obstacle_positions[:k, :, 1].ravel(),
+                     "radius_safe_m": self.obstacle_safe_radius_m[:k].ravel(),
+                     "radius_avoid_m": self.obstacle_avoid_radius_m[:k].ravel()}
+        errors = {"t": t_s, "e1": self.e_h[:k, 0], "e2": self.e_h[:k, 1], "e3": self.e_h[:k, 2],
+                  "target_x": self.target[:k, 0], "target_y": self.target[:k, 1]}
+        return {"trajectory.csv": trajectory, "obstacles.csv": obstacles, "task_errors.csv": errors}
