@@ -8,8 +8,8 @@ import pytest
 from usv_swarm.distributed import split_usvs
 from usv_swarm.nodes.common import Stats, implausible_records, parse_alive_key
 from usv_swarm.nodes.recorder import StepAssembler
-from usv_swarm.wire import (COMMAND_DTYPE, OBSTACLE_DTYPE, STATE_DTYPE, TAU_DTYPE, Keys, Message,
-                            MsgType, TauFlag, decode, encode)
+from usv_swarm.wire import (COMMAND_DTYPE, OBSTACLE_DTYPE, STATE_DTYPE, TAU_DTYPE, Keys, MsgType, TauFlag,
+                            decode, encode)
 from usv_swarm.zenoh_config import make_config
 
 
@@ -54,60 +54,80 @@ def test_every_key_carries_swarm_and_run_id():
             Keys(bad, "r1")
 
 
-def _msg(msg_type, step, records):
-    return Message(msg_type, 1, step, step * 0.1, 0, records)
-
-
 def _state(ids, step):
     rec = np.zeros(len(ids), dtype=STATE_DTYPE)
     rec["usv"] = ids
     rec["x"] = np.arange(len(ids)) * 20.0 + step
-    return _msg(MsgType.STATE, step, rec)
+    return rec
 
 
 def _tau(ids, step, flags=0):
     rec = np.zeros(len(ids), dtype=TAU_DTYPE)
     rec["usv"], rec["tau_u"], rec["flags"] = ids, step, flags
-    return _msg(MsgType.TAU, step, rec)
+    return rec
 
 
-def _pieces(step):
-    return (_msg(MsgType.COMMAND, step, np.zeros(1, dtype=COMMAND_DTYPE)),
-            _msg(MsgType.OBSTACLES, step, np.zeros(0, dtype=OBSTACLE_DTYPE)))
+def _add(asm, kind, source, step, records):
+    """One message into the assembler; the reason it was refused, or None."""
+    refused = asm.add(kind, source, np.array([step]), records[None])
+    return refused[0][1] if refused else None
+
+
+def _add_pieces(asm, step):
+    _add(asm, "command", "command", step, np.zeros(1, dtype=COMMAND_DTYPE))
+    _add(asm, "obstacles", "obstacles", step, np.zeros(0, dtype=OBSTACLE_DTYPE))
 
 
 def test_strict_assembly_waits_for_every_piece_in_step_order():
     asm = StepAssembler([1, 2, 3], {"a": [1, 2], "b": [3]}, n_steps=2, strict=True, grace=1)
-    command, obstacles = _pieces(0)
-    assert asm.add("state", "a", _state([1, 2], 0)) is None
-    asm.add("tau", "tau", _tau([1, 2, 3], 0))
-    asm.add("command", "command", command)
-    asm.add("obstacles", "obstacles", obstacles)
-    assert list(asm.ready()) == []
+    assert _add(asm, "state", "a", 0, _state([1, 2], 0)) is None
+    _add(asm, "tau", "tau", 0, _tau([1, 2, 3], 0))
+    _add_pieces(asm, 0)
+    assert asm.ready() == []
     assert asm.missing() == ["STATE from plant 'b'"]
-    asm.add("state", "b", _state([3], 0))
-    (k, states, *_), = asm.ready()
-    assert k == 0
-    np.testing.assert_array_equal(asm.assemble_states(states)[:, 0], [0.0, 20.0, 0.0])
-    assert "already recorded" in asm.add("state", "a", _state([1, 2], 0))
-    assert "not in the run's plan" in asm.add("state", "a", _state([1, 3], 1))
-    assert "safe-stop" in asm.add("tau", "tau", _tau([1, 2, 3], 1, TauFlag.SAFE_STOP))
+    _add(asm, "state", "b", 0, _state([3], 0))
+    block, = asm.ready()
+    assert block.steps.tolist() == [0]
+    np.testing.assert_array_equal(block.states[0, :, 0], [0.0, 20.0, 0.0])
+    assert "already recorded" in _add(asm, "state", "a", 0, _state([1, 2], 0))
+    assert "not in the run's plan" in _add(asm, "state", "a", 1, _state([1, 3], 1))
+    assert "safe-stop" in _add(asm, "tau", "tau", 1, _tau([1, 2, 3], 1, TauFlag.SAFE_STOP))
+    assert "USVs are not the scenario's" in _add(asm, "tau", "tau", 1, _tau([1, 2], 1))
+    assert "beyond step" in _add(asm, "command", "command", 10**6, np.zeros(1, dtype=COMMAND_DTYPE))
+
+
+def test_a_batch_refuses_its_bad_messages_and_keeps_the_others():
+    asm = StepAssembler([1, 2], {"a": [1, 2]}, n_steps=5, strict=True, grace=1)
+    batch = np.stack([_state([1, 2], 0), _state([2, 1], 1), _state([1, 2], 2)])
+    assert asm.add("state", "a", np.array([0, 1, 2]), batch) == [(1, "STATE from a node or with USVs not in "
+                                                                   "the run's plan")]
+    assert sorted(asm.states) == [0, 2]
 
 
 def test_lenient_assembly_holds_tau_and_skips_steps_without_states():
     asm = StepAssembler([1, 2], {"a": [1, 2]}, n_steps=5, strict=False, grace=2)
     for k in range(5):
-        command, obstacles = _pieces(k)
-        asm.add("command", "command", command)
-        asm.add("obstacles", "obstacles", obstacles)
+        _add_pieces(asm, k)
         if k != 1:
-            asm.add("state", "a", _state([1, 2], k))
+            _add(asm, "state", "a", k, _state([1, 2], k))
         if k != 2:
-            asm.add("tau", "tau", _tau([1, 2], k))
-    written = [(k, tau.step) for k, _, tau, *_ in asm.ready()]
+            _add(asm, "tau", "tau", k, _tau([1, 2], k))
+    written = [(k, tau_u) for block in asm.ready() for k, tau_u in zip(block.steps, block.tau["tau_u"][:, 0])]
     # step 1 has no states (skipped); step 2 has no TAU and is written with step 1's, which the plants held.
     assert written == [(0, 0), (2, 1), (3, 3), (4, 4)]
     assert (asm.steps_skipped, asm.steps_with_held_tau) == (1, 1)
+
+
+def test_blocks_split_where_the_obstacle_set_changes():
+    asm = StepAssembler([1], {"a": [1]}, n_steps=3, strict=True, grace=1)
+    for k in range(4):
+        obstacles = np.zeros(1 if k < 2 else 2, dtype=OBSTACLE_DTYPE)
+        obstacles["obstacle"] = [7, 8][:len(obstacles)]
+        _add(asm, "state", "a", k, _state([1], k))
+        _add(asm, "tau", "tau", k, _tau([1], k))
+        _add(asm, "command", "command", k, np.zeros(1, dtype=COMMAND_DTYPE))
+        _add(asm, "obstacles", "obstacles", k, obstacles)
+    assert [b.steps.tolist() for b in asm.ready()] == [[0, 1], [2, 3]]
 
 
 def test_plausibility_checks_every_float_and_allows_no_obstacles():

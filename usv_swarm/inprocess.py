@@ -10,6 +10,7 @@ import numpy as np
 from plants import CompositePlant, FmuPlant, Plant
 from usv_swarm.loop import SwarmController
 from usv_swarm.results import MetricsOnly, ResultsWriter
+from usv_swarm.results_parquet import wants_parquet
 from usv_swarm.scenario import HullSpec, Scenario, scenario_to_dict
 
 
@@ -42,10 +43,11 @@ def make_plant(scenario: Scenario, usv_ids=None) -> Plant:
 
 
 def run_inprocess(scenario: Scenario, out_dir: str | Path | None, *, progress: bool = True,
-                  plant: Plant | None = None) -> dict:
+                  plant: Plant | None = None, parquet: str = "auto") -> dict:
     """Run `scenario` in this process, write its results folder, return the metrics document.
 
-    With `out_dir` None nothing is written: only the metrics are computed.
+    With `out_dir` None nothing is written: only the metrics are computed. `parquet`
+    (auto, on, off) says whether the Parquet files are written too (`usv_swarm.results_parquet`).
 
     Step k: read the plant state at t_k, compute tau from it, record, then hold
     tau over [t_k, t_k+1). The final state t_N is recorded with the control it would get.
@@ -64,7 +66,8 @@ def run_inprocess(scenario: Scenario, out_dir: str | Path | None, *, progress: b
         started = time.perf_counter()
         r_r = scenario.controller.usv_safe_radius_m
         recorder = (MetricsOnly(r_r) if out_dir is None
-                    else ResultsWriter(out_dir, scenario_to_dict(scenario), r_r))
+                    else ResultsWriter(out_dir, scenario_to_dict(scenario), r_r,
+                                       parquet=wants_parquet(parquet, len(scenario.usv_ids) * (n_steps + 1))))
         with recorder as writer:
             bar = tqdm(total=n_steps, unit="step", disable=not progress, desc=scenario.run.name,
                        mininterval=0.5)

@@ -1,6 +1,8 @@
 """The paper's figures, drawn from a results folder's files only (so `usv-swarm plot DIR` can redraw them).
 
-Charts put east (y) to the right and north (x) up, as on a nautical chart.
+Each table is read from its Parquet file when the folder has one (the same rows, read in a
+fraction of the time), else from its CSV file. Charts put east (y) to the right and north (x)
+up, as on a nautical chart.
 """
 
 from __future__ import annotations
@@ -10,14 +12,32 @@ from pathlib import Path
 
 import numpy as np
 
+from usv_swarm.results_block import CSV_COLUMNS
+from usv_swarm.results_parquet import parquet_name, read_table
+
 
 class ResultsFolderError(ValueError):
     """A folder that does not hold a run's results."""
 
 
-def _read_csv(path: Path) -> np.ndarray:
-    data = np.genfromtxt(path, delimiter=",", names=True)
-    return np.atleast_1d(data)
+def _read(results_dir: Path, csv_name: str):
+    """Table `csv_name`'s columns by name, None when it has no row; from Parquet if there is one."""
+    parquet = results_dir / parquet_name(csv_name)
+    path = parquet if parquet.is_file() else results_dir / csv_name
+    try:
+        if path is parquet:
+            table = read_table(path)
+        elif path.stat().st_size <= len(",".join(CSV_COLUMNS[csv_name])) + 1:
+            return None
+        else:
+            table = np.atleast_1d(np.genfromtxt(path, delimiter=",", names=True))
+    except ValueError as exc:  # pyarrow's errors on a file that is not Parquet are ValueErrors too
+        raise ResultsFolderError(f"{path}: cannot be read as a results table: {exc}") from None
+    names = table.dtype.names if isinstance(table, np.ndarray) else tuple(table)
+    missing = [c for c in CSV_COLUMNS[csv_name] if c not in names]
+    if missing:
+        raise ResultsFolderError(f"{path}: missing column(s) {', '.join(missing)}")
+    return table if len(table["t"]) else None
 
 
 def plot_results(results_dir: str | Path) -> list[Path]:
@@ -29,15 +49,17 @@ def plot_results(results_dir: str | Path) -> list[Path]:
     from matplotlib.patches import Circle
 
     results_dir = Path(results_dir)
-    missing = [name for name in ("scenario.toml", "trajectory.csv", "task_errors.csv", "obstacles.csv")
-               if not (results_dir / name).is_file()]
+    missing = ["scenario.toml"] if not (results_dir / "scenario.toml").is_file() else []
+    missing += [name for name in CSV_COLUMNS
+                if not (results_dir / name).is_file() and not (results_dir / parquet_name(name)).is_file()]
     if missing:
         raise ResultsFolderError(f"{results_dir}: not a results folder (missing {', '.join(missing)})")
     scenario = tomllib.loads((results_dir / "scenario.toml").read_text(encoding="utf-8"))
-    traj = _read_csv(results_dir / "trajectory.csv")
-    errs = _read_csv(results_dir / "task_errors.csv")
-    obs_path = results_dir / "obstacles.csv"
-    obs = _read_csv(obs_path) if obs_path.stat().st_size > len("t,obstacle,x,y,radius_safe_m,radius_avoid_m\n") else None
+    traj = _read(results_dir, "trajectory.csv")
+    errs = _read(results_dir, "task_errors.csv")
+    obs = _read(results_dir, "obstacles.csv")
+    if traj is None or errs is None:
+        raise ResultsFolderError(f"{results_dir}: the run recorded no step (trajectory and task errors are empty)")
     plots = results_dir / "plots"
     plots.mkdir(exist_ok=True)
     name = scenario["run"]["name"]

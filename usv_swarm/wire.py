@@ -35,6 +35,11 @@ PROBE_STEP = -1
 MAGIC = b"UV"
 _HEADER = struct.Struct("<2sBBIqqdq")
 HEADER_SIZE = _HEADER.size
+#: The header as a numpy record, to read the headers of many messages at once (`decode_many`).
+HEADER_DTYPE = np.dtype([("magic", "S2"), ("version", "u1"), ("type", "u1"), ("count", "<u4"),
+                         ("epoch_ns", "<i8"), ("step", "<i8"), ("t_s", "<f8"), ("wall_ns", "<i8")])
+if HEADER_DTYPE.itemsize != HEADER_SIZE:
+    raise TypeError("HEADER_DTYPE must lay out the header as _HEADER does")
 
 
 class MsgType(IntEnum):
@@ -145,6 +150,21 @@ def decode(payload: bytes | bytearray | memoryview) -> Message:
         raise WireError(f"{msg_type.name} with {count} records needs {expected} bytes, got {len(payload)}")
     records = np.frombuffer(payload, dtype=dtype, count=count, offset=HEADER_SIZE)
     return Message(msg_type, epoch_ns, step, t_s, wall_ns, records)
+
+
+def decode_many(payloads: list[bytes], msg_type: MsgType) -> tuple[np.ndarray, np.ndarray] | None:
+    """Split payloads of one size into (headers (N,) of `HEADER_DTYPE`, records (N, n) of `msg_type`).
+
+    None when that size is no header plus a whole number of `msg_type` records. Nothing else is
+    checked: the caller compares the header fields with what `decode` requires.
+    """
+    size = len(payloads[0])
+    count, spare = divmod(size - HEADER_SIZE, RECORD_DTYPES[msg_type].itemsize)
+    if size < HEADER_SIZE or spare or any(len(p) != size for p in payloads):
+        return None
+    layout = np.dtype([("header", HEADER_DTYPE), ("records", RECORD_DTYPES[msg_type], (count,))])
+    whole = np.frombuffer(b"".join(payloads), dtype=layout)
+    return whole["header"], np.ascontiguousarray(whole["records"])
 
 
 #: The run id of nodes started without one (``--run-id``); `usv-swarm run` makes a fresh one per run.

@@ -39,6 +39,16 @@ def add_timing_arguments(parser: argparse.ArgumentParser) -> None:
                         help="realtime: TAU more than N steps old means zero thrust (default 5)")
 
 
+def add_parquet_argument(parser: argparse.ArgumentParser) -> None:
+    """Whether the results get Parquet files beside the CSV files (`usv_swarm.results_parquet`)."""
+    from usv_swarm.results_parquet import AUTO_MIN_TRAJECTORY_ROWS, PARQUET_CHOICES
+
+    parser.add_argument("--parquet", choices=PARQUET_CHOICES, default="auto",
+                        help="also write trajectory.parquet, obstacles.parquet, task_errors.parquet: "
+                             f"auto (default) from {AUTO_MIN_TRAJECTORY_ROWS:,} trajectory rows "
+                             "(USVs x steps) on, on, off")
+
+
 def register_commands(subparsers):
     """Add ``node``, ``teleop``, ``router`` and ``certs`` (`usv_swarm.security`) to the `usv-swarm` subcommands.
 
@@ -68,6 +78,7 @@ def register_commands(subparsers):
                                                         "takes teleop commands")
     r = roles.add_parser("recorder", parents=[common], help="write the results folder as the run goes")
     r.add_argument("--out", required=True, help="results folder")
+    add_parquet_argument(r)
     r.add_argument("--progress", action="store_true", help="print 'progress <steps>' lines on stdout")
     p.set_defaults(func=_cmd_node)
 
@@ -178,7 +189,7 @@ def _cmd_node(args) -> int:
         from usv_swarm.nodes import recorder
 
         return recorder.main(conf, node_args, args.out, stale_periods=args.stale_periods,
-                             progress_lines=args.progress)
+                             progress_lines=args.progress, parquet=args.parquet)
     except ScenarioError as exc:
         log.error("%s", exc)
         return EXIT_BAD_INPUT

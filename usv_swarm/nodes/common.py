@@ -27,8 +27,8 @@ import zenoh
 
 from usv_swarm.scenario import Scenario, scenario_to_dict
 from plants import STATE_FIELDS
-from usv_swarm.wire import (PROBE_STEP, RECORD_DTYPES, STATE_DTYPE, Keys, Message, MsgType, WireError,
-                            WireVersionError, decode, encode)
+from usv_swarm.wire import (MAGIC, PROBE_STEP, PROTOCOL_VERSION, RECORD_DTYPES, STATE_DTYPE, Keys,
+                            Message, MsgType, WireError, WireVersionError, decode, decode_many, encode)
 
 ROLES = ("plant", "controller", "operator", "recorder")
 MODES = ("lockstep", "realtime")
@@ -47,6 +47,8 @@ OPERATOR_LEAD = RECORDER_WINDOW + 2 * PROGRESS_EVERY
 #: Realtime: how far ahead of its own clock a node accepts a message [s]; covers the clock
 #: offsets of hosts kept in step by NTP. Later steps are dropped and counted.
 REALTIME_AHEAD_S = 0.5
+#: How often `Node.next_batch` looks at `Queued` inputs while nothing has come [s].
+_QUEUED_POLL_S = 0.02
 #: Scheduling niceness of nodes no step waits for (the recorder; the operator in lockstep). On a
 #: host with few cores they then yield to the plants and the controller, whose alternation is
 #: the run's critical path (sim 1 lockstep on 2 cores: about 15 % faster).
@@ -198,6 +200,9 @@ class Item:
     key: str = ""
     msg: Message | None = None
     data: dict | None = None
+    #: Data messages of one key not decoded yet, in arrival order (`Node.next_batch`;
+    #: `Node.decode_many` decodes them at once).
+    payloads: list[bytes] | None = None
     #: The sender's role, from its event key (events only).
     role: str = ""
 
@@ -230,28 +235,45 @@ if STATE_DTYPE.names[1:7] != STATE_FIELDS:
 
 
 def float_view(msg_type: MsgType, records: np.ndarray) -> np.ndarray:
-    """The records' f64 fields as one (n, k) array view, in field order (for STATE: `STATE_FIELDS`).
+    """The f64 fields of C-contiguous records as one array view with the fields on a last axis, in
+    field order (for STATE: `STATE_FIELDS`): (n, k) for one message's records, (N, n, k) for N messages'.
 
     One strided view instead of a copy per field: a whole batch is checked or moved in one call.
     """
     first, count = _FLOAT_BLOCKS[msg_type]
-    if not len(records):
-        return np.zeros((0, count))
-    return np.ndarray((len(records), count), dtype="<f8", buffer=records, offset=first,
-                      strides=(records.itemsize, 8))
+    if not records.size:
+        return np.zeros(records.shape + (count,))
+    return np.ndarray(records.shape + (count,), dtype="<f8", buffer=records, offset=first,
+                      strides=records.strides + (8,))
+
+
+def _plausibility(msg_type: MsgType, records: np.ndarray):
+    """The checks of well-formed records, over any leading message axes: (passes, why not) each."""
+    yield np.isfinite(float_view(msg_type, records)).all(axis=(-2, -1)), f"{msg_type.name} with non-finite values"
+    count = records.shape[-1]
+    if msg_type is MsgType.COMMAND:
+        one_positive = records["sigma"][..., 0] > 0 if count == 1 else np.zeros(records.shape[:-1], dtype=bool)
+        yield one_positive, f"COMMAND needs one record with sigma > 0, got {count} record(s)"
+    elif msg_type is MsgType.OBSTACLES:
+        safe = records["radius_safe_m"]
+        yield ((safe > 0) & (safe < records["radius_avoid_m"])).all(axis=-1), \
+            "OBSTACLES need 0 < radius_safe_m < radius_avoid_m"
 
 
 def implausible_records(msg: Message) -> str | None:
     """Why a well-formed message cannot be used (non-finite values, impossible radii), or None."""
-    rec = msg.records
-    if not np.isfinite(float_view(msg.type, rec)).all():
-        return f"{msg.type.name} with non-finite values"
-    if msg.type is MsgType.COMMAND and (len(rec) != 1 or not rec["sigma"][0] > 0):
-        return f"COMMAND needs one record with sigma > 0, got {len(rec)} record(s)"
-    if msg.type is MsgType.OBSTACLES and not np.all(
-            (rec["radius_safe_m"] > 0) & (rec["radius_safe_m"] < rec["radius_avoid_m"])):
-        return "OBSTACLES need 0 < radius_safe_m < radius_avoid_m"
+    for passes, why in _plausibility(msg.type, msg.records):
+        if not passes:
+            return why
     return None
+
+
+def plausible(msg_type: MsgType, records: np.ndarray) -> np.ndarray:
+    """Which of N messages' records (N, n) pass every check of `implausible_records`, bool (N,)."""
+    ok = np.ones(records.shape[0], dtype=bool)
+    for passes, _ in _plausibility(msg_type, records):
+        ok &= passes
+    return ok
 
 
 @dataclass
@@ -280,11 +302,15 @@ class Node:
     step: int = 0
     #: (kind, source) of the inputs a probe arrived on: the data paths proven to work.
     heard: set = field(default_factory=set)
-    #: Latest-value inputs, pulled during the handshake so their probes count.
+    #: Inputs Zenoh queues itself (`Latest`, `Queued`), pulled during the handshake so their probes count.
     rings: list = field(default_factory=list)
+    #: The `Queued` inputs, which `next_batch` takes from.
+    queued: list = field(default_factory=list)
     #: Data items that arrived during the handshake (other subscribers can overtake ``go``).
     backlog: collections.deque = field(default_factory=collections.deque)
     held: list = field(default_factory=list)
+    #: A lost member or an abort met by `next_batch` after other items: raised by the next call.
+    _deferred: RunEnded | None = None
     _probed: list = field(default_factory=list)
     _decl: list = field(default_factory=list)
 
@@ -376,6 +402,7 @@ class Node:
         Liveliness changes are applied here; a member vanishing while `watching`
         raises `PeerLost`, an ``abort`` from a member raises `RunAborted`.
         """
+        self._raise_deferred()
         if self.backlog:
             return self.backlog.popleft()
         deadline = time.monotonic() + timeout_s
@@ -395,6 +422,86 @@ class Node:
                 item = self._decode(kind, key, payload)
             if item is not None:
                 return item
+
+    def next_batch(self, timeout_s: float) -> list[Item]:
+        """`next` for a node that takes its inputs in batches: once one item is there (waiting up to
+        `timeout_s`), every item waiting, oldest first (per input); data undecoded (`Item.payloads`).
+
+        A lost member or an abort raises as in `next`, after the items that came before it: they
+        are returned, and the following call raises.
+        """
+        self._raise_deferred()
+        items = list(self.backlog)
+        self.backlog.clear()
+        deadline = time.monotonic() + timeout_s
+        while True:
+            for source in self.queued:
+                items += source.take()
+            try:
+                # With queued inputs the inbox has only events and liveliness: poll it with them.
+                self._take_inbox(items, None if items or self.queued else deadline)
+            except RunEnded as exc:
+                if not items:
+                    raise
+                self._deferred = exc
+                return items
+            remaining = deadline - time.monotonic()
+            if items or remaining <= 0:
+                return items
+            time.sleep(min(remaining, _QUEUED_POLL_S))
+
+    def _take_inbox(self, items: list[Item], wait_until: float | None):
+        """Append the inbox's items to `items`; until `wait_until` (monotonic) wait for the first."""
+        try:
+            while True:
+                if wait_until is None or items:
+                    kind, key, payload = self.inbox.get_nowait()
+                else:
+                    kind, key, payload = self.inbox.get(timeout=max(0.0, wait_until - time.monotonic()))
+                if kind in DATA_KINDS:
+                    items.append(Item(kind, last_chunk(key), key=key, payloads=[payload]))
+                elif kind == "alive":
+                    self._on_alive(key, payload)
+                elif kind == "event":
+                    item = self._on_event(key, payload)
+                    if item is not None:
+                        items.append(item)
+                else:
+                    items.append(Item("hull", key, key=key, data=payload))
+        except queue.Empty:
+            return
+
+    def _raise_deferred(self):
+        if self._deferred is not None:
+            exc, self._deferred = self._deferred, None
+            raise exc
+
+    def decode_many(self, kind: str, key: str, payloads: list[bytes]) -> list[tuple[np.ndarray, np.ndarray]]:
+        """The usable ones of messages of one key, at once: (steps (N,), records (N, n)) per message size.
+
+        Takes exactly what `_decode` takes, in a few array operations per size; the others go
+        through `_decode` one by one, which drops them with the reason (or counts a probe).
+        """
+        sizes: dict[int, list[bytes]] = {}
+        for payload in payloads:
+            sizes.setdefault(len(payload), []).append(payload)
+        return [self._decode_one_size(kind, key, same) for same in sizes.values()]
+
+    def _decode_one_size(self, kind: str, key: str, payloads: list[bytes]) -> tuple[np.ndarray, np.ndarray]:
+        msg_type = DATA_KINDS[kind]
+        batch = decode_many(payloads, msg_type) if self.plan is not None else None
+        if batch is None:
+            for payload in payloads:
+                self._decode(kind, key, payload)
+            return np.zeros(0, dtype=np.int64), np.zeros((0, 0), dtype=RECORD_DTYPES[msg_type])
+        headers, records = batch
+        ok = ((headers["magic"] == MAGIC) & (headers["version"] == PROTOCOL_VERSION)
+              & (headers["type"] == msg_type) & (headers["count"] == records.shape[1])
+              & (headers["epoch_ns"] == self.plan.epoch_ns) & (headers["step"] != PROBE_STEP)
+              & plausible(msg_type, records))
+        for i in np.flatnonzero(~ok):
+            self._decode(kind, key, payloads[i])
+        return headers["step"][ok], records[ok]
 
     def drain(self) -> tuple[list[Item], RunAborted | None]:
         """Items already in the inbox, without waiting and without raising for lost peers or aborts.
@@ -517,6 +624,38 @@ class Node:
         for decl in reversed(self._decl):
             decl.undeclare()
         self._decl.clear()
+
+
+class Queued:
+    """A data input queued by Zenoh itself (a FIFO channel of `capacity` messages), for `Node.next_batch`.
+
+    No Python runs on Zenoh's receiving threads per message, as a callback does (it takes the GIL
+    each time). A full channel holds Zenoh's link back, and so its senders: only for lockstep,
+    whose windows keep the senders within `capacity` messages of the taker.
+    """
+
+    def __init__(self, node: Node, key: str, kind: str, capacity: int):
+        self._node = node
+        self._kind = kind
+        self._sub = node.session.declare_subscriber(key, zenoh.handlers.FifoChannel(capacity))
+        node._decl.append(self._sub)
+        node.rings.append(self)
+        node.queued.append(self)
+
+    def take(self) -> list[Item]:
+        """The messages waiting, undecoded: one item per key."""
+        runs: dict[str, list[bytes]] = {}
+        while (sample := self._sub.try_recv()) is not None:
+            runs.setdefault(str(sample.key_expr), []).append(sample.payload.to_bytes())
+        return [Item(self._kind, last_chunk(key), key=key, payloads=p) for key, p in runs.items()]
+
+    def pull(self):
+        """During the handshake: decode what came, so probes count; keep the data for the step loop."""
+        for item in self.take():
+            for payload in item.payloads:
+                decoded = self._node._decode(item.kind, item.key, payload)
+                if decoded is not None:
+                    self._node.held.append(decoded)
 
 
 class Latest:

@@ -5,6 +5,11 @@ operator's COMMAND and OBSTACLES are in, in step order, exactly as the
 in-process run records it (e_h = X_s(p) - X_h, Eq. 6). A run that ends early
 keeps every step written so far and is marked incomplete with the reason.
 
+The recorder is off the run's critical path and shares its cores: it takes its
+messages in batches (lockstep: every `_BATCH_PERIOD_S`), decodes those of one key
+at once and writes whole blocks of steps, so that its work per step is a few
+array operations rather than a few hundred Python calls.
+
 In realtime a step whose pieces are not all in `grace` steps after a later
 step's states are complete is written with what there is (TAU: the latest one
 before it, the one the plants held) or skipped if states are missing; both are
@@ -16,6 +21,7 @@ from __future__ import annotations
 
 import os
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -23,20 +29,48 @@ import zenoh
 
 from controller import SigmaNormalisation, swarm_task_state, task_error
 from usv_swarm.nodes import EXIT_RUN_FAILED
-from usv_swarm.nodes.common import (OFF_CRITICAL_PATH_NICENESS, OPERATOR_LEAD, PROGRESS_EVERY, Clock, InputTimeout,
-                                    Node, PeerLost, RunAborted, RunEnded, Stats, Terminated, float_view)
+from usv_swarm.nodes.common import (DATA_KINDS, OFF_CRITICAL_PATH_NICENESS, OPERATOR_LEAD, PROGRESS_EVERY, Clock,
+                                    InputTimeout, Item, Node, PeerLost, Queued, RunAborted, RunEnded, Stats,
+                                    Terminated, float_view)
 from usv_swarm.nodes.handshake import await_start
-from usv_swarm.nodes.controller import command_arrays, expected_inputs, obstacle_arrays
+from usv_swarm.nodes.controller import expected_inputs
 from usv_swarm.results import ResultsWriteError, ResultsWriter
+from usv_swarm.results_parquet import wants_parquet
 from usv_swarm.scenario import scenario_to_dict
-from usv_swarm.wire import Message, MsgType, TauFlag
+from usv_swarm.wire import MsgType, TauFlag
 
 #: Realtime: how long after the producers' ``finished`` their last messages may still come in.
 _LAST_CALL_S = 0.5
+#: Lockstep: how long messages gather between two batches [s]. A batch is decoded, assembled
+#: and written in a few array operations whatever its size, and the producers may run
+#: `RECORDER_WINDOW` steps (about 1.5 s of sim 1) ahead, so they never wait for it.
+_BATCH_PERIOD_S = 0.1
+#: Zenoh's receiving and accepting tasks run on its application threads: a message then wakes
+#: one thread, not two handing over to each other (the recorder's Zenoh threads: about a third
+#: less CPU for sim 1). Nothing in the recorder waits on Zenoh's latency.
+_ZENOH_RUNTIME = "(rx: (handover: app), acc: (handover: app), net: (handover: app))"
+#: Lockstep: messages each input queues, well above the furthest a sender may run ahead.
+_QUEUE_MESSAGES = 4 * (OPERATOR_LEAD + PROGRESS_EVERY)
+
+
+@dataclass
+class StepBlock:
+    """Consecutive written steps that share one obstacle set, as arrays with a leading step axis."""
+
+    #: Step numbers k (B,): in lockstep consecutive, in realtime without the skipped ones.
+    steps: np.ndarray
+    #: States of every USV, in the scenario's order (B, n, 6).
+    states: np.ndarray
+    #: TAU, COMMAND and OBSTACLES records (B, n), (B,), (B, m): a step's own or the one held before it.
+    tau: np.ndarray
+    command: np.ndarray
+    obstacles: np.ndarray
+    #: When each step's states were all in (time.monotonic), or None for a step written without them.
+    arrival: list
 
 
 class StepAssembler:
-    """Collects the pieces of each step and hands out complete steps in order."""
+    """Collects the pieces of each step and hands out complete steps in order, a block at a time."""
 
     #: Lockstep: how far past the next step to write a message may be: the operator's lead on
     #: the recorder's ``progress``, which lags the writes by up to one progress interval.
@@ -45,6 +79,7 @@ class StepAssembler:
     def __init__(self, usv_ids, plants: dict[str, list[int]], n_steps: int, strict: bool, grace: int,
                  clock: Clock | None = None):
         self.usv_ids = tuple(usv_ids)
+        self._usv_ids_wire = np.array(usv_ids, dtype=np.uint32)
         #: Realtime: the run's clock, which bounds the steps a message may be for.
         self.clock = clock
         row_of = {int(u): i for i, u in enumerate(usv_ids)}
@@ -54,80 +89,103 @@ class StepAssembler:
         self.strict = strict
         self.grace = grace
         self.next_step = 0
-        self.states: dict[int, dict[str, Message]] = {}
+        #: Records by step: STATE also by plant node.
+        self.states: dict[int, dict[str, np.ndarray]] = {}
         self.state_arrival: dict[int, float] = {}
-        self.tau: dict[int, Message] = {}
-        self.command: dict[int, Message] = {}
-        self.obstacles: dict[int, Message] = {}
+        self.tau: dict[int, np.ndarray] = {}
+        self.command: dict[int, np.ndarray] = {}
+        self.obstacles: dict[int, np.ndarray] = {}
         self.newest_complete = -1
-        self.held_tau: Message | None = None
+        self.held_tau: np.ndarray | None = None
         self.held = {"command": None, "obstacles": None}
         self.steps_with_held_tau = 0
         self.steps_skipped = 0
 
-    def add(self, kind: str, source: str, msg: Message) -> str | None:
-        """Store one message; return why it is refused, or None.
+    def add(self, kind: str, source: str, steps: np.ndarray, records: np.ndarray) -> list[tuple[int, str]]:
+        """Store messages of one key, steps (N,) and records (N, n); return (index, why) of those refused.
 
         A message for a step after `latest_step()` (the furthest any producer can be ahead) is
         refused, so the messages held stay bounded whatever their headers say.
         """
-        if msg.step < self.next_step:
-            return f"{kind} for step {msg.step}, already recorded"
         latest_step = self.latest_step()
-        if msg.step > latest_step:
-            return f"{kind} for step {msg.step}, beyond step {latest_step} (no producer can be there yet)"
-        if kind == "state":
-            if source not in self.ids or not np.array_equal(msg.records["usv"], self.ids[source]):
-                return "STATE from a node or with USVs not in the run's plan"
-            got = self.states.setdefault(msg.step, {})
-            got[source] = msg
+        refused: dict[int, str] = {}
+        for i in np.flatnonzero(steps < self.next_step):
+            refused[int(i)] = f"{kind} for step {steps[i]}, already recorded"
+        for i in np.flatnonzero(steps > latest_step):
+            refused.setdefault(int(i), f"{kind} for step {steps[i]}, beyond step {latest_step} "
+                                       "(no producer can be there yet)")
+        for unfit, why in self._checks(kind, source, records):
+            for i in np.flatnonzero(unfit):
+                refused.setdefault(int(i), why)
+        now = time.monotonic()
+        for i, k in enumerate(steps.tolist()):
+            if i in refused:
+                continue
+            if kind != "state":
+                getattr(self, kind)[k] = records[i]
+                continue
+            got = self.states.setdefault(k, {})
+            got[source] = records[i]
             if len(got) == len(self.ids):
-                self.state_arrival[msg.step] = time.monotonic()
-                self.newest_complete = max(self.newest_complete, msg.step)
+                self.state_arrival[k] = now
+                self.newest_complete = max(self.newest_complete, k)
+        return sorted(refused.items())
+
+    def _checks(self, kind: str, source: str, records: np.ndarray):
+        """(unfit, why) of messages of `kind` from `source`: bool (N,) of those to refuse, and why."""
+        none = np.zeros(len(records), dtype=bool)
+        if kind == "state":
+            expected = self.ids.get(source)
+            fits = (none if expected is None or records.shape[1] != len(expected)
+                    else (records["usv"] == expected).all(axis=1))
+            yield ~fits, "STATE from a node or with USVs not in the run's plan"
         elif kind == "tau":
-            if msg.records.size and msg.records["flags"][0] & TauFlag.SAFE_STOP:
-                return "a safe-stop TAU is not a control result"
-            if not np.array_equal(msg.records["usv"], np.asarray(self.usv_ids, dtype=np.uint32)):
-                return "TAU whose USVs are not the scenario's"
-            self.tau[msg.step] = msg
-        else:
-            getattr(self, kind)[msg.step] = msg
-        return None
+            yield ((records["flags"][:, 0] & TauFlag.SAFE_STOP) != 0 if records.shape[1] else none,
+                   "a safe-stop TAU is not a control result")
+            fits = (none if records.shape[1] != len(self._usv_ids_wire)
+                    else (records["usv"] == self._usv_ids_wire).all(axis=1))
+            yield ~fits, "TAU whose USVs are not the scenario's"
 
     def latest_step(self) -> int:
         """The last step a message may be for now (lockstep: by the window; realtime: by the clock)."""
         return self.clock.latest_acceptable_step() if self.clock else self.next_step + self.LOCKSTEP_AHEAD
 
-    def ready(self):
-        """Yield (k, states, tau msg, command msg, obstacles msg, state arrival time) of writable steps."""
+    def ready(self) -> list[StepBlock]:
+        """The steps writable now, in order: blocks of steps that share one obstacle set."""
+        written = []
         while self.next_step <= self.n_steps:
             k = self.next_step
             have_states = len(self.states.get(k, {})) == len(self.ids)
             complete = have_states and k in self.tau and k in self.command and k in self.obstacles
             expired = not self.strict and self.newest_complete >= k + self.grace
             if not complete and not expired:
-                return
+                break
             for kind in ("command", "obstacles"):
-                if k in getattr(self, kind):
-                    self.held[kind] = getattr(self, kind)[k]
-                getattr(self, kind).pop(k, None)
+                records = getattr(self, kind).pop(k, None)
+                if records is not None:
+                    self.held[kind] = records
             tau = self.tau.pop(k, None)
             states = self.states.pop(k, None)
             arrival = self.state_arrival.pop(k, None)
             self.next_step += 1
             if tau is not None:
                 self.held_tau = tau
-            if not have_states or self.held_tau is None or None in self.held.values():
+            if not have_states or self.held_tau is None or any(r is None for r in self.held.values()):
                 self.steps_skipped += 1
                 continue
             self.steps_with_held_tau += tau is None
-            yield k, states, self.held_tau, self.held["command"], self.held["obstacles"], arrival
+            written.append((k, states, self.held_tau, self.held["command"], self.held["obstacles"], arrival))
+        obstacle_sets = [w[4]["obstacle"].tobytes() for w in written]
+        starts = [i for i in range(len(written)) if i == 0 or obstacle_sets[i] != obstacle_sets[i - 1]]
+        return [self._block(written[a:b]) for a, b in zip(starts, starts[1:] + [len(written)])]
 
-    def assemble_states(self, states: dict[str, Message]) -> np.ndarray:
-        out = np.empty((len(self.usv_ids), 6))
-        for plant, msg in states.items():
-            out[self.rows[plant]] = float_view(MsgType.STATE, msg.records)
-        return out
+    def _block(self, steps: list[tuple]) -> StepBlock:
+        states = np.empty((len(steps), len(self.usv_ids), 6))
+        for plant, rows in self.rows.items():
+            states[:, rows] = float_view(MsgType.STATE, _stack([s[1][plant] for s in steps]))
+        return StepBlock(steps=np.array([s[0] for s in steps]), states=states,
+                         tau=_stack([s[2] for s in steps]), command=_stack([s[3] for s in steps])[:, 0],
+                         obstacles=_stack([s[4] for s in steps]), arrival=[s[5] for s in steps])
 
     def missing(self) -> list[str]:
         k = self.next_step
@@ -137,6 +195,11 @@ class StepAssembler:
                 (("TAU", "controller", self.tau), ("COMMAND", "operator", self.command),
                  ("OBSTACLES", "operator", self.obstacles)) if k not in have]
         return out
+
+
+def _stack(rows: list[np.ndarray]) -> np.ndarray:
+    """Records (n,) of one dtype as one (B, n) array, by their bytes (np.stack goes field by field)."""
+    return np.frombuffer(b"".join([r.tobytes() for r in rows]), dtype=rows[0].dtype).reshape(len(rows), len(rows[0]))
 
 
 class JitterMeter:
@@ -154,31 +217,56 @@ class JitterMeter:
         self._last = (k, arrival)
 
 
-def _record(writer: ResultsWriter, usv_ids, dt: float, k: int, states: np.ndarray, tau_msg: Message,
-            command: Message, obstacles: Message, spread: SigmaNormalisation):
-    t = k * dt
-    X_h, _ = command_arrays(command)
-    obs_pos, _, obs_safe, obs_avoid = obstacle_arrays(obstacles)
-    tau_rec = tau_msg.records
-    tau = np.column_stack([tau_rec["tau_u"], tau_rec["tau_r"]])
-    e_h = task_error(swarm_task_state(states[:, :2], normalisation=spread), X_h)
-    flags = tau_rec["flags"]
-    writer.record(t, usv_ids, states, tau, tau_rec["psi_err"], obstacles.records["obstacle"], obs_pos,
-                  obs_safe, obs_avoid, e_h, X_h[:2], (flags & TauFlag.SATURATED_U) != 0,
-                  (flags & TauFlag.SATURATED_R) != 0,
-                  safety=((flags & TauFlag.SAFETY_ACTIVE) != 0, (flags & TauFlag.SAFETY_UNAVOIDABLE_USV) != 0,
-                          (flags & TauFlag.SAFETY_UNAVOIDABLE_OBSTACLE) != 0))
+def _record(writer: ResultsWriter, usv_ids, dt: float, block: StepBlock, spread: SigmaNormalisation):
+    """Hand `block` to the writer as the in-process run records the same steps."""
+    command, obstacles, tau = block.command, block.obstacles, block.tau
+    X_h = np.column_stack([command["x"], command["y"], command["sigma"]])
+    # Per step, as the controller computes e_h: its sums' order is part of the bits recorded.
+    e_h = np.array([task_error(swarm_task_state(s[:, :2], normalisation=spread), x) for s, x in zip(block.states, X_h)])
+    flags = tau["flags"]
+    writer.record_steps(block.steps * dt, usv_ids, block.states, np.stack([tau["tau_u"], tau["tau_r"]], axis=-1),
+                        tau["psi_err"], obstacles["obstacle"][0], np.stack([obstacles["x"], obstacles["y"]], axis=-1),
+                        obstacles["radius_safe_m"], obstacles["radius_avoid_m"], e_h, X_h[:, :2],
+                        (flags & TauFlag.SATURATED_U) != 0, (flags & TauFlag.SATURATED_R) != 0,
+                        safety=((flags & TauFlag.SAFETY_ACTIVE) != 0, (flags & TauFlag.SAFETY_UNAVOIDABLE_USV) != 0,
+                                (flags & TauFlag.SAFETY_UNAVOIDABLE_OBSTACLE) != 0))
+
+
+def _store(node: Node, assembler: StepAssembler, items: list[Item], write) -> list[Item]:
+    """Decode the data among `items` and give it to the assembler; return the other items.
+
+    Messages of one key are decoded together. Realtime writes a step without its late pieces,
+    so it stores them in their order of arrival and calls `write` after each.
+    """
+    for item in items:
+        if item.kind not in DATA_KINDS:
+            continue
+        if item.payloads is None:  # decoded already: the handshake's backlog, a final drain
+            chunks = [(np.array([item.msg.step]), item.msg.records[None])]
+        else:
+            chunks = node.decode_many(item.kind, item.key, item.payloads)
+        for steps, records in chunks:
+            for _, why in assembler.add(item.kind, item.source, steps, records):
+                node.drop(item.key, why)
+            if not assembler.strict:
+                write()
+    return [item for item in items if item.kind not in DATA_KINDS]
 
 
 def main(conf: zenoh.Config, node_args: dict, out_dir: str | Path, *, stale_periods: int = 5,
-         progress_lines: bool = False) -> int:
+         progress_lines: bool = False, parquet: str = "auto") -> int:
     scenario = node_args["scenario"]
     os.nice(OFF_CRITICAL_PATH_NICENESS)
+    # Read when the session starts Zenoh's runtime; a user's own setting stays.
+    os.environ.setdefault("ZENOH_RUNTIME", _ZENOH_RUNTIME)
     with zenoh.open(conf) as session:
         node = Node(session, role="recorder", **node_args)
         for key, kind in ((node.keys.state_all, "state"), (node.keys.tau, "tau"),
                           (node.keys.command, "command"), (node.keys.obstacles, "obstacles")):
-            node.subscribe(key, kind)
+            if node.mode == "lockstep":
+                Queued(node, key, kind, _QUEUE_MESSAGES)
+            else:  # realtime writes a step without its late pieces: it needs their order of arrival
+                node.subscribe(key, kind)
         node.declare_alive()
         try:
             plan = await_start(node, lambda plan: expected_inputs(plan) | {("tau", "tau")})
@@ -190,7 +278,8 @@ def main(conf: zenoh.Config, node_args: dict, out_dir: str | Path, *, stale_peri
         assembler = StepAssembler(scenario.usv_ids, plan.plants, plan.n_steps, strict=strict, grace=stale_periods,
                                   clock=None if strict else Clock(plan.t0_wall_ns, plan.step_s))
         try:
-            with ResultsWriter(out_dir, scenario_to_dict(scenario), scenario.controller.usv_safe_radius_m) as writer:
+            with ResultsWriter(out_dir, scenario_to_dict(scenario), scenario.controller.usv_safe_radius_m,
+                               parquet=wants_parquet(parquet, len(scenario.usv_ids) * (plan.n_steps + 1))) as writer:
                 try:
                     extra = _run(node, assembler, writer, progress_lines)
                 except RunEnded as exc:
@@ -199,9 +288,7 @@ def main(conf: zenoh.Config, node_args: dict, out_dir: str | Path, *, stale_peri
                         # separately from the event that ended the run: gather them before closing.
                         time.sleep(_END_GATHER_S)
                     items, aborted = node.drain()
-                    for item in items:
-                        if item.msg is not None:
-                            assembler.add(item.kind, item.source, item.msg)
+                    _store(node, assembler, items, lambda: None)
                     reason = exc.reason
                     if isinstance(exc, PeerLost):
                         reason = _all_lost_members(node, plan, exc, aborted)
@@ -209,11 +296,11 @@ def main(conf: zenoh.Config, node_args: dict, out_dir: str | Path, *, stale_peri
                         # The recorder is downstream of everyone: when a producer falls silent, the
                         # node waiting on it times out at about the same moment and names it.
                         reason = aborted.reason
-                    _write_ready(node, assembler, writer, JitterMeter(plan.step_s), progress_lines)
+                    _write_ready(node, assembler, writer, None, progress_lines)
                     node.log.error("%s; results so far kept in %s (incomplete)", reason, out_dir)
                     if not isinstance(exc, Terminated):
                         node.event("abort", reason=reason)
-                    writer.abort(f"{reason} (recorded {writer.metrics.steps} of {plan.n_steps + 1} steps)")
+                    writer.abort(f"{reason} (recorded {writer.recorded_steps} of {plan.n_steps + 1} steps)")
                     node.close()
                     raise
                 metrics = writer.finish(**extra)
@@ -251,38 +338,44 @@ def _run(node: Node, assembler: StepAssembler, writer: ResultsWriter, progress_l
     plan = node.plan
     others = [n for n in plan.members if n != node.name]
     producers = plan.names("plant") + [plan.controller]
-    jitter = JitterMeter(plan.step_s)
+    # Only realtime reports it; lockstep's step spacing is the run's speed, not a clock's.
+    jitter = None if assembler.strict else JitterMeter(plan.step_s)
+
+    def write():
+        _write_ready(node, assembler, writer, jitter, progress_lines)
+
     # Downstream of every producer: the node waiting on a silent one times out first and names it.
     silence_limit = node.input_timeout_s + _END_GATHER_S
     last_call = None
-    started = None
+    started = cpu_started = None
     while assembler.next_step <= plan.n_steps:
         wait = silence_limit if last_call is None else max(0.0, last_call - time.monotonic())
-        item = node.next(wait)
-        if item is None and last_call is not None:
+        items = node.next_batch(wait)
+        if not items and last_call is not None:
             assembler.newest_complete = plan.n_steps + assembler.grace
-        elif item is None:
+        elif not items:
             raise InputTimeout(f"step {assembler.next_step}: nothing received for {silence_limit:g} s; "
                                f"waiting for {', '.join(assembler.missing())}")
-        elif item.msg is not None:
-            refused = assembler.add(item.kind, item.source, item.msg)
-            if refused:
-                node.drop(item.key, refused)
-        elif (item.kind == "event" and not assembler.strict and item.data["event"] == "finished"
-              and last_call is None and all(n in node.finished for n in producers)):
-            # Realtime: the plants and the controller are done. Their last messages may still be
-            # behind this event in the inbox (other subscribers), so give them a moment.
-            last_call = time.monotonic() + _LAST_CALL_S
-        _write_ready(node, assembler, writer, jitter, progress_lines)
+        for item in _store(node, assembler, items, write):
+            if (item.kind == "event" and not assembler.strict and item.data["event"] == "finished"
+                    and last_call is None and all(n in node.finished for n in producers)):
+                # Realtime: the plants and the controller are done. Their last messages may still be
+                # behind this event in the inbox (other subscribers), so give them a moment.
+                last_call = time.monotonic() + _LAST_CALL_S
+        write()
         if started is None and assembler.next_step > 0:
             # From the first step written: a realtime run starts at its clock's t0, not at 'go'.
-            started = time.perf_counter()
+            started, cpu_started = time.perf_counter(), time.process_time()
+        if assembler.strict and assembler.next_step <= plan.n_steps:
+            time.sleep(_BATCH_PERIOD_S)
     loop_wall = time.perf_counter() - started
+    loop_cpu = time.process_time() - cpu_started
     node.event("progress", step=assembler.next_step)
     node.wait_for_finish_of(others, node.input_timeout_s)
     nodes = {f"{plan.members[n]}/{n}": node.finished[n].get("stats", {})
              for n in others if n in node.finished}
-    nodes[f"recorder/{node.name}"] = node.own_stats()
+    # Every thread of the process (Zenoh's receivers too) from the first step written to the last.
+    nodes[f"recorder/{node.name}"] = {**node.own_stats(), "loop_cpu_s": round(loop_cpu, 2)}
     extra = {"mode": plan.mode, "plant_nodes": len(plan.plants), "loop_wall_time_s": loop_wall,
              "nodes": nodes, "dropped_messages": sum(s.get("dropped", 0) for s in nodes.values()),
              "peak_rss_mb_total": round(sum(s.get("peak_rss_mb", 0.0) for s in nodes.values()), 1)}
@@ -319,18 +412,17 @@ def degradation(metrics: dict) -> dict:
     return {k: metrics[k] for k in DEGRADATIONS if metrics.get(k)}
 
 
-def _write_ready(node: Node, assembler: StepAssembler, writer: ResultsWriter, jitter: JitterMeter,
+def _write_ready(node: Node, assembler: StepAssembler, writer: ResultsWriter, jitter: JitterMeter | None,
                  progress_lines: bool):
-    dt = node.plan.step_s
-    for k, states, tau, command, obstacles, arrival in assembler.ready():
-        _record(writer, assembler.usv_ids, dt, k, assembler.assemble_states(states), tau, command, obstacles,
-                node.scenario.controller.sigma_normalisation)
-        if arrival is not None:
-            jitter.add(k, arrival)
-        written = k + 1
-        if written % PROGRESS_EVERY == 0:
-            node.event("progress", step=written)
+    for block in assembler.ready():
+        _record(writer, assembler.usv_ids, node.plan.step_s, block, node.scenario.controller.sigma_normalisation)
+        for k, arrival in zip(block.steps.tolist(), block.arrival) if jitter is not None else ():
+            if arrival is not None:
+                jitter.add(k, arrival)
+        written = block.steps + 1
+        for step in written[written % PROGRESS_EVERY == 0].tolist():
+            node.event("progress", step=step)
             if progress_lines:
-                print(f"progress {written}", flush=True)
+                print(f"progress {step}", flush=True)
     if progress_lines and assembler.next_step > assembler.n_steps:
         print(f"progress {assembler.next_step}", flush=True)
