@@ -3,12 +3,14 @@
 A block holds consecutive steps of one swarm and one obstacle set as arrays with a leading
 step axis, and gives them as the columns of the three CSV files and as CSV text. The text is
 the one a row-by-row ``repr`` of each value gives, so files compare bit for bit whatever the
-block boundaries were.
+block boundaries were (tests/test_results_blocks.py).
 """
 
 from __future__ import annotations
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
 
 TRAJECTORY_COLUMNS = ("t", "usv", "x", "y", "psi", "u", "v", "r", "tau_u", "tau_r", "psi_err")
 OBSTACLE_COLUMNS = ("t", "obstacle", "x", "y", "radius_safe_m", "radius_avoid_m")
@@ -19,20 +21,39 @@ _ID_COLUMNS = ("usv", "obstacle")
 #: Rows of trajectory.csv and obstacles.csv in a block: about 200 kB of text, so an abort
 #: or a failed write loses no more than that (docs/reliability.md).
 BLOCK_ROWS = 1024
+#: Arrow writes a float as repr does (the shortest text that reads back to the same double)
+#: when it is no integer and its magnitude is in this range [1e-4, 1e10); elsewhere it
+#: chooses another notation (1e-05 as 0.00001, 100.0 as 100, 1e10 as 1e+10) and repr writes it.
+_ARROW_AS_REPR = (1e-4, 1e10)
 
 
 def csv_text(columns: dict[str, np.ndarray]) -> str:
-    """The CSV rows of equal-length `columns`, in their order; ids as integers, floats by repr.
+    """The CSV rows of equal-length `columns`, in their order; ids as integers, floats as repr writes them.
 
-    repr gives the shortest text that reads back to the same double; one %-format over the
-    whole block does in C what a format call per value did in Python.
+    Arrow formats and joins a whole block in C, three times faster than a repr per value: the
+    CSV text is most of what the recorder does (docs/performance.md).
     """
-    lists = [values.tolist() for values in columns.values()]
-    rows = len(lists[0])
+    rows = len(next(iter(columns.values())))
     if not rows:
         return ""
-    row = ",".join("%d" if name in _ID_COLUMNS else "%r" for name in columns) + "\n"
-    return (row * rows) % tuple([v for values in zip(*lists) for v in values])
+    # One cast for all float columns: a call into Arrow costs as much as a few hundred values.
+    floats = [name for name in columns if name not in _ID_COLUMNS]
+    float_texts = _float_texts(np.concatenate([columns[name] for name in floats]))
+    texts = {name: float_texts.slice(i * rows, rows) for i, name in enumerate(floats)}
+    texts.update((name, pc.cast(pa.array(np.ascontiguousarray(columns[name])), pa.string()))
+                 for name in columns if name in _ID_COLUMNS)
+    return "\n".join(pc.binary_join_element_wise(*(texts[name] for name in columns), ",").to_pylist()) + "\n"
+
+
+def _float_texts(values: np.ndarray) -> pa.StringArray:
+    texts = pc.cast(pa.array(values), pa.string())
+    magnitude = np.abs(values)
+    low, high = _ARROW_AS_REPR
+    # NaN fails every comparison and lands here too.
+    by_repr = ~((magnitude >= low) & (magnitude < high)) | (values == np.trunc(values))
+    if by_repr.any():
+        texts = pc.replace_with_mask(texts, pa.array(by_repr), pa.array([repr(v) for v in values[by_repr].tolist()]))
+    return texts
 
 
 class StepBlock:

@@ -10,7 +10,6 @@ cannot be read); the CSV files are the record.
 `--parquet auto` (the default) writes them for large runs only, from
 `AUTO_MIN_TRAJECTORY_ROWS` rows of trajectory.csv on: there `usv-swarm plot` would spend
 tens of seconds and gigabytes parsing CSV, while a small run's CSV files read in a second.
-pyarrow is imported only to write or read them, so commands that do neither start faster.
 """
 
 from __future__ import annotations
@@ -18,6 +17,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
 
 PARQUET_CHOICES = ("auto", "on", "off")
 #: USVs x steps from which `--parquet auto` writes the Parquet files: about 200 MB of
@@ -46,12 +47,8 @@ class ParquetTables:
     """
 
     def __init__(self, out_dir: Path, tables: dict[str, tuple[str, ...]]):
-        import pyarrow as pa
-        import pyarrow.parquet as pq
-
-        self._pa = pa
         self.paths = {name: out_dir / parquet_name(name) for name in tables}
-        self._writers = {}
+        self._writers: dict[str, pq.ParquetWriter] = {}
         self._pending: dict[str, list[dict[str, np.ndarray]]] = {name: [] for name in tables}
         self._pending_rows = dict.fromkeys(tables, 0)
         try:
@@ -95,7 +92,6 @@ class ParquetTables:
         if not blocks:
             return
         writer = self._writers[name]
-        pa = self._pa
         table = pa.Table.from_arrays([pa.array(np.concatenate([b[c] for b in blocks]), type=field.type)
                                       for c, field in zip(writer.schema.names, writer.schema)],
                                      schema=writer.schema)
@@ -106,7 +102,5 @@ class ParquetTables:
 
 def read_table(path: Path) -> dict[str, np.ndarray]:
     """A Parquet file's columns as numpy arrays."""
-    import pyarrow.parquet as pq
-
     table = pq.read_table(path)
     return {name: table.column(name).to_numpy() for name in table.column_names}
