@@ -38,7 +38,8 @@ print(json.dumps(m))
 """
 
 
-def _run(tree: Path, scenario: Path, out: Path) -> dict:
+def _run(tree: Path, scenario: Path, folder: Path) -> dict:
+    out = Path(tempfile.mkdtemp(prefix="run-", dir=folder))  # a fresh results folder each time
     env = {**os.environ, "PYTHONPATH": str(tree)}
     done = subprocess.run([sys.executable, "-c", _RUN, str(scenario), str(out)], capture_output=True, text=True,
                           cwd=tree, env=env, timeout=1800)
@@ -73,12 +74,11 @@ def measure(trees: list[Path], repeat: int, folder: Path) -> dict[Path, list[dic
     startup = {}
     for tree in trees:
         short = _two_steps(tree, folder)
-        startup[tree] = statistics.median(_recorder(_run(tree, short, folder / "startup"))["cpu_s"]
-                                          for _ in range(repeat))
+        startup[tree] = statistics.median(_recorder(_run(tree, short, folder))["cpu_s"] for _ in range(repeat))
     rows: dict[Path, list[dict]] = {tree: [] for tree in trees}
     for i in range(repeat):
         for tree in trees:
-            m = _run(tree, tree / SIM1, folder / f"run{i}")
+            m = _run(tree, tree / SIM1, folder)
             rec = _recorder(m)
             loop_cpu = rec["loop_cpu_s"] if "loop_cpu_s" in rec else rec["cpu_s"] - startup[tree]
             rows[tree].append({"cpu_s": rec["cpu_s"], "startup_cpu_s": startup[tree], "loop_cpu_s": loop_cpu,

@@ -210,3 +210,14 @@ def test_csv_text_writes_every_float_as_repr_does():
     text = results_block.csv_text({"usv": ids, "x": values, "y": values[::-1].copy()})
     want = "".join(f"{i},{x!r},{y!r}\n" for i, x, y in zip(ids.tolist(), values.tolist(), values[::-1].tolist()))
     assert text == want
+
+
+def test_finish_records_its_entries_when_the_last_block_was_just_written(tmp_path):
+    rng = np.random.default_rng(2)
+    with ResultsWriter(tmp_path, {"run": {"name": "x"}}, 4.0) as writer:
+        capacity = results_block.BLOCK_ROWS // (3 + 1)
+        feed(writer, random_steps(rng, 3, 1, capacity), [1, 2, 3], [1], np.random.default_rng(0))
+        assert writer.recorded_steps == capacity
+        doc = writer.finish(mode="lockstep", nodes={"recorder/recorder": {"cpu_s": 1.0}})
+    assert doc["mode"] == "lockstep" and doc["nodes"] and doc["steps"] == capacity
+    assert '"mode": "lockstep"' in (tmp_path / "metrics.json").read_text()

@@ -280,22 +280,22 @@ class ResultsWriter(_BlockRecorder):
             super()._recorded()
 
     def _write_block(self):
-        """Write the block's rows and flush them: the files' sizes and the metrics now describe each other."""
+        """Write the block's rows and flush them: the files' sizes and the metrics (with the entries
+        `finish` added) now describe each other."""
         block = self._block
-        if block is None or not block.size:
-            return
-        tables = block.tables()
-        try:
-            for name, columns in tables.items():
-                self._files[name].write(csv_text(columns))
-            for f in self._files.values():
-                f.flush()
-            if self._parquet is not None:
+        if block is not None and block.size:
+            tables = block.tables()
+            try:
                 for name, columns in tables.items():
-                    self._parquet.add(name, columns)
-        except OSError as exc:
-            self._write_failed(exc)
-        super()._write_block()
+                    self._files[name].write(csv_text(columns))
+                for f in self._files.values():
+                    f.flush()
+                if self._parquet is not None:
+                    for name, columns in tables.items():
+                        self._parquet.add(name, columns)
+            except OSError as exc:
+                self._write_failed(exc)
+            super()._write_block()
         self._committed = self._snapshot()
 
     def _snapshot(self) -> dict:
