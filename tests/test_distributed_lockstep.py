@@ -51,15 +51,25 @@ def short_run(tmp_path_factory):
 @pytest.mark.slow
 @pytest.mark.parametrize("plant_nodes", [1, 2])
 def test_lockstep_equals_inprocess_bit_for_bit(short_run, plant_nodes):
+    from test_results_parquet import assert_parquet_equals_csv
+
     scenario, folder = short_run
     out = folder / f"lockstep-{plant_nodes}"
-    metrics = run_distributed(scenario, out, "lockstep", argparse.Namespace(plant_nodes=plant_nodes, quiet=True))
+    # One of the two runs writes Parquet too: the recorder's, from the same blocks as its CSV.
+    parquet = "on" if plant_nodes == 2 else "off"
+    metrics = run_distributed(scenario, out, "lockstep",
+                              argparse.Namespace(plant_nodes=plant_nodes, quiet=True, parquet=parquet))
     assert metrics["complete"] and metrics["steps"] == scenario.run.n_steps + 1
     assert metrics["mode"] == "lockstep" and metrics["plant_nodes"] == plant_nodes
     assert metrics["dropped_messages"] == 0
     assert_same_results(folder / "inprocess", out)
+    assert bool(list(out.glob("*.parquet"))) == (parquet == "on")
+    if parquet == "on":
+        assert_parquet_equals_csv(out)
     trip = metrics["nodes"]["plant/plant-1"]["round_trip"]
     assert trip["n"] == scenario.run.n_steps + 1 and trip["mean_us"] > 0
+    recorder = metrics["nodes"]["recorder/recorder"]
+    assert 0 <= recorder["loop_cpu_s"] <= recorder["cpu_s"]
 
 
 @pytest.mark.slow

@@ -204,7 +204,7 @@ def test_csv_text_writes_every_float_as_repr_does():
     near = [np.nextafter(e, to) for e in edges for to in (-np.inf, np.inf)]
     values = np.concatenate([
         np.sign(rng.normal(size=200_000)) * 10.0 ** rng.uniform(-8, 20, size=200_000),
-        np.round(rng.normal(size=1000) * 1e6), edges, near, [-0.0, np.nan, np.inf, -np.inf, 5e-324, 1.7976931348623157e308],
+        np.round(np.sign(rng.normal(size=5000)) * 10.0 ** rng.uniform(0, 17, size=5000)), edges, near, [-0.0, np.nan, np.inf, -np.inf, 5e-324, 1.7976931348623157e308],
     ])
     ids = np.arange(len(values)) - 7
     text = results_block.csv_text({"usv": ids, "x": values, "y": values[::-1].copy()})

@@ -55,15 +55,18 @@ def assert_consistent_incomplete(out: Path, reason_part: str):
     return metrics
 
 
-def test_inprocess_run_on_a_full_disk_exits_3_with_a_consistent_incomplete_result(tmp_path, small_disk):
+@pytest.mark.parametrize("parquet", ["off", "on"])
+def test_inprocess_run_on_a_full_disk_exits_3_with_a_consistent_incomplete_result(tmp_path, small_disk, parquet):
     scenario = write_scenario(tmp_path, 20.0, n_usv=4)
     out = small_disk / "out"
-    proc = run_cli("run", str(scenario), "--mode", "inprocess", "--out", str(out), "--no-plots", "--quiet")
+    proc = run_cli("run", str(scenario), "--mode", "inprocess", "--out", str(out), "--no-plots", "--quiet",
+                   "--parquet", parquet)
     assert proc.returncode == 3, proc.stderr
     assert "Traceback" not in proc.stderr
     assert f"usv-swarm: {out}: writing the results failed at t = " in proc.stderr
     assert "No space left on device" in proc.stderr
     assert_consistent_incomplete(out, "No space left on device")
+    assert not list(out.glob("*.parquet"))
 
 
 @pytest.mark.slow
@@ -94,7 +97,7 @@ def record_steps(writer: ResultsWriter, n: int, start: int = 0):
 
 
 def test_a_writer_that_died_is_closed_by_cutting_back_to_its_last_flush(tmp_path):
-    writer = ResultsWriter(tmp_path, {"run": {"name": "x"}}, 10.0)
+    writer = ResultsWriter(tmp_path, {"run": {"name": "x"}}, 10.0, parquet=True)
     record_steps(writer, 5)
     writer.flush()
     record_steps(writer, 3, start=5)
@@ -102,9 +105,11 @@ def test_a_writer_that_died_is_closed_by_cutting_back_to_its_last_flush(tmp_path
         f.flush()
         f.write("12.5,1,3.")
         f.flush()
+    assert (tmp_path / "trajectory.parquet").is_file()  # open, without its footer
     doc = close_abandoned(tmp_path, "recorder killed")
     assert doc["incomplete_reason"] == "recorder killed" and doc["steps"] == 5
     assert_consistent_incomplete(tmp_path, "recorder killed")
+    assert not list(tmp_path.glob("*.parquet"))
 
 
 def test_metrics_json_is_strict_json_with_non_finite_figures_as_null_and_listed(tmp_path):

@@ -21,10 +21,11 @@ _ID_COLUMNS = ("usv", "obstacle")
 #: Rows of trajectory.csv and obstacles.csv in a block: about 200 kB of text, so an abort
 #: or a failed write loses no more than that (docs/reliability.md).
 BLOCK_ROWS = 1024
-#: Arrow writes a float as repr does (the shortest text that reads back to the same double)
-#: when it is no integer and its magnitude is in this range [1e-4, 1e10); elsewhere it
-#: chooses another notation (1e-05 as 0.00001, 100.0 as 100, 1e10 as 1e+10) and repr writes it.
-_ARROW_AS_REPR = (1e-4, 1e10)
+#: Arrow writes a float of magnitude below 1e10 as repr does (the shortest digits that read
+#: back to the same double, positional), but for integers without ".0" (100.0 as 100); from
+#: 1e10 on and below 1e-4 it chooses another notation (1e+10 for 1e10, 0.00001 for 1e-05).
+_ARROW_BELOW = 1e10
+_REPR_BELOW = 1e-4
 
 
 def csv_text(columns: dict[str, np.ndarray]) -> str:
@@ -48,9 +49,11 @@ def csv_text(columns: dict[str, np.ndarray]) -> str:
 def _float_texts(values: np.ndarray) -> pa.StringArray:
     texts = pc.cast(pa.array(values), pa.string())
     magnitude = np.abs(values)
-    low, high = _ARROW_AS_REPR
+    integer = (values == np.trunc(values)) & (magnitude < _ARROW_BELOW)
+    if integer.any():
+        texts = pc.if_else(pa.array(integer), pc.binary_join_element_wise(texts, ".0", ""), texts)
     # NaN fails every comparison and lands here too.
-    by_repr = ~((magnitude >= low) & (magnitude < high)) | (values == np.trunc(values))
+    by_repr = ~(magnitude < _ARROW_BELOW) | ((magnitude < _REPR_BELOW) & ~integer)
     if by_repr.any():
         texts = pc.replace_with_mask(texts, pa.array(by_repr), pa.array([repr(v) for v in values[by_repr].tolist()]))
     return texts
