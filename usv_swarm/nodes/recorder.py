@@ -19,6 +19,7 @@ own timing.
 
 from __future__ import annotations
 
+import json
 import os
 import time
 from dataclasses import dataclass
@@ -49,8 +50,15 @@ _BATCH_PERIOD_S = 0.1
 #: one thread, not two handing over to each other (the recorder's Zenoh threads: about a third
 #: less CPU for sim 1). Nothing in the recorder waits on Zenoh's latency.
 _ZENOH_RUNTIME = "(rx: (handover: app), acc: (handover: app), net: (handover: app))"
-#: Lockstep: messages each input queues, well above the furthest a sender may run ahead.
-_QUEUE_MESSAGES = 4 * (OPERATOR_LEAD + PROGRESS_EVERY)
+#: Each queued message holds the buffer its frame came in, of the link's batch size, until it is
+#: taken; links negotiate the smaller of their two sizes, so the recorder's bounds what a pause
+#: of its main thread pins (64 kB by default: 60 MB more peak memory on a loaded host for sim 1).
+#: Larger messages (STATE of more than 130 USVs) travel in fragments.
+_LINK_BATCH_BYTES = 8192
+#: Lockstep: messages each input queues. The windows let at most `StepAssembler.LOCKSTEP_AHEAD`
+#: steps be in flight, one message per step and sender (STATE: per plant node); a full queue
+#: would hold Zenoh back, not lose a message.
+_QUEUE_MESSAGES = 1 << 16
 
 
 @dataclass
@@ -259,6 +267,8 @@ def main(conf: zenoh.Config, node_args: dict, out_dir: str | Path, *, stale_peri
     os.nice(OFF_CRITICAL_PATH_NICENESS)
     # Read when the session starts Zenoh's runtime; a user's own setting stays.
     os.environ.setdefault("ZENOH_RUNTIME", _ZENOH_RUNTIME)
+    if json.loads(conf.get_json("transport/link/tx/batch_size")) > _LINK_BATCH_BYTES:
+        conf.insert_json5("transport/link/tx/batch_size", str(_LINK_BATCH_BYTES))
     with zenoh.open(conf) as session:
         node = Node(session, role="recorder", **node_args)
         for key, kind in ((node.keys.state_all, "state"), (node.keys.tau, "tau"),
