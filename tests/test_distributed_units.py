@@ -1,12 +1,13 @@
 """The distributed run's pieces that need no process: statistics, splitting, step assembly, config."""
 
 import json
+import logging
 
 import numpy as np
 import pytest
 
 from usv_swarm.distributed import split_usvs
-from usv_swarm.nodes.common import Stats, implausible_records, parse_alive_key
+from usv_swarm.nodes.common import Node, RunPlan, Stats, implausible_records, parse_alive_key
 from usv_swarm.nodes.recorder import StepAssembler
 from usv_swarm.wire import (COMMAND_DTYPE, OBSTACLE_DTYPE, STATE_DTYPE, TAU_DTYPE, Keys, MsgType, TauFlag,
                             decode, encode)
@@ -158,3 +159,45 @@ def test_config_defaults_are_peer_without_multicast(tmp_path):
     assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/192.0.2.1:7447"]
     with pytest.raises(ValueError, match="zenoh mode"):
         make_config(mode="bridge")
+
+
+def _offline_node(epoch_ns: int) -> Node:
+    """A Node's decoding without a session: what `decode_many` and `_decode` need."""
+    node = object.__new__(Node)
+    node.plan = RunPlan(epoch_ns=epoch_ns, mode="lockstep", n_steps=10, step_s=0.1, controller="c",
+                        members={}, plants={})
+    node.drops, node.heard, node.log = {}, set(), logging.getLogger("test")
+    return node
+
+
+@pytest.mark.parametrize("kind, msg_type, dtype, count", [
+    ("state", MsgType.STATE, STATE_DTYPE, 3), ("tau", MsgType.TAU, TAU_DTYPE, 3),
+    ("command", MsgType.COMMAND, COMMAND_DTYPE, 1), ("obstacles", MsgType.OBSTACLES, OBSTACLE_DTYPE, 2)])
+def test_decode_many_takes_exactly_what_decode_takes(kind, msg_type, dtype, count):
+    rng = np.random.default_rng(count)
+    payloads = []
+    for k in range(400):
+        rec = np.zeros(count, dtype=dtype)
+        for name in dtype.names:
+            if dtype[name].kind == "f":
+                rec[name] = rng.normal(size=count) * 10
+        if msg_type is MsgType.OBSTACLES:
+            rec["radius_safe_m"] = rng.uniform(-0.5, 5, count)
+            rec["radius_avoid_m"] = rec["radius_safe_m"] + rng.uniform(-0.5, 5, count)
+        if msg_type is MsgType.COMMAND:
+            rec["sigma"] = rng.uniform(-0.5, 5)
+        if k % 17 == 0:
+            rec[[n for n in dtype.names if dtype[n].kind == "f"][0]] = np.nan
+        step = -1 if k % 31 == 0 else k
+        payload = bytearray(encode(msg_type, rec, epoch_ns=5 if k % 23 else 6, step=step, t_s=0.0, wall_ns=0))
+        if k % 13 == 0:  # a flipped byte in the header: magic, version, type or count
+            payload[rng.integers(0, 8)] ^= 0xFF
+        payloads.append(bytes(payload if k % 29 else payload[:-3]))
+    one_by_one = _offline_node(5)
+    want = [(item.msg.step, item.msg.records.tobytes()) for item in
+            (one_by_one._decode(kind, "usv/s/r/x", p) for p in payloads) if item is not None]
+    at_once = _offline_node(5)
+    got = [(int(s), r.tobytes()) for steps, records in at_once.decode_many(kind, "usv/s/r/x", payloads)
+           for s, r in zip(steps, records)]
+    assert sorted(got) == sorted(want) and 100 < len(want) < 390
+    assert at_once.drops == one_by_one.drops and at_once.heard == one_by_one.heard
