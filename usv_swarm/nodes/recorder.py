@@ -62,7 +62,7 @@ _QUEUE_MESSAGES = 1 << 16
 
 
 @dataclass
-class StepBlock:
+class ReadySteps:
     """Consecutive written steps that share one obstacle set, as arrays with a leading step axis."""
 
     #: Step numbers k (B,): in lockstep consecutive, in realtime without the skipped ones.
@@ -158,7 +158,7 @@ class StepAssembler:
         """The last step a message may be for now (lockstep: by the window; realtime: by the clock)."""
         return self.clock.latest_acceptable_step() if self.clock else self.next_step + self.LOCKSTEP_AHEAD
 
-    def ready(self) -> list[StepBlock]:
+    def ready(self) -> list[ReadySteps]:
         """The steps writable now, in order: blocks of steps that share one obstacle set."""
         written = []
         while self.next_step <= self.n_steps:
@@ -187,13 +187,13 @@ class StepAssembler:
         starts = [i for i in range(len(written)) if i == 0 or obstacle_sets[i] != obstacle_sets[i - 1]]
         return [self._block(written[a:b]) for a, b in zip(starts, starts[1:] + [len(written)])]
 
-    def _block(self, steps: list[tuple]) -> StepBlock:
+    def _block(self, steps: list[tuple]) -> ReadySteps:
         states = np.empty((len(steps), len(self.usv_ids), 6))
         for plant, rows in self.rows.items():
             states[:, rows] = float_view(MsgType.STATE, _stack([s[1][plant] for s in steps]))
-        return StepBlock(steps=np.array([s[0] for s in steps]), states=states,
-                         tau=_stack([s[2] for s in steps]), command=_stack([s[3] for s in steps])[:, 0],
-                         obstacles=_stack([s[4] for s in steps]), arrival=[s[5] for s in steps])
+        return ReadySteps(steps=np.array([s[0] for s in steps]), states=states,
+                          tau=_stack([s[2] for s in steps]), command=_stack([s[3] for s in steps])[:, 0],
+                          obstacles=_stack([s[4] for s in steps]), arrival=[s[5] for s in steps])
 
     def missing(self) -> list[str]:
         k = self.next_step
@@ -225,7 +225,7 @@ class JitterMeter:
         self._last = (k, arrival)
 
 
-def _record(writer: ResultsWriter, usv_ids, dt: float, block: StepBlock, spread: SigmaNormalisation):
+def _record(writer: ResultsWriter, usv_ids, dt: float, block: ReadySteps, spread: SigmaNormalisation):
     """Hand `block` to the writer as the in-process run records the same steps."""
     command, obstacles, tau = block.command, block.obstacles, block.tau
     X_h = np.column_stack([command["x"], command["y"], command["sigma"]])
