@@ -8,7 +8,7 @@ import pytest
 
 from usv_swarm.distributed import split_usvs
 from usv_swarm.nodes.common import Node, RunPlan, Stats, implausible_records, parse_alive_key
-from usv_swarm.nodes.recorder import StepAssembler
+from usv_swarm.nodes.assembly import StepAssembler
 from usv_swarm.wire import (COMMAND_DTYPE, OBSTACLE_DTYPE, STATE_DTYPE, TAU_DTYPE, Keys, MsgType, TauFlag,
                             decode, encode)
 from usv_swarm.zenoh_config import make_config
