@@ -312,7 +312,8 @@ def run_study(spec: StudySpec, out: Path, *, scheduler: str | None = None, worke
     for family in spec.families:
         for leftover in (out / family).glob(".seed*.tmp-*"):
             shutil.rmtree(leftover, ignore_errors=True)
-    planned = [(f, s) for f in spec.families for s in spec.seeds]
+    # Seed by seed across the families: a study cut short has runs of every family.
+    planned = [(f, s) for s in spec.seeds for f in spec.families]
     todo = [(f, s) for f, s in planned if finished_metrics(run_folder(out, f, s)) is None]
     failures = []
     if not quiet:
