@@ -1,0 +1,165 @@
+"""Pair searches of the potential fields and the safety layer: every pair for few points, a grid for many.
+
+Both searches return their pairs in one order whatever the path, lexicographic (first index, then
+second), so a field summed over them is the same bit for bit either way. Up to 16 USVs that is also
+the order in which the numpy controller's KD-tree (scipy's cKDTree, one leaf up to 16 points)
+listed them, which keeps today's results; beyond, the fields may differ from it in the last bits.
+
+The grid: square cells of at least the search radius over the points searched, filled by a
+counting sort, each point looking only at its own cell and the eight around it (linear in n for a
+swarm of bounded density). A distance is "within" when
+dx^2 + dy^2 <= radius^2, on either path.
+"""
+
+from __future__ import annotations
+
+import enum
+
+import numpy as np
+
+from ._jit import jit
+
+__all__ = ["ALL_USV_PAIRS_UP_TO", "DENSE_OBSTACLE_PAIRS_UP_TO", "NeighbourSearch", "obstacle_pairs_within",
+           "usv_pairs_within"]
+
+#: Up to this many USVs every pair is tested; the grid costs more below it (bench_controller.py --pairs).
+ALL_USV_PAIRS_UP_TO = 64
+#: Up to this many USV-obstacle pairs every one is tested.
+DENSE_OBSTACLE_PAIRS_UP_TO = 8000
+
+
+class NeighbourSearch(enum.Enum):
+    """How pairs within a radius are found; AUTO picks by size."""
+
+    AUTO = enum.auto()
+    DENSE = enum.auto()
+    GRID = enum.auto()
+
+
+@jit
+def _cell_table(points, radius_m):
+    """Points binned in square cells of at least radius_m over their bounding box: (x0, y0, cell size,
+    columns, rows, start, order), the points of cell (cx, cy) being order[start[c]:start[c + 1]],
+    c = cx * rows + cy. Cells grow beyond the radius where there would be more than 16 per point."""
+    n = points.shape[0]
+    x0, y0 = points[:, 0].min(), points[:, 1].min()
+    span = max(points[:, 0].max() - x0, points[:, 1].max() - y0)
+    cell_m = max(radius_m, span / np.sqrt(16.0 * n))
+    columns = int(np.floor((points[:, 0].max() - x0) / cell_m)) + 1
+    rows = int(np.floor((points[:, 1].max() - y0) / cell_m)) + 1
+    cell = (np.floor((points[:, 0] - x0) / cell_m).astype(np.int64) * rows
+            + np.floor((points[:, 1] - y0) / cell_m).astype(np.int64))
+    start = np.zeros(columns * rows + 1, dtype=np.int64)
+    for k in range(n):
+        start[cell[k] + 1] += 1
+    start = np.cumsum(start)
+    fill = start[:-1].copy()
+    order = np.empty(n, dtype=np.int64)
+    for k in range(n):
+        order[fill[cell[k]]] = k
+        fill[cell[k]] += 1
+    return x0, y0, cell_m, columns, rows, start, order
+
+
+@jit
+def _sort_tail(pairs, first, count):
+    """Insertion sort of pairs[first:count] by second index: the few neighbours of one point."""
+    for k in range(first + 1, count):
+        b = pairs[k, 1]
+        m = k
+        while m > first and pairs[m - 1, 1] > b:
+            pairs[m, 1] = pairs[m - 1, 1]
+            m -= 1
+        pairs[m, 1] = b
+
+
+@jit
+def _scan_cells(p, q, radius_q, self_pairs, table, pairs):
+    """Fill `pairs` with the pairs of `_cross_pairs_grid`; their count, or -1 if `pairs` is too short."""
+    x0, y0, cell_m, columns, rows, start, order = table
+    count = 0
+    for a in range(p.shape[0]):
+        first = count
+        cx = int(np.floor((p[a, 0] - x0) / cell_m))
+        cy = int(np.floor((p[a, 1] - y0) / cell_m))
+        low, high = max(cy - 1, 0), min(cy + 1, rows - 1)
+        if low > high:
+            continue
+        for column in range(max(cx - 1, 0), min(cx + 1, columns - 1) + 1):
+            for s in range(start[column * rows + low], start[column * rows + high + 1]):
+                b = order[s]
+                if self_pairs and b <= a:
+                    continue
+                ddx, ddy = p[a, 0] - q[b, 0], p[a, 1] - q[b, 1]
+                if ddx * ddx + ddy * ddy <= radius_q[b] * radius_q[b]:
+                    if count == pairs.shape[0]:
+                        return -1
+                    pairs[count, 0], pairs[count, 1] = a, b
+                    count += 1
+        _sort_tail(pairs, first, count)
+    return count
+
+
+@jit
+def _cross_pairs_grid(p, q, radius_q, self_pairs):
+    """(a, b) with |p_a - q_b| <= radius_q[b], from a grid over q; with self_pairs (q is p) only a < b."""
+    table = _cell_table(q, radius_q.max())
+    pairs = np.empty((4 * p.shape[0] + 16, 2), dtype=np.intp)
+    count = _scan_cells(p, q, radius_q, self_pairs, table, pairs)
+    while count < 0:
+        pairs = np.empty((4 * pairs.shape[0], 2), dtype=np.intp)
+        count = _scan_cells(p, q, radius_q, self_pairs, table, pairs)
+    return pairs[:count].copy()
+
+
+@jit
+def _usv_pairs_dense(p, radius_m):
+    n = p.shape[0]
+    r2 = radius_m * radius_m
+    pairs = np.empty((n * (n - 1) // 2, 2), dtype=np.intp)
+    count = 0
+    for a in range(n):
+        for b in range(a + 1, n):
+            ddx, ddy = p[a, 0] - p[b, 0], p[a, 1] - p[b, 1]
+            if ddx * ddx + ddy * ddy <= r2:
+                pairs[count, 0], pairs[count, 1] = a, b
+                count += 1
+    return pairs[:count].copy()
+
+
+@jit
+def usv_pairs_within(p: np.ndarray, radius_m: float, search: NeighbourSearch = NeighbourSearch.AUTO) -> np.ndarray:
+    """Unordered USV pairs (i < j) at distance <= radius_m, shape (k, 2), lexicographic."""
+    if search == NeighbourSearch.DENSE or (search == NeighbourSearch.AUTO and p.shape[0] <= ALL_USV_PAIRS_UP_TO):
+        return _usv_pairs_dense(p, radius_m)
+    return _cross_pairs_grid(p, p, np.full(p.shape[0], radius_m), True)
+
+
+@jit
+def _obstacle_pairs_dense(p, obstacles, radius_m):
+    m = obstacles.shape[0]
+    pairs = np.empty((p.shape[0] * m, 2), dtype=np.intp)
+    count = 0
+    for a in range(p.shape[0]):
+        for b in range(m):
+            ddx, ddy = p[a, 0] - obstacles[b, 0], p[a, 1] - obstacles[b, 1]
+            if ddx * ddx + ddy * ddy <= radius_m[b] * radius_m[b]:
+                pairs[count, 0], pairs[count, 1] = a, b
+                count += 1
+    return pairs[:count, 0].copy(), pairs[:count, 1].copy()
+
+
+@jit
+def obstacle_pairs_within(
+    p: np.ndarray,
+    obstacles: np.ndarray,
+    radius_m: np.ndarray,
+    search: NeighbourSearch = NeighbourSearch.AUTO,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(USV index, obstacle index) of pairs with |p_i - o_j| <= radius_m[j], by USV then obstacle."""
+    dense = search == NeighbourSearch.DENSE or (
+        search == NeighbourSearch.AUTO and p.shape[0] * obstacles.shape[0] <= DENSE_OBSTACLE_PAIRS_UP_TO)
+    if dense or obstacles.shape[0] == 0:
+        return _obstacle_pairs_dense(p, obstacles, radius_m)
+    pairs = _cross_pairs_grid(p, obstacles, radius_m, False)
+    return pairs[:, 0].copy(), pairs[:, 1].copy()
