@@ -1,4 +1,4 @@
-"""Three-layer swarm controller of the paper, as pure numpy functions over the whole swarm.
+"""Three-layer swarm controller of the paper, as pure functions over arrays of the whole swarm.
 
 Layers and modules:
 
@@ -11,7 +11,11 @@ Layers and modules:
   force between the task layer and the allocation (S1-S8, docs/safety.md);
 - :mod:`controller.swarm`: the controller's state and :func:`control_step`;
 - :mod:`controller.gains`: the yaw-law gains of a hull other than the paper's (G1-G4);
-- :mod:`controller.params`: hull model and validated parameters with the defaults.
+- :mod:`controller.params`: hull model and validated parameters with the defaults;
+- :mod:`controller.neighbours`: the pair searches (every pair for a small swarm, a grid beyond).
+
+The equations are compiled with numba (controller._jit): the first call of a process loads
+them from the on-disk cache, or compiles them when it is empty or stale.
 
 Units are SI, frames NED (x north, y east, psi from north towards east). Arrays:
 positions p (n, 2), poses eta (n, 3) = (x, y, psi), body velocities nu (n, 3) = (u, v, r).
@@ -20,8 +24,10 @@ positions p (n, 2), poses eta (n, 3) = (x, y, psi), body velocities nu (n, 3) = 
 from .allocation import (
     allocated_body_force,
     earth_velocity,
+    filter_transition,
     force_angle,
     heading_filter_acceleration,
+    heading_filter_advance,
     heading_filter_step,
     preliminary_input,
     saturate,
@@ -47,9 +53,10 @@ from .params import (
     VirtualControl,
     YawSwitching,
 )
+from .neighbours import NeighbourSearch, obstacle_pairs_within, usv_pairs_within
 from .potentials import (
     AuxiliaryField,
-    NeighbourSearch,
+    auxiliary_field,
     barrier_gradient_factor,
     barrier_potential,
     combined_auxiliary_field,
@@ -57,10 +64,8 @@ from .potentials import (
     dispersion_field,
     dispersion_potential,
     obstacle_field,
-    obstacle_pairs_within,
     obstacle_potential,
     usv_field,
-    usv_pairs_within,
     usv_potential,
 )
 from .safety import (
@@ -71,13 +76,16 @@ from .safety import (
     braking_reach,
     braking_reach_rate,
     candidate_pairs,
+    candidate_usv_pairs,
+    heading_components,
     pair_cutoff_m,
     safety_barrier,
     safety_constraints,
     safety_filter,
+    safety_layer,
     surge_correction,
 )
-from .swarm import ControlOutput, FilterState, TaskCommand, control_step, initial_filter_state
+from .swarm import ControlOutput, FilterState, TaskCommand, control_law, control_step, initial_filter_state, warm_up
 from .teleop import (
     SwarmCollapsedError,
     apply_task_jacobian_pinv,
@@ -112,6 +120,7 @@ __all__ = [
     "allocated_body_force",
     "apply_task_jacobian_pinv",
     "apply_task_jacobian_transpose",
+    "auxiliary_field",
     "barrier_gradient_factor",
     "barrier_potential",
     "barrier_rate",
@@ -120,15 +129,20 @@ __all__ = [
     "braking_reach",
     "braking_reach_rate",
     "candidate_pairs",
+    "candidate_usv_pairs",
     "pair_cutoff_m",
     "combined_auxiliary_field",
     "combined_potential",
+    "control_law",
     "control_step",
     "dispersion_field",
     "dispersion_potential",
     "earth_velocity",
+    "filter_transition",
     "force_angle",
     "heading_filter_acceleration",
+    "heading_filter_advance",
+    "heading_components",
     "heading_filter_step",
     "hull_time_ratios",
     "initial_filter_state",
@@ -139,6 +153,7 @@ __all__ = [
     "safety_barrier",
     "safety_constraints",
     "safety_filter",
+    "safety_layer",
     "surge_correction",
     "saturate",
     "sigma_divisor",
@@ -156,5 +171,6 @@ __all__ = [
     "virtual_control",
     "wrap_angle",
     "yaw_gains",
+    "warm_up",
     "yaw_moment",
 ]

@@ -345,6 +345,12 @@ class ControllerParams:
                 )
 
     @property
+    def barrier_clamp_margin_m(self) -> float:
+        """The margin the barriers take (controller.potentials): clamp_margin_m under CLAMP, 0 under
+        VANISH, whose printed barrier and gradient are already 0 at d = r."""
+        return self.clamp_margin_m if self.inside_safe_radius is InsideSafeRadius.CLAMP else 0.0
+
+    @property
     def k5_value(self) -> float:
         """k5 in use: the given value, or 1/(4 k4) when k5 is None."""
         return 1.0 / (4.0 * self.k4) if self.k5 is None else self.k5

@@ -22,27 +22,30 @@ Inside the safe radius (the print makes the barrier vanish there), see
 :class:`~controller.params.InsideSafeRadius`. With CLAMP the barrier is continued
 below d_c = r + margin by its tangent line, f(d_c) + f'(d_c)(d - d_c): a C^1 potential
 whose gradient is the printed one frozen at d_c, so the potential stays the exact
-integral of the field the controller applies.
+integral of the field the controller applies. The functions take the margin only: VANISH
+is the margin 0, since the printed barrier and its gradient are already 0 at d_c = r
+(`ControllerParams.barrier_clamp_margin_m` gives the margin of either option).
 
-Pair search: inner-USV pairs within R_r through ``cKDTree.query_pairs`` (n log n; it
-beat a dense n^2 scan at every size measured, from n = 4 up). USV-obstacle pairs by a
-dense n x m scan when that is small, otherwise through a tree over the obstacles
-queried with a tree over the USVs.
+Pair search: controller.neighbours (every pair for a small swarm, a grid beyond). The
+fields sum each USV's pair terms in the order of the pairs, as numpy's bincount did.
+Compiled (controller._jit); d, r and R of the barrier functions may be scalars or arrays.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import enum
 
 import numpy as np
-from scipy.spatial import cKDTree
 
-from .params import ControllerParams, InsideSafeRadius
+from ._jit import einsum_sum_of_squares, jit
+from .neighbours import NeighbourSearch, obstacle_pairs_within, usv_pairs_within
+from .params import ControllerParams
+from .teleop import _deviations
 
 __all__ = [
     "AuxiliaryField",
     "NeighbourSearch",
+    "auxiliary_field",
     "barrier_gradient_factor",
     "barrier_potential",
     "combined_auxiliary_field",
@@ -57,68 +60,8 @@ __all__ = [
     "usv_potential",
 ]
 
-# Dense USV-obstacle scan while it is faster than building two trees, measured with
-# `python bench/bench_controller.py --pairs`: at n x m = 1000 x 5 dense took 71 us, the
-# trees 99 us; at 100 x 64, 89 us against 42 us.
-_DENSE_MAX_OBSTACLES = 8
-_DENSE_MAX_PAIRS = 2000
 
-
-class NeighbourSearch(enum.Enum):
-    """How USV-obstacle pairs within a radius are found; AUTO picks by size."""
-
-    AUTO = enum.auto()
-    DENSE = enum.auto()
-    TREE = enum.auto()
-
-
-def barrier_potential(
-    d: np.ndarray, r: np.ndarray, R: np.ndarray, *, inside: InsideSafeRadius, clamp_margin_m: float
-) -> np.ndarray:
-    """Barrier term min(0, (d^2 - R^2)/(d^2 - r^2))^2 of one pair (Eqs. 9, 12).
-
-    Parameters
-    ----------
-    d : array_like
-        Distances [m], d >= 0.
-    r, R : array_like
-        Safe and avoidance radii [m], broadcast against d, r < R.
-    inside : InsideSafeRadius
-        VANISH gives 0 for d <= r as printed; CLAMP continues the barrier by its
-        tangent at d_c = r + clamp_margin_m for d < d_c.
-    clamp_margin_m : float
-        Used by CLAMP only [m].
-
-    Returns
-    -------
-    ndarray
-        Dimensionless potential, broadcast shape of the inputs.
-    """
-    d = np.asarray(d, dtype=float)
-    if inside is InsideSafeRadius.CLAMP:
-        de = np.maximum(d, np.asarray(r) + clamp_margin_m)
-        return _printed_barrier(de, r, R) + _printed_factor(de, r, R) * de * (d - de)
-    return _printed_barrier(d, r, R)
-
-
-def barrier_gradient_factor(
-    d: np.ndarray, r: np.ndarray, R: np.ndarray, *, inside: InsideSafeRadius, clamp_margin_m: float
-) -> np.ndarray:
-    """Factor c of the barrier gradient c (p_i - q) with respect to p_i (Eqs. 10, 13).
-
-    c = 4 (R^2 - r^2)(d^2 - R^2)/(d^2 - r^2)^3 for r < d < R and 0 for d >= R. For
-    d <= r it is 0 with VANISH; with CLAMP, for d < d_c = r + clamp_margin_m it is
-    c(d_c) d_c / d, i.e. the gradient at d_c along the same direction (0 at d = 0,
-    where the direction is undefined). Parameters as :func:`barrier_potential`.
-    """
-    d = np.asarray(d, dtype=float)
-    if inside is InsideSafeRadius.CLAMP:
-        de = np.maximum(d, np.asarray(r) + clamp_margin_m)
-        scale = np.divide(de, d, out=np.zeros_like(de), where=d > 0.0)
-        return _printed_factor(de, r, R) * scale
-    return _printed_factor(d, r, R)
-
-
+@jit
 def _printed_barrier(d, r, R):
     s, r2, R2 = d * d, r * r, R * R
     active = (d > r) & (d < R)
@@ -126,6 +69,7 @@ def _printed_barrier(d, r, R):
     return np.where(active, ratio * ratio, 0.0)
 
 
+@jit
 def _printed_factor(d, r, R):
     s, r2, R2 = d * d, r * r, R * R
     active = (d > r) & (d < R)
@@ -133,102 +77,69 @@ def _printed_factor(d, r, R):
     return np.where(active, 4.0 * (R2 - r2) * (s - R2) / (den * den * den), 0.0)
 
 
-def usv_pairs_within(p: np.ndarray, radius_m: float) -> np.ndarray:
-    """Unordered USV pairs (i < j) at distance <= radius_m, shape (k, 2), any order."""
-    return cKDTree(p).query_pairs(radius_m, output_type="ndarray").astype(np.intp, copy=False)
+@jit
+def barrier_potential(d, r, R, clamp_margin_m):
+    """Barrier term min(0, (d^2 - R^2)/(d^2 - r^2))^2 of one pair (Eqs. 9, 12).
+
+    Parameters
+    ----------
+    d : float or ndarray
+        Distances [m], d >= 0.
+    r, R : float or ndarray
+        Safe and avoidance radii [m], broadcast against d, r < R.
+    clamp_margin_m : float
+        Below d_c = r + clamp_margin_m the barrier is continued by its tangent at d_c
+        (CLAMP); 0 gives the print (VANISH: 0 for d <= r) [m].
+
+    Returns
+    -------
+    float or ndarray
+        Dimensionless potential, broadcast shape of the inputs.
+    """
+    de = np.maximum(d, r + clamp_margin_m)
+    return _printed_barrier(de, r, R) + _printed_factor(de, r, R) * de * (d - de)
 
 
-def obstacle_pairs_within(
-    p: np.ndarray,
-    obstacles: np.ndarray,
-    radius_m: np.ndarray,
-    search: NeighbourSearch = NeighbourSearch.AUTO,
-) -> tuple[np.ndarray, np.ndarray]:
-    """(USV index, obstacle index) of pairs with |p_i - o_j| <= radius_m[j], any order."""
-    m = obstacles.shape[0]
-    if m == 0:
-        empty = np.zeros(0, dtype=np.intp)
-        return empty, empty
-    use_dense = search is NeighbourSearch.DENSE or (
-        search is NeighbourSearch.AUTO
-        and (m <= _DENSE_MAX_OBSTACLES or p.shape[0] * m <= _DENSE_MAX_PAIRS)
-    )
-    if use_dense:
-        diff = p[:, None, :] - obstacles[None, :, :]
-        d2 = np.einsum("ijk,ijk->ij", diff, diff)
-        i, j = np.nonzero(d2 <= radius_m[None, :] ** 2)
-        return i, j
-    rec = cKDTree(obstacles).sparse_distance_matrix(
-        cKDTree(p), float(np.max(radius_m)), output_type="ndarray"
-    )
-    keep = rec["v"] <= radius_m[rec["i"]]
-    return rec["j"][keep].astype(np.intp), rec["i"][keep].astype(np.intp)
+@jit
+def barrier_gradient_factor(d, r, R, clamp_margin_m):
+    """Factor c of the barrier gradient c (p_i - q) with respect to p_i (Eqs. 10, 13).
+
+    c = 4 (R^2 - r^2)(d^2 - R^2)/(d^2 - r^2)^3 for r < d < R and 0 for d >= R. For
+    d < d_c = r + clamp_margin_m it is c(d_c) d_c / d, i.e. the gradient at d_c along the
+    same direction (0 at d = 0, where the direction is undefined); with the margin 0 that
+    is 0 for d <= r, the print. Parameters as :func:`barrier_potential`.
+    """
+    de = np.maximum(d, r + clamp_margin_m)
+    return _printed_factor(de, r, R) * np.where(d > 0.0, de / d, 0.0)
 
 
-def _sum_rows(index: np.ndarray, rows: np.ndarray, n: int) -> np.ndarray:
-    """Scatter-add rows (k, 2) into an (n, 2) array at index (k,)."""
-    out = np.empty((n, 2))
-    out[:, 0] = np.bincount(index, weights=rows[:, 0], minlength=n)
-    out[:, 1] = np.bincount(index, weights=rows[:, 1], minlength=n)
+@jit
+def _sum_rows(index, rows, n):
+    """Scatter-add rows (k, 2) into an (n, 2) array at index (k,), in the order of the rows."""
+    out = np.zeros((n, 2))
+    for k in range(index.shape[0]):
+        out[index[k], 0] += rows[k, 0]
+        out[index[k], 1] += rows[k, 1]
     return out
 
 
-@dataclasses.dataclass(frozen=True)
-class _PairTerms:
-    field: np.ndarray
-    potential_terms: np.ndarray | None
-    min_distance_m: float
-    inside_safe: int
-
-
-def _obstacle_terms(p, obstacles, r_o, R_o, inside, clamp_margin_m, search, want_potential):
-    n = p.shape[0]
+@jit
+def _obstacle_pairs(p, obstacles, R_o, search):
     i, j = obstacle_pairs_within(p, obstacles, R_o, search)
     diff = p[i] - obstacles[j]
-    d = np.hypot(diff[:, 0], diff[:, 1])
-    c = barrier_gradient_factor(d, r_o[j], R_o[j], inside=inside, clamp_margin_m=clamp_margin_m)
-    return _PairTerms(
-        field=_sum_rows(i, -c[:, None] * diff, n),
-        potential_terms=(
-            barrier_potential(d, r_o[j], R_o[j], inside=inside, clamp_margin_m=clamp_margin_m)
-            if want_potential
-            else None
-        ),
-        min_distance_m=float(d.min()) if d.size else np.inf,
-        inside_safe=int(np.count_nonzero(d <= r_o[j])),
-    )
+    return i, j, diff, np.hypot(diff[:, 0], diff[:, 1])
 
 
-def _usv_terms(p, r_r, R_r, inside, clamp_margin_m, want_potential):
-    n = p.shape[0]
+@jit
+def _usv_pairs(p, R_r):
     pairs = usv_pairs_within(p, R_r)
-    i, j = pairs[:, 0], pairs[:, 1]
+    i, j = pairs[:, 0].copy(), pairs[:, 1].copy()
     diff = p[i] - p[j]
-    d = np.hypot(diff[:, 0], diff[:, 1])
-    c = barrier_gradient_factor(d, r_r, R_r, inside=inside, clamp_margin_m=clamp_margin_m)
-    push = -c[:, None] * diff
-    return _PairTerms(
-        field=_sum_rows(np.concatenate((i, j)), np.concatenate((push, -push)), n),
-        potential_terms=(
-            barrier_potential(d, r_r, R_r, inside=inside, clamp_margin_m=clamp_margin_m)
-            if want_potential
-            else None
-        ),
-        min_distance_m=float(d.min()) if d.size else np.inf,
-        inside_safe=int(np.count_nonzero(d <= r_r)),
-    )
+    return i, j, diff, np.hypot(diff[:, 0], diff[:, 1])
 
 
-def obstacle_potential(
-    p: np.ndarray,
-    obstacles: np.ndarray,
-    r_o: np.ndarray,
-    R_o: np.ndarray,
-    *,
-    inside: InsideSafeRadius,
-    clamp_margin_m: float,
-    search: NeighbourSearch = NeighbourSearch.AUTO,
-) -> float:
+@jit
+def obstacle_potential(p, obstacles, r_o, R_o, clamp_margin_m, search=NeighbourSearch.AUTO):
     """Obstacle potential sum_j Phi_oj over all m obstacles (Eq. 9).
 
     Parameters
@@ -239,65 +150,62 @@ def obstacle_potential(
         Obstacle positions [m].
     r_o, R_o : ndarray, shape (m,)
         Safe and avoidance radius of each obstacle [m].
-    inside, clamp_margin_m, search
+    clamp_margin_m, search
         See :func:`barrier_potential` and :class:`NeighbourSearch`.
     """
-    terms = _obstacle_terms(p, obstacles, r_o, R_o, inside, clamp_margin_m, search, True)
-    return float(terms.potential_terms.sum())
+    i, j, _, d = _obstacle_pairs(p, obstacles, R_o, search)
+    return barrier_potential(d, r_o[j], R_o[j], clamp_margin_m).sum()
 
 
-def obstacle_field(
-    p: np.ndarray,
-    obstacles: np.ndarray,
-    r_o: np.ndarray,
-    R_o: np.ndarray,
-    *,
-    inside: InsideSafeRadius,
-    clamp_margin_m: float,
-    search: NeighbourSearch = NeighbourSearch.AUTO,
-) -> np.ndarray:
+@jit
+def _obstacle_terms(p, obstacles, r_o, R_o, clamp_margin_m, search):
+    """phi_o (Eqs. 10-11), the distances of its pairs, and how many of them are at or inside r_o."""
+    i, j, diff, d = _obstacle_pairs(p, obstacles, R_o, search)
+    c = barrier_gradient_factor(d, r_o[j], R_o[j], clamp_margin_m)
+    return _sum_rows(i, -c[:, None] * diff, p.shape[0]), d, np.count_nonzero(d <= r_o[j])
+
+
+@jit
+def obstacle_field(p, obstacles, r_o, R_o, clamp_margin_m, search=NeighbourSearch.AUTO):
     """Obstacle field phi_o = -sum_j dPhi_oj/dp, shape (n, 2) (Eqs. 10-11)."""
-    return _obstacle_terms(p, obstacles, r_o, R_o, inside, clamp_margin_m, search, False).field
+    return _obstacle_terms(p, obstacles, r_o, R_o, clamp_margin_m, search)[0]
 
 
-def usv_potential(
-    p: np.ndarray,
-    r_r: float,
-    R_r: float,
-    *,
-    inside: InsideSafeRadius,
-    clamp_margin_m: float,
-) -> float:
+@jit
+def usv_potential(p, r_r, R_r, clamp_margin_m):
     """Inner-USV potential Phi_r, each unordered pair counted once (Eq. 12)."""
-    return float(_usv_terms(p, r_r, R_r, inside, clamp_margin_m, True).potential_terms.sum())
+    _, _, _, d = _usv_pairs(p, R_r)
+    return barrier_potential(d, r_r, R_r, clamp_margin_m).sum()
 
 
-def usv_field(
-    p: np.ndarray,
-    r_r: float,
-    R_r: float,
-    *,
-    inside: InsideSafeRadius,
-    clamp_margin_m: float,
-) -> np.ndarray:
+@jit
+def _usv_terms(p, r_r, R_r, clamp_margin_m):
+    """phi_r (Eqs. 13-14), the distances of its pairs, and how many of them are at or inside r_r."""
+    i, j, diff, d = _usv_pairs(p, R_r)
+    push = -barrier_gradient_factor(d, r_r, R_r, clamp_margin_m)[:, None] * diff
+    field = _sum_rows(np.concatenate((i, j)), np.concatenate((push, -push)), p.shape[0])
+    return field, d, np.count_nonzero(d <= r_r)
+
+
+@jit
+def usv_field(p, r_r, R_r, clamp_margin_m):
     """Inner-USV field phi_r = -dPhi_r/dp, shape (n, 2) (Eqs. 13-14)."""
-    return _usv_terms(p, r_r, R_r, inside, clamp_margin_m, False).field
+    return _usv_terms(p, r_r, R_r, clamp_margin_m)[0]
 
 
-def dispersion_potential(p: np.ndarray) -> float:
+@jit
+def dispersion_potential(p):
     """Dispersion potential Phi_d = -sum_{i<j} d_ij^2 = -n sum_i |p_i - pbar|^2 (Eq. 15)."""
-    n = p.shape[0]
-    dev = p - p.sum(axis=0) / n
-    return -n * float(np.einsum("ij,ij->", dev, dev))
+    return -p.shape[0] * einsum_sum_of_squares(_deviations(p))
 
 
-def dispersion_field(p: np.ndarray) -> np.ndarray:
+@jit
+def dispersion_field(p):
     """Dispersion field as printed, sum_j (p_i - p_j) = n (p_i - pbar) (Eq. 16).
 
     This is -d(Phi_d / 2)/dp: the print drops the factor 2 of the exact gradient.
     """
-    n = p.shape[0]
-    return n * (p - p.sum(axis=0) / n)
+    return p.shape[0] * _deviations(p)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -325,6 +233,22 @@ class AuxiliaryField:
     obstacle_pairs_inside_safe: int
 
 
+@jit
+def _closest(d):
+    return d.min() if d.size else np.inf
+
+
+@jit
+def auxiliary_field(p, obstacles, r_o, R_o, k1, k2, k3, r_r, R_r, clamp_margin_m,
+                    obstacle_search=NeighbourSearch.AUTO):
+    """k1 phi_o + k2 phi_r + k3 phi_d (Remark 1) and the other fields of AuxiliaryField, in its order."""
+    phi_o, d_o, inside_o = _obstacle_terms(p, obstacles, r_o, R_o, clamp_margin_m, obstacle_search)
+    phi_r, d_u, inside_u = _usv_terms(p, r_r, R_r, clamp_margin_m)
+    phi_dispersion = k3 * dispersion_field(p)
+    phi = k1 * phi_o + k2 * phi_r + phi_dispersion
+    return phi, phi_dispersion, _closest(d_u), _closest(d_o), inside_u, inside_o
+
+
 def combined_auxiliary_field(
     p: np.ndarray,
     obstacles: np.ndarray,
@@ -333,24 +257,14 @@ def combined_auxiliary_field(
     params: ControllerParams,
     obstacle_search: NeighbourSearch = NeighbourSearch.AUTO,
 ) -> AuxiliaryField:
-    """Total auxiliary field phi = k1 phi_o + k2 phi_r + k3 phi_d (Remark 1).
+    """Total auxiliary field phi = k1 phi_o + k2 phi_r + k3 phi_d (Remark 1), by :func:`auxiliary_field`.
 
     Obstacle radii are per obstacle (shape (m,)); the inner-USV radii, gains and the
     d <= r treatment come from ``params``.
     """
-    inside, margin = params.inside_safe_radius, params.clamp_margin_m
-    obs = _obstacle_terms(p, obstacles, r_o, R_o, inside, margin, obstacle_search, False)
-    usv = _usv_terms(p, params.usv_safe_radius_m, params.usv_avoid_radius_m, inside, margin, False)
-    phi_dispersion = params.k3 * dispersion_field(p)
-    phi = params.k1 * obs.field + params.k2 * usv.field + phi_dispersion
-    return AuxiliaryField(
-        phi=phi,
-        phi_dispersion=phi_dispersion,
-        min_usv_distance_m=usv.min_distance_m,
-        min_obstacle_distance_m=obs.min_distance_m,
-        usv_pairs_inside_safe=usv.inside_safe,
-        obstacle_pairs_inside_safe=obs.inside_safe,
-    )
+    return AuxiliaryField(*auxiliary_field(
+        p, obstacles, r_o, R_o, params.k1, params.k2, params.k3, params.usv_safe_radius_m,
+        params.usv_avoid_radius_m, params.barrier_clamp_margin_m, obstacle_search))
 
 
 def combined_potential(
@@ -367,7 +281,7 @@ def combined_potential(
     combined_auxiliary_field(...).phi is exactly -dPhi/dp and V1 = |e_h|^2/2 + Phi is
     the Lyapunov function of the printed law.
     """
-    kw = dict(inside=params.inside_safe_radius, clamp_margin_m=params.clamp_margin_m)
-    phi_o = obstacle_potential(p, obstacles, r_o, R_o, search=obstacle_search, **kw)
-    phi_r = usv_potential(p, params.usv_safe_radius_m, params.usv_avoid_radius_m, **kw)
+    margin = params.barrier_clamp_margin_m
+    phi_o = obstacle_potential(p, obstacles, r_o, R_o, clamp_margin_m=margin, search=obstacle_search)
+    phi_r = usv_potential(p, params.usv_safe_radius_m, params.usv_avoid_radius_m, clamp_margin_m=margin)
     return params.k1 * phi_o + params.k2 * phi_r + params.k3 * 0.5 * dispersion_potential(p)

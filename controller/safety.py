@@ -22,6 +22,11 @@ n_k = (q_k - p_i)/d_k points from i to the other; USV j looks along -n_k.
 - (S7) filter: the least correction (min-norm per constraint, the largest per USV) of the
   saturated nominal tau_u; where that still fails, full reverse thrust for the members
   whose motion closes the gap; where even that fails, "unavoidable" (reported).
+
+Compiled (controller._jit). Each USV's D and dD/d|u| (S1, S2) are computed once per step and taken
+by (S3) and (S5) for every constraint of that USV. The functions taking a HullModel and
+ControllerParams (`pair_cutoff_m`, `candidate_pairs`, `safety_constraints`, `safety_filter`) unpack
+them for the compiled ones below them, which the control step calls directly.
 """
 
 from __future__ import annotations
@@ -29,8 +34,9 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-from scipy.spatial import cKDTree
 
+from ._jit import jit, numpy_log1p
+from .neighbours import usv_pairs_within
 from .params import ControllerParams, HullModel
 
 __all__ = [
@@ -41,10 +47,13 @@ __all__ = [
     "braking_reach",
     "braking_reach_rate",
     "candidate_pairs",
+    "candidate_usv_pairs",
+    "heading_components",
     "pair_cutoff_m",
     "safety_barrier",
     "safety_constraints",
     "safety_filter",
+    "safety_layer",
     "surge_correction",
 ]
 
@@ -54,45 +63,44 @@ _TOL = 1e-9
 ALL_PAIRS_UP_TO = 32
 
 
-def braking_distance(u: np.ndarray, m11: np.ndarray, du: np.ndarray, tau_u_max: np.ndarray | float) -> np.ndarray:
+@jit
+def braking_distance(u, m11, du, tau_u_max):
     """(S1) Distance D(|u|) = m11 T/du^2 (x - ln(1 + x)), x = du |u|/T, run to rest at full reverse thrust T."""
     x = du * np.abs(u) / tau_u_max
-    return m11 * tau_u_max / (du * du) * (x - np.log1p(x))
+    return m11 * tau_u_max / (du * du) * (x - numpy_log1p(x))
 
 
-def braking_distance_slope(u: np.ndarray, m11: np.ndarray, du: np.ndarray, tau_u_max: np.ndarray | float) -> np.ndarray:
+@jit
+def braking_distance_slope(u, m11, du, tau_u_max):
     """(S2) dD/d|u| = m11 |u| / (T + du |u|), the slope of (S1)."""
     a = np.abs(u)
     return m11 * a / (tau_u_max + du * a)
 
 
-def _heading_components(psi: np.ndarray, n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """c = e_psi . n and s = e_perp . n with e_psi = (cos, sin) psi, e_perp = (-sin, cos) psi."""
-    cos, sin = np.cos(psi), np.sin(psi)
-    return cos * n[:, 0] + sin * n[:, 1], -sin * n[:, 0] + cos * n[:, 1]
+@jit
+def heading_components(cos_psi, sin_psi, n):
+    """(c, s) = (e_psi . n, e_perp . n), e_psi = (cos, sin) psi, e_perp = (-sin, cos) psi: n in the body frame."""
+    return cos_psi * n[:, 0] + sin_psi * n[:, 1], -sin_psi * n[:, 0] + cos_psi * n[:, 1]
 
 
-def braking_reach(psi: np.ndarray, nu: np.ndarray, n: np.ndarray, m11: np.ndarray, m22: np.ndarray,
-                  du: np.ndarray, dv: np.ndarray, tau_u_max: np.ndarray | float) -> np.ndarray:
-    """(S3) b(n) = D(|u|) max(0, sgn(u) e_psi.n) + (m22/dv) max(0, v e_perp.n): advance along n while braking."""
+@jit
+def braking_reach(c, s, nu, D, m22, dv):
+    """(S3) b(n) = D(|u|) max(0, sgn(u) c) + (m22/dv) max(0, v s): advance along n while braking,
+    with (c, s) the `heading_components` of n."""
     u, v = nu[:, 0], nu[:, 1]
-    c, s = _heading_components(psi, n)
-    return (braking_distance(u, m11, du, tau_u_max) * np.maximum(0.0, np.sign(u) * c)
-            + m22 / dv * np.maximum(0.0, v * s))
+    return D * np.maximum(0.0, np.sign(u) * c) + m22 / dv * np.maximum(0.0, v * s)
 
 
-def braking_reach_rate(psi: np.ndarray, nu: np.ndarray, n: np.ndarray, n_dot: np.ndarray, m11: np.ndarray,
-                       m22: np.ndarray, du: np.ndarray, dv: np.ndarray,
-                       tau_u_max: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
-    """(S5) db/dt of (S3) along Eq. 1 as drift + gain tau_u; returns (drift [m/s], gain [m/s/N])."""
+@jit
+def braking_reach_rate(c, s, c_n_dot, s_n_dot, nu, D, Dp, m11, m22, du, dv):
+    """(S5) db/dt of (S3) along Eq. 1 as drift + gain tau_u; returns (drift [m/s], gain [m/s/N]).
+
+    (c, s) and (c_n_dot, s_n_dot) are the `heading_components` of n and of its rate n'.
+    """
     u, v, r = nu[:, 0], nu[:, 1], nu[:, 2]
-    c, s = _heading_components(psi, n)
-    dc_n, ds_n = _heading_components(psi, n_dot)
-    c_dot, s_dot = r * s + dc_n, -r * c + ds_n
-    surge = (u * c > 0.0).astype(float)
-    sway = (v * s > 0.0).astype(float)
-    D = braking_distance(u, m11, du, tau_u_max)
-    Dp = braking_distance_slope(u, m11, du, tau_u_max)
+    c_dot, s_dot = r * s + c_n_dot, -r * c + s_n_dot
+    surge = (u * c > 0.0).astype(np.float64)
+    sway = (v * s > 0.0).astype(np.float64)
     u_dot_drift = (m22 * v * r - du * u) / m11
     v_dot = (-m11 * u * r - dv * v) / m22
     drift = surge * (Dp * c * u_dot_drift + D * np.sign(u) * c_dot) + sway * m22 / dv * (v_dot * s + v * s_dot)
@@ -100,16 +108,125 @@ def braking_reach_rate(psi: np.ndarray, nu: np.ndarray, n: np.ndarray, n_dot: np
     return drift, gain
 
 
-def safety_barrier(d: np.ndarray, r_m: np.ndarray, reach_i: np.ndarray, reach_j: np.ndarray) -> np.ndarray:
+@jit
+def safety_barrier(d, r_m, reach_i, reach_j):
     """(S4) h = d - r - b_i(n) - b_j(-n) [m], r including the margin; b_j = 0 for an obstacle."""
     return d - r_m - reach_i - reach_j
 
 
-def barrier_rate(n: np.ndarray, w_rel: np.ndarray, rate_i: tuple[np.ndarray, np.ndarray],
-                 rate_j: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+@jit
+def barrier_rate(n, w_rel, rate_i, rate_j):
     """(S6) dh/dt = n.w_rel - db_i/dt - db_j/dt = drift + A_i tau_i + A_j tau_j; returns (drift, A_i, A_j)."""
-    d_dot = np.einsum("ij,ij->i", n, w_rel)
+    d_dot = n[:, 0] * w_rel[:, 0] + n[:, 1] * w_rel[:, 1]
     return d_dot - rate_i[0] - rate_j[0], -rate_i[1], -rate_j[1]
+
+
+@jit
+def _cutoff_m(nu, obstacle_velocities, D, Dp, m11, m22, du, dv, T, near_m, alpha):
+    u, v, r = nu[:, 0], nu[:, 1], nu[:, 2]
+    w_max = max(0.0, np.hypot(u, v).max())
+    if obstacle_velocities.shape[0]:
+        w_max = max(w_max, np.hypot(obstacle_velocities[:, 0], obstacle_velocities[:, 1]).max())
+    turn = np.abs(r) + 2.0 * w_max / near_m
+    sway_run = m22 / dv
+    b_max = D + sway_run * np.abs(v)
+    rate_max = (Dp * (np.abs(m22 * v * r) + du * np.abs(u) + T) / m11 + D * turn
+                + sway_run * (np.abs((m11 * u * r + dv * v) / m22) + np.abs(v) * turn))
+    return near_m + 2.0 * b_max.max() + 2.0 * (w_max + rate_max.max()) / alpha
+
+
+def _hull_arrays(hull: HullModel, params: ControllerParams):
+    return hull.m11, hull.m22, hull.du, hull.dv, hull.surge_limit(params)
+
+
+def pair_cutoff_m(eta: np.ndarray, nu: np.ndarray, obstacle_velocities: np.ndarray, hull: HullModel,
+                  params: ControllerParams) -> float:
+    """(S8) A distance beyond which no USV pair's condition (S6) can fail, whatever the surge forces.
+
+    For a pair at distance d: h >= d - r - margin - bmax_i - bmax_j with bmax = D + (m22/dv)|v|
+    (S3 with |c|, |s| <= 1), |n.w_rel| <= |w_i| + |w_j|, and |db/dt| <= B for any tau_u in
+    [-T, T] (S5 with |c|, |s| <= 1, |c'|, |s'| <= |r| + |n'|, |n'| <= |w_i| + |w_j| over d,
+    d at least r + margin). The residual (S6) is then positive when
+    d > r + margin + 2 bmax + 2 (W + B) / alpha, with the swarm's largest bmax, speed W and B.
+    """
+    m11, m22, du, dv, T = _hull_arrays(hull, params)
+    u = nu[:, 0]
+    return float(_cutoff_m(nu, obstacle_velocities, braking_distance(u, m11, du, T),
+                           braking_distance_slope(u, m11, du, T), m11, m22, du, dv, T,
+                           params.usv_safe_radius_m + params.safety_margin_m, params.safety_alpha))
+
+
+@jit
+def candidate_usv_pairs(eta, nu, obstacle_velocities, D, Dp, m11, m22, du, dv, T, near_m, alpha):
+    """The USV pairs (i, j), i < j, the layer must consider: all for a small swarm, else those within (S8)."""
+    if eta.shape[0] <= ALL_PAIRS_UP_TO:
+        pairs = usv_pairs_within(eta[:, :2], np.inf)
+    else:
+        # 1 % beyond the bound: the bound is exact arithmetic, the distances are floats.
+        cutoff_m = 1.01 * _cutoff_m(nu, obstacle_velocities, D, Dp, m11, m22, du, dv, T, near_m, alpha)
+        pairs = usv_pairs_within(eta[:, :2], cutoff_m)
+    return pairs[:, 0].copy(), pairs[:, 1].copy()
+
+
+def candidate_pairs(eta: np.ndarray, nu: np.ndarray, obstacle_velocities: np.ndarray, hull: HullModel,
+                    params: ControllerParams) -> tuple[np.ndarray, np.ndarray]:
+    """The USV pairs i < j the layer must consider (:func:`candidate_usv_pairs`)."""
+    m11, m22, du, dv, T = _hull_arrays(hull, params)
+    u = nu[:, 0]
+    return candidate_usv_pairs(eta, nu, obstacle_velocities, braking_distance(u, m11, du, T),
+                               braking_distance_slope(u, m11, du, T), m11, m22, du, dv, T,
+                               params.usv_safe_radius_m + params.safety_margin_m, params.safety_alpha)
+
+
+@jit
+def _velocity_earth(cos, sin, nu):
+    w = np.empty((cos.shape[0], 2))
+    w[:, 0] = nu[:, 0] * cos - nu[:, 1] * sin
+    w[:, 1] = nu[:, 0] * sin + nu[:, 1] * cos
+    return w
+
+
+@jit
+def _constraints(eta, nu, obstacles, obstacle_velocities, r_o, D, Dp, m11, m22, du, dv, usv_r_m, margin_m, iu, ju):
+    """Rows i, j (-1 for an obstacle), obstacle index (-1 for a USV pair), (S4) h and (S6) drift, A_i, A_j
+    of the USV pairs (iu, ju) and then of every USV-obstacle pair, USV by USV."""
+    n_usv, m, k_pair = eta.shape[0], obstacles.shape[0], iu.shape[0]
+    cos, sin = np.cos(eta[:, 2]), np.sin(eta[:, 2])
+    w = _velocity_earth(cos, sin, nu)
+    io = np.arange(n_usv * m) // m
+    jo = np.arange(n_usv * m) % m
+    i = np.concatenate((iu, io))
+    j = np.concatenate((ju, np.full(io.shape[0], -1, dtype=np.intp)))
+    q = np.concatenate((eta[ju, :2], obstacles[jo]))
+    w_q = np.concatenate((w[ju], obstacle_velocities[jo]))
+    r_m = np.concatenate((np.full(k_pair, usv_r_m), r_o[jo])) + margin_m
+
+    rel = q - eta[i, :2]
+    d = np.hypot(rel[:, 0], rel[:, 1])
+    d_safe = np.maximum(d, 1e-9)
+    n = rel / d_safe[:, None]
+    w_rel = w_q - w[i]
+    n_dot = (w_rel - n * (n[:, 0] * w_rel[:, 0] + n[:, 1] * w_rel[:, 1])[:, None]) / d_safe[:, None]
+
+    # USV i looks along n, USV j along -n.
+    cos_i, sin_i, nu_i, m22_i, dv_i, D_i = cos[i], sin[i], nu[i], m22[i], dv[i], D[i]
+    c, s = heading_components(cos_i, sin_i, n)
+    reach_i = braking_reach(c, s, nu_i, D_i, m22_i, dv_i)
+    rate_i = braking_reach_rate(c, s, *heading_components(cos_i, sin_i, n_dot), nu_i, D_i, Dp[i], m11[i], m22_i,
+                                du[i], dv_i)
+    reach_j = np.zeros(i.shape[0])
+    rate_j = (np.zeros(i.shape[0]), np.zeros(i.shape[0]))
+    if k_pair:
+        cos_j, sin_j, nu_j, m22_j, dv_j, D_j = cos[ju], sin[ju], nu[ju], m22[ju], dv[ju], D[ju]
+        c, s = heading_components(cos_j, sin_j, -n[:k_pair])
+        reach_j[:k_pair] = braking_reach(c, s, nu_j, D_j, m22_j, dv_j)
+        dj, gj = braking_reach_rate(c, s, *heading_components(cos_j, sin_j, -n_dot[:k_pair]), nu_j, D_j, Dp[ju],
+                                    m11[ju], m22_j, du[ju], dv_j)
+        rate_j[0][:k_pair] = dj
+        rate_j[1][:k_pair] = gj
+    h = safety_barrier(d, r_m, reach_i, reach_j)
+    drift, A_i, A_j = barrier_rate(n, w_rel, rate_i, rate_j)
+    return i, j, np.concatenate((np.full(k_pair, -1, dtype=np.intp), jo)), h, drift, A_i, A_j
 
 
 @dataclasses.dataclass(frozen=True)
@@ -123,103 +240,88 @@ class _Constraints:
     A_j: np.ndarray      # (k,) the same for USV j (0 for an obstacle)
 
 
-def pair_cutoff_m(eta: np.ndarray, nu: np.ndarray, obstacle_velocities: np.ndarray, hull: HullModel,
-                  params: ControllerParams) -> float:
-    """(S8) A distance beyond which no USV pair's condition (S6) can fail, whatever the surge forces.
-
-    For a pair at distance d: h >= d - r - margin - bmax_i - bmax_j with bmax = D + (m22/dv)|v|
-    (S3 with |c|, |s| <= 1), |n.w_rel| <= |w_i| + |w_j|, and |db/dt| <= B for any tau_u in
-    [-T, T] (S5 with |c|, |s| <= 1, |c'|, |s'| <= |r| + |n'|, |n'| <= |w_i| + |w_j| over d,
-    d at least r + margin). The residual (S6) is then positive when
-    d > r + margin + 2 bmax + 2 (W + B) / alpha, with the swarm's largest bmax, speed W and B.
-    """
-    u, v, r = nu[:, 0], nu[:, 1], nu[:, 2]
-    T = hull.surge_limit(params)
-    speed = np.hypot(u, v)
-    w_max = max(float(speed.max(initial=0.0)),
-                float(np.hypot(obstacle_velocities[:, 0], obstacle_velocities[:, 1]).max(initial=0.0)))
-    near_m = params.usv_safe_radius_m + params.safety_margin_m
-    turn = np.abs(r) + 2.0 * w_max / near_m
-    D = braking_distance(u, hull.m11, hull.du, T)
-    Dp = braking_distance_slope(u, hull.m11, hull.du, T)
-    sway_run = hull.m22 / hull.dv
-    b_max = D + sway_run * np.abs(v)
-    rate_max = (Dp * (np.abs(hull.m22 * v * r) + hull.du * np.abs(u) + T) / hull.m11 + D * turn
-                + sway_run * (np.abs((hull.m11 * u * r + hull.dv * v) / hull.m22) + np.abs(v) * turn))
-    return float(near_m + 2.0 * b_max.max() + 2.0 * (w_max + rate_max.max()) / params.safety_alpha)
-
-
-def candidate_pairs(eta: np.ndarray, nu: np.ndarray, obstacle_velocities: np.ndarray, hull: HullModel,
-                    params: ControllerParams) -> tuple[np.ndarray, np.ndarray]:
-    """The USV pairs i < j the layer must consider: all for a small swarm, else those within (S8)."""
-    n_usv = eta.shape[0]
-    if n_usv <= ALL_PAIRS_UP_TO:
-        return np.triu_indices(n_usv, k=1)
-    # 1 % beyond the bound: the bound is exact arithmetic, the distances are floats.
-    cutoff_m = 1.01 * pair_cutoff_m(eta, nu, obstacle_velocities, hull, params)
-    pairs = cKDTree(eta[:, :2]).query_pairs(cutoff_m, output_type="ndarray")
-    pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
-    return pairs[:, 0], pairs[:, 1]
-
-
-def _velocity_earth(psi: np.ndarray, nu: np.ndarray) -> np.ndarray:
-    cos, sin = np.cos(psi), np.sin(psi)
-    return np.column_stack([nu[:, 0] * cos - nu[:, 1] * sin, nu[:, 0] * sin + nu[:, 1] * cos])
-
-
 def safety_constraints(eta: np.ndarray, nu: np.ndarray, obstacles: np.ndarray, obstacle_velocities: np.ndarray,
                        r_o: np.ndarray, hull: HullModel, params: ControllerParams,
                        pairs: tuple[np.ndarray, np.ndarray] | None = None) -> _Constraints:
     """Barrier (S4) and its rate (S6) of the USV pairs i < j (`candidate_pairs` by default) and every
     USV-obstacle pair, vectorised."""
-    n_usv = eta.shape[0]
-    psi = eta[:, 2]
-    w = _velocity_earth(psi, nu)
+    m11, m22, du, dv, T = _hull_arrays(hull, params)
+    u = nu[:, 0]
+    D, Dp = braking_distance(u, m11, du, T), braking_distance_slope(u, m11, du, T)
     iu, ju = candidate_pairs(eta, nu, obstacle_velocities, hull, params) if pairs is None else pairs
-    m = obstacles.shape[0]
-    io = np.repeat(np.arange(n_usv), m)
-    jo = np.tile(np.arange(m), n_usv)
-    i = np.concatenate([iu, io])
-    j = np.concatenate([ju, np.full(io.shape, -1)])
-    q = np.concatenate([eta[ju, :2], obstacles[jo]])
-    w_q = np.concatenate([w[ju], obstacle_velocities[jo]])
-    r_m = np.concatenate([np.full(iu.shape, params.usv_safe_radius_m), r_o[jo]]) + params.safety_margin_m
-
-    rel = q - eta[i, :2]
-    d = np.hypot(rel[:, 0], rel[:, 1])
-    d_safe = np.maximum(d, 1e-9)
-    n = rel / d_safe[:, None]
-    w_rel = w_q - w[i]
-    n_dot = (w_rel - n * np.einsum("ij,ij->i", n, w_rel)[:, None]) / d_safe[:, None]
-
-    H = (hull.m11, hull.m22, hull.du, hull.dv, hull.surge_limit(params))
-    reach_i = braking_reach(psi[i], nu[i], n, *(h[i] for h in H))
-    rate_i = braking_reach_rate(psi[i], nu[i], n, n_dot, *(h[i] for h in H))
-    k_pair = iu.shape[0]
-    reach_j = np.zeros(i.shape)
-    rate_j = (np.zeros(i.shape), np.zeros(i.shape))
-    if k_pair:
-        sl = slice(0, k_pair)
-        reach_j[sl] = braking_reach(psi[ju], nu[ju], -n[sl], *(h[ju] for h in H))
-        dj, gj = braking_reach_rate(psi[ju], nu[ju], -n[sl], -n_dot[sl], *(h[ju] for h in H))
-        rate_j[0][sl], rate_j[1][sl] = dj, gj
-    h = safety_barrier(d, r_m, reach_i, reach_j)
-    drift, A_i, A_j = barrier_rate(n, w_rel, rate_i, rate_j)
-    return _Constraints(i=i, j=j, obstacle=np.concatenate([np.full(iu.shape, -1), jo]), h=h, drift=drift,
-                        A_i=A_i, A_j=A_j)
+    return _Constraints(*_constraints(eta, nu, obstacles, obstacle_velocities, r_o, D, Dp, m11, m22, du, dv,
+                                      params.usv_safe_radius_m, params.safety_margin_m,
+                                      np.asarray(iu, dtype=np.intp), np.asarray(ju, dtype=np.intp)))
 
 
-def _residual(c: _Constraints, tau: np.ndarray, alpha: float) -> np.ndarray:
-    tau_j = np.where(c.j >= 0, tau[np.maximum(c.j, 0)], 0.0)
-    return c.drift + c.A_i * tau[c.i] + c.A_j * tau_j + alpha * c.h
+@jit
+def _residual(i, j, drift, A_i, A_j, h, tau, alpha):
+    tau_j = np.where(j >= 0, tau[np.maximum(j, 0)], 0.0)
+    return drift + A_i * tau[i] + A_j * tau_j + alpha * h
 
 
-def surge_correction(residual: np.ndarray, A_i: np.ndarray, A_j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+@jit
+def surge_correction(residual, A_i, A_j):
     """(S7) Least change (delta_i, delta_j) of the surge forces with A_i delta_i + A_j delta_j = -residual where residual < 0."""
     denom = A_i * A_i + A_j * A_j
     need = (residual < 0.0) & (denom > 0.0)
     scale = np.where(need, -residual / np.where(denom > 0.0, denom, 1.0), 0.0)
     return scale * A_i, scale * A_j
+
+
+@jit
+def _filter(u, tau_u_nominal, T, alpha, i, j, h, drift, A_i, A_j):
+    """(S7) on the constraints of `_constraints`: the fields of SafetyResult, in order."""
+    n_usv = u.shape[0]
+    tau0 = np.clip(tau_u_nominal, -T, T)
+    # Every gain of USV i has the sign -sgn(u_i) (S5): a correction of i always points that way.
+    brake_dir = -np.sign(u)
+    d_i, d_j = surge_correction(_residual(i, j, drift, A_i, A_j, h, tau0, alpha), A_i, A_j)
+    mag = np.zeros(n_usv)
+    for k in range(i.shape[0]):
+        mag[i[k]] = np.maximum(mag[i[k]], np.abs(d_i[k]))
+        if j[k] >= 0:
+            mag[j[k]] = np.maximum(mag[j[k]], np.abs(d_j[k]))
+    tau1 = np.clip(tau0 + brake_dir * mag, -T, T)
+
+    failed = _residual(i, j, drift, A_i, A_j, h, tau1, alpha) < -_TOL
+    brake = np.zeros(n_usv, dtype=np.bool_)
+    for k in range(i.shape[0]):
+        if failed[k] and A_i[k] != 0.0:
+            brake[i[k]] = True
+        if failed[k] and j[k] >= 0 and A_j[k] != 0.0:
+            brake[j[k]] = True
+    tau2 = np.where(brake, brake_dir * T, tau1)
+
+    still = _residual(i, j, drift, A_i, A_j, h, tau2, alpha) < -_TOL
+    unavoidable_usv = np.zeros(n_usv, dtype=np.bool_)
+    unavoidable_obstacle = np.zeros(n_usv, dtype=np.bool_)
+    for k in range(i.shape[0]):
+        if still[k] and j[k] >= 0:
+            unavoidable_usv[i[k]] = True
+            unavoidable_usv[j[k]] = True
+        elif still[k]:
+            unavoidable_obstacle[i[k]] = True
+    return tau2, tau2 != tau0, brake, unavoidable_usv, unavoidable_obstacle, h.min() if h.size else np.inf
+
+
+@jit
+def _layer_over(eta, nu, tau_u_nominal, obstacles, obstacle_velocities, r_o, D, Dp, m11, m22, du, dv, T, usv_r_m,
+                margin_m, alpha, iu, ju):
+    i, j, _, h, drift, A_i, A_j = _constraints(eta, nu, obstacles, obstacle_velocities, r_o, D, Dp, m11, m22, du,
+                                               dv, usv_r_m, margin_m, iu, ju)
+    return _filter(nu[:, 0], tau_u_nominal, T, alpha, i, j, h, drift, A_i, A_j)
+
+
+@jit
+def safety_layer(eta, nu, tau_u_nominal, obstacles, obstacle_velocities, r_o, m11, m22, du, dv, T, usv_r_m,
+                 margin_m, alpha):
+    """The safety layer (S1-S8) with the hull's arrays and T, r_r, margin, alpha: the fields of SafetyResult."""
+    u = nu[:, 0]
+    D, Dp = braking_distance(u, m11, du, T), braking_distance_slope(u, m11, du, T)
+    iu, ju = candidate_usv_pairs(eta, nu, obstacle_velocities, D, Dp, m11, m22, du, dv, T, usv_r_m + margin_m, alpha)
+    return _layer_over(eta, nu, tau_u_nominal, obstacles, obstacle_velocities, r_o, D, Dp, m11, m22, du, dv, T,
+                       usv_r_m, margin_m, alpha, iu, ju)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -256,35 +358,17 @@ def safety_filter(eta: np.ndarray, nu: np.ndarray, tau_u_nominal: np.ndarray, ob
     `pairs` (USV rows i < j) defaults to `candidate_pairs`; the pairs it leaves out cannot fail (S8),
     so the result is the same as over every pair, except `min_barrier_m`, taken over the pairs used.
     """
-    T = hull.surge_limit(params)
-    alpha = params.safety_alpha
-    n_usv = eta.shape[0]
-    c = safety_constraints(eta, nu, obstacles, obstacle_velocities, r_o, hull, params, pairs)
-    tau0 = np.clip(tau_u_nominal, -T, T)
-    # Every gain of USV i has the sign -sgn(u_i) (S5): a correction of i always points that way.
-    brake_dir = -np.sign(nu[:, 0])
-    res0 = _residual(c, tau0, alpha)
-    d_i, d_j = surge_correction(res0, c.A_i, c.A_j)
-    mag = np.zeros(n_usv)
-    np.maximum.at(mag, c.i, np.abs(d_i))
-    pair = c.j >= 0
-    np.maximum.at(mag, c.j[pair], np.abs(d_j[pair]))
-    tau1 = np.clip(tau0 + brake_dir * mag, -T, T)
-
-    res1 = _residual(c, tau1, alpha)
-    failed = res1 < -_TOL
-    brake = np.zeros(n_usv, dtype=bool)
-    brake[c.i[failed & (c.A_i != 0.0)]] = True
-    brake[c.j[failed & pair & (c.A_j != 0.0)]] = True
-    tau2 = np.where(brake, brake_dir * T, tau1)
-
-    res2 = _residual(c, tau2, alpha)
-    still = res2 < -_TOL
-    unavoidable_usv = np.zeros(n_usv, dtype=bool)
-    unavoidable_usv[c.i[still & pair]] = True
-    unavoidable_usv[c.j[still & pair]] = True
-    unavoidable_obstacle = np.zeros(n_usv, dtype=bool)
-    unavoidable_obstacle[c.i[still & ~pair]] = True
-    return SafetyResult(tau_u=tau2, active=tau2 != tau0, braking=brake, unavoidable_usv=unavoidable_usv,
-                        unavoidable_obstacle=unavoidable_obstacle,
-                        min_barrier_m=float(c.h.min()) if c.h.size else float("inf"))
+    m11, m22, du, dv, T = _hull_arrays(hull, params)
+    tau = np.asarray(tau_u_nominal, dtype=float)
+    radii = (params.usv_safe_radius_m, params.safety_margin_m, params.safety_alpha)
+    if pairs is None:
+        out = safety_layer(eta, nu, tau, obstacles, obstacle_velocities, r_o, m11, m22, du, dv, T, *radii)
+    else:
+        u = nu[:, 0]
+        D, Dp = braking_distance(u, m11, du, T), braking_distance_slope(u, m11, du, T)
+        iu, ju = (np.asarray(p, dtype=np.intp) for p in pairs)
+        out = _layer_over(eta, nu, tau, obstacles, obstacle_velocities, r_o, D, Dp, m11, m22, du, dv, T, *radii,
+                          iu, ju)
+    tau_u, active, braking, usv, obstacle, h_min = out
+    return SafetyResult(tau_u=tau_u, active=active, braking=braking, unavoidable_usv=usv,
+                        unavoidable_obstacle=obstacle, min_barrier_m=float(h_min))

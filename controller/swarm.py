@@ -4,22 +4,31 @@ Call order: build :class:`~controller.params.HullModel` and
 :class:`~controller.params.ControllerParams` once, start the filter with
 :func:`initial_filter_state` from the first measured poses, then every communication
 step call :func:`control_step` with the measured eta and nu and the filter state it
-returned last time. Nothing is cached between calls except the filter's transition
-matrix per dt.
+returned last time. Nothing is cached between calls except the yaw-law gains and the
+filter's transition matrix per (params, dt).
+
+The law itself is one compiled function, :func:`control_law`, that calls the layers' compiled
+equations in the order of the paper; :func:`control_step` checks its inputs, unpacks the hull
+and the parameters for it and packs what it returns. One call into compiled code per step: the
+step's cost was the fixed overhead of some eighty small numpy calls (docs/performance.md).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
+import time
 
 import numpy as np
 
+from ._jit import jit
 from .allocation import (
     allocated_body_force,
+    filter_transition,
     force_angle,
     heading_filter_acceleration,
-    heading_filter_step,
+    heading_filter_advance,
     preliminary_input,
     sliding_surface,
     switching_term,
@@ -30,12 +39,15 @@ from .allocation import (
     yaw_moment,
 )
 from .gains import yaw_gains
-from .params import ControllerParams, HullModel, InsideSafeRadius, SafetyFilter, VirtualControl
-from .potentials import combined_auxiliary_field
-from .safety import safety_filter
-from .teleop import apply_task_jacobian_pinv, swarm_task_state, task_error
+from .params import (ControllerParams, GainRule, HullModel, SafetyFilter, SigmaNormalisation, VirtualControl,
+                     YawSwitching)
+from .potentials import auxiliary_field
+from .safety import safety_layer
+from .teleop import (_MEAN_SQUARE_VALUE, _PRINTED_VALUE, apply_task_jacobian_pinv, sigma_divisor, swarm_task_state,
+                     task_error)
 
-__all__ = ["ControlOutput", "FilterState", "TaskCommand", "control_step", "initial_filter_state"]
+__all__ = ["ControlOutput", "FilterState", "TaskCommand", "control_law", "control_step", "initial_filter_state",
+           "warm_up"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -136,6 +148,13 @@ class ControlOutput:
     min_safety_barrier_m: float = math.inf
 
 
+@jit
+def _obstacles_valid(r_o, R_o, margin_m, obstacle_velocities):
+    """(every 0 < r_o < R_o - margin, every velocity finite)"""
+    radii = bool(np.all((r_o > 0.0) & (r_o + margin_m < R_o)))
+    return radii, bool(np.all(np.isfinite(obstacle_velocities)))
+
+
 def _check_inputs(eta, nu, command, obstacle_positions, r_o, R_o, hull, params, filter_state, dt,
                   obstacle_velocities):
     # Ten positional parameters: a swapped argument must fail here, not deep in the law.
@@ -165,17 +184,104 @@ def _check_inputs(eta, nu, command, obstacle_positions, r_o, R_o, hull, params, 
             "obstacle_positions must have shape (m, 2) and both radii shape (m,), got "
             f"{obstacle_positions.shape}, {r_o.shape}, {R_o.shape}"
         )
+    if obstacle_velocities.shape != (m, 2):
+        raise ValueError(f"obstacle_velocities must be finite with shape ({m}, 2), got {obstacle_velocities.shape}")
     # CLAMP freezes the barrier at r + margin, which must lie inside the barrier's support.
-    margin = params.clamp_margin_m if params.inside_safe_radius is InsideSafeRadius.CLAMP else 0.0
-    if m and not np.all((r_o > 0.0) & (r_o + margin < R_o)):
+    margin = params.barrier_clamp_margin_m
+    radii_ok, velocities_ok = _obstacles_valid(r_o, R_o, margin, obstacle_velocities)
+    if not radii_ok:
         raise ValueError(
             f"each obstacle needs 0 < safe radius < avoid radius - {margin} m, "
             f"got safe {r_o.tolist()}, avoid {R_o.tolist()}"
         )
-    if obstacle_velocities.shape != (m, 2) or not np.all(np.isfinite(obstacle_velocities)):
+    if not velocities_ok:
         raise ValueError(f"obstacle_velocities must be finite with shape ({m}, 2), got {obstacle_velocities.shape}")
     if not (math.isfinite(dt) and dt > 0.0):
         raise ValueError(f"dt must be a positive finite number of seconds, got {dt!r}")
+
+
+@jit
+def control_law(eta, nu, X_h, X_h_dot, obstacles, obstacle_velocities, r_o, R_o, psi_a, psi_a_dot,
+                m11, m22, m33, du, dv, dr, tau_u_max, tau_r_max, lam, k6, layer_width, zeta, omega, transition,
+                k1, k2, k3, k4, k5, usv_safe_m, usv_avoid_m, clamp_margin_m, mean_square, speed_limit,
+                speed_limit_mps, feedforward, boundary_layer, safety, safety_alpha, safety_margin_m):
+    """Eqs. 3-31 and the safety layer for one step: the fields of ControlOutput in order, then the next
+    filter state. Arguments: control_step's, the hull's arrays, the yaw gains (arrays of shape (n,) or
+    (1,)), the filter's `filter_transition`, and ControllerParams' values with its options as flags."""
+    # A flag rather than the option's string: a string argument costs more to pass in than the step's sums.
+    normalisation = _MEAN_SQUARE_VALUE if mean_square else _PRINTED_VALUE
+    p, psi, r = eta[:, :2], eta[:, 2], nu[:, 2]
+    X_s = swarm_task_state(p, normalisation)
+    e_h = task_error(X_s, X_h)
+    phi, phi_dispersion, min_usv, min_obstacle, inside_usv, inside_obstacle = auxiliary_field(
+        p, obstacles, r_o, R_o, k1, k2, k3, usv_safe_m, usv_avoid_m, clamp_margin_m)
+
+    eta_dot_a = virtual_control(p, e_h, phi, k4, normalisation)
+    if speed_limit:
+        eta_dot_a[:, :2] += task_speed_limit_correction(p, e_h, phi_dispersion, k4, speed_limit_mps, normalisation)
+    if feedforward:
+        eta_dot_a += apply_task_jacobian_pinv(p, X_h_dot, normalisation)
+    xi = velocity_error(psi, nu, eta_dot_a)
+    tau_prime = preliminary_input(psi, nu, xi, m11, m22, du, dv, k5)
+
+    theta = force_angle(tau_prime)
+    psi_ref = psi + theta
+    psi_a_ddot = heading_filter_acceleration(psi_a, psi_a_dot, psi_ref, zeta, omega)
+    S = sliding_surface(psi, r, psi_a, psi_a_dot, lam)
+    switching = switching_term(S, boundary_layer, layer_width)
+    tau_r = yaw_moment(nu, psi_a_dot, psi_a_ddot, switching, m11, m22, m33, dr, lam, k6)
+    tau, saturated_u, saturated_r = allocated_body_force(tau_prime, tau_r, tau_u_max, tau_r_max)
+    tau_u = tau[:, 0].copy()
+    active = np.zeros(eta.shape[0], dtype=np.bool_)
+    braking, unavoidable_usv, unavoidable_obstacle, min_barrier = active, active, active, np.inf
+    if safety:
+        # Between the task layer and the allocation: the heading keeps Eq. 25, the surge force is capped.
+        tau_u, active, braking, unavoidable_usv, unavoidable_obstacle, min_barrier = safety_layer(
+            eta, nu, tau_u, obstacles, obstacle_velocities, r_o, m11, m22, du, dv, tau_u_max, usv_safe_m,
+            safety_margin_m, safety_alpha)
+        saturated_u = np.where(active, np.abs(tau_u) >= tau_u_max, saturated_u)
+
+    next_psi_a, next_psi_a_dot = heading_filter_advance(psi_a, psi_a_dot, psi_ref, transition)
+    return (tau_u, tau[:, 2].copy(), wrap_angle(psi - psi_a), e_h, X_s, saturated_u, saturated_r, theta, S,
+            min_usv, min_obstacle, inside_usv, inside_obstacle, active, braking, unavoidable_usv,
+            unavoidable_obstacle, min_barrier, next_psi_a, next_psi_a_dot)
+
+
+def _as_gain(value) -> np.ndarray:
+    return np.atleast_1d(np.asarray(value, dtype=float))
+
+
+@functools.lru_cache(maxsize=16)
+def _fleet_gains(params: ControllerParams, dt: float):
+    """The yaw gains of GainRule.GIVEN as arrays of shape (1,), and the filter's transition."""
+    g = yaw_gains(None, params, dt)
+    gains = tuple(_as_gain(v) for v in (g.lam, g.k6, g.boundary_layer_width, g.zeta, g.omega))
+    for a in gains:
+        a.flags.writeable = False
+    return gains, filter_transition(g.zeta, g.omega, dt)
+
+
+@functools.lru_cache(maxsize=16)
+def _fleet_limits(params: ControllerParams, n: int) -> tuple[np.ndarray, np.ndarray]:
+    limits = (np.full(n, params.tau_u_max_n), np.full(n, params.tau_r_max_nm))
+    for a in limits:
+        a.flags.writeable = False
+    return limits
+
+
+def _limits(hull: HullModel, params: ControllerParams) -> tuple[np.ndarray, np.ndarray]:
+    """Each USV's (tau_u_max, tau_r_max), as `HullModel.surge_limit` and `yaw_limit` give them."""
+    if hull.tau_u_max_n is None and hull.tau_r_max_nm is None:
+        return _fleet_limits(params, hull.n)
+    return hull.surge_limit(params), hull.yaw_limit(params)
+
+
+def _gains(hull: HullModel, params: ControllerParams, dt: float):
+    if params.gains is GainRule.GIVEN:
+        return _fleet_gains(params, dt)
+    g = yaw_gains(hull, params, dt)
+    return (tuple(_as_gain(v) for v in (g.lam, g.k6, g.boundary_layer_width, g.zeta, g.omega)),
+            filter_transition(g.zeta, g.omega, dt))
 
 
 def control_step(
@@ -229,71 +335,46 @@ def control_step(
     FilterState
         Filter state for the next call.
     """
-    eta = np.asarray(eta, dtype=float)
-    nu = np.asarray(nu, dtype=float)
-    obstacles = np.asarray(obstacle_positions, dtype=float).reshape(-1, 2)
-    r_o = np.asarray(obstacle_safe_radius_m, dtype=float).reshape(-1)
-    R_o = np.asarray(obstacle_avoid_radius_m, dtype=float).reshape(-1)
+    # C-contiguous float arrays: the compiled law then has one specialisation whoever calls it.
+    eta = np.ascontiguousarray(eta, dtype=float)
+    nu = np.ascontiguousarray(nu, dtype=float)
+    obstacles = np.ascontiguousarray(obstacle_positions, dtype=float).reshape(-1, 2)
+    r_o = np.ascontiguousarray(obstacle_safe_radius_m, dtype=float).reshape(-1)
+    R_o = np.ascontiguousarray(obstacle_avoid_radius_m, dtype=float).reshape(-1)
     obs_vel = (np.zeros_like(obstacles) if obstacle_velocities is None
-               else np.asarray(obstacle_velocities, dtype=float).reshape(-1, 2))
+               else np.ascontiguousarray(obstacle_velocities, dtype=float).reshape(-1, 2))
     _check_inputs(eta, nu, command, obstacles, r_o, R_o, hull, params, filter_state, dt, obs_vel)
 
-    p, psi, r = eta[:, :2], eta[:, 2], nu[:, 2]
-    spread = params.sigma_normalisation
-    X_s = swarm_task_state(p, normalisation=spread)
-    e_h = task_error(X_s, command.X_h)
-    aux = combined_auxiliary_field(p, obstacles, r_o, R_o, params)
+    (lam, k6, layer_width, zeta, omega), transition = _gains(hull, params, float(dt))
+    limit = params.task_speed_limit_mps
+    out = control_law(
+        eta, nu, command.X_h, command.X_h_dot, obstacles, obs_vel, r_o, R_o,
+        np.ascontiguousarray(filter_state.psi_a, dtype=float), np.ascontiguousarray(filter_state.psi_a_dot, dtype=float),
+        hull.m11, hull.m22, hull.m33, hull.du, hull.dv, hull.dr, *_limits(hull, params),
+        lam, k6, layer_width, zeta, omega, transition,
+        params.k1, params.k2, params.k3, params.k4, params.k5_value, params.usv_safe_radius_m,
+        params.usv_avoid_radius_m, params.barrier_clamp_margin_m,
+        params.sigma_normalisation is SigmaNormalisation.MEAN_SQUARE,
+        limit is not None, 0.0 if limit is None else limit, params.virtual_control is VirtualControl.FEEDFORWARD,
+        params.yaw_switching is YawSwitching.BOUNDARY_LAYER, params.safety_filter is SafetyFilter.BRAKING_BARRIER,
+        params.safety_alpha, params.safety_margin_m,
+    )  # fmt: skip
+    return ControlOutput(*out[:18]), FilterState(psi_a=out[18], psi_a_dot=out[19])
 
-    eta_dot_a = virtual_control(p, e_h, aux.phi, params.k4, normalisation=spread)
-    if params.task_speed_limit_mps is not None:
-        eta_dot_a[:, :2] += task_speed_limit_correction(
-            p, e_h, aux.phi_dispersion, params.k4, params.task_speed_limit_mps, normalisation=spread
-        )
-    if params.virtual_control is VirtualControl.FEEDFORWARD:
-        eta_dot_a += apply_task_jacobian_pinv(p, command.X_h_dot, normalisation=spread)
-    xi = velocity_error(psi, nu, eta_dot_a)
-    tau_prime = preliminary_input(psi, nu, xi, hull, params.k5_value)
 
-    theta = force_angle(tau_prime)
-    psi_ref = psi + theta
-    psi_a, psi_a_dot = filter_state.psi_a, filter_state.psi_a_dot
-    gains = yaw_gains(hull, params, dt)
-    psi_a_ddot = heading_filter_acceleration(psi_a, psi_a_dot, psi_ref, gains.zeta, gains.omega)
-    S = sliding_surface(psi, r, psi_a, psi_a_dot, gains.lam)
-    switching = switching_term(S, params.yaw_switching, gains.boundary_layer_width)
-    tau_r = yaw_moment(nu, psi_a_dot, psi_a_ddot, switching, hull, gains.lam, gains.k6)
-    tau, saturated_u, saturated_r = allocated_body_force(
-        tau_prime, tau_r, hull.surge_limit(params), hull.yaw_limit(params)
-    )
-    no = np.zeros(eta.shape[0], dtype=bool)
-    safety = None
-    if params.safety_filter is SafetyFilter.BRAKING_BARRIER:
-        # Between the task layer and the allocation: the heading keeps Eq. 25, the surge force is capped.
-        safety = safety_filter(eta, nu, tau[:, 0], obstacles, obs_vel, r_o, hull, params)
-        tau[:, 0] = safety.tau_u
-        saturated_u = np.where(safety.active, np.abs(safety.tau_u) >= hull.surge_limit(params), saturated_u)
+def warm_up() -> float:
+    """Compile what a control step and a recorder run, or load it from numba's cache; the seconds it took.
 
-    next_psi_a, next_psi_a_dot = heading_filter_step(
-        psi_a, psi_a_dot, psi_ref, gains.zeta, gains.omega, dt
-    )
-    output = ControlOutput(
-        tau_u=tau[:, 0],
-        tau_r=tau[:, 2],
-        psi_err=wrap_angle(psi - psi_a),
-        e_h=e_h,
-        X_s=X_s,
-        saturated_u=saturated_u,
-        saturated_r=saturated_r,
-        theta=theta,
-        sliding_surface=S,
-        min_usv_distance_m=aux.min_usv_distance_m,
-        min_obstacle_distance_m=aux.min_obstacle_distance_m,
-        usv_pairs_inside_safe=aux.usv_pairs_inside_safe,
-        obstacle_pairs_inside_safe=aux.obstacle_pairs_inside_safe,
-        safety_active=no if safety is None else safety.active,
-        safety_braking=no if safety is None else safety.braking,
-        safety_unavoidable_usv=no if safety is None else safety.unavoidable_usv,
-        safety_unavoidable_obstacle=no if safety is None else safety.unavoidable_obstacle,
-        min_safety_barrier_m=math.inf if safety is None else safety.min_barrier_m,
-    )
-    return output, FilterState(psi_a=next_psi_a, psi_a_dot=next_psi_a_dot)
+    A process whose cache is empty or stale (a fresh clone, an edited controller/*.py) compiles for
+    about a minute on its first step (docs/performance.md): a node that must answer within a
+    timeout calls this before it declares itself alive, and the launcher before it starts them.
+    """
+    started = time.perf_counter()
+    eta = np.array([[0.0, 0.0, 0.0], [30.0, 0.0, 1.0]])
+    hull = HullModel.uniform(2, m11=1.0, m22=1.0, m33=1.0, du=1.0, dv=1.0, dr=1.0)
+    control_step(eta, np.zeros((2, 3)), TaskCommand(X_h=np.array([15.0, 0.0, 80.0])), np.array([[100.0, 0.0]]),
+                 np.array([25.0]), np.array([50.0]), hull, ControllerParams(), initial_filter_state(eta), 0.01)
+    states = np.zeros((2, 6))  # the recorder's call: a view into its states
+    task_error(swarm_task_state(states[:, :2], normalisation=SigmaNormalisation.PRINTED), np.zeros(3))
+    sigma_divisor(2, SigmaNormalisation.PRINTED)  # the scenario loader's
+    return time.perf_counter() - started

@@ -8,6 +8,14 @@ PROJECT_ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = PROJECT_ROOT / "scenarios"
 
 
+@pytest.fixture(scope="session", autouse=True)
+def compiled_controller() -> float:
+    """The controller compiled (or loaded from numba's cache) once, before any test starts a node."""
+    from controller import warm_up
+
+    return warm_up()
+
+
 @pytest.fixture(scope="session")
 def usv3dof_fmu() -> Path:
     """The project's hull FMU, built once per session when missing or stale."""

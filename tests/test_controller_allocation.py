@@ -5,7 +5,6 @@ import pytest
 
 from controller import (
     HullModel,
-    YawSwitching,
     allocated_body_force,
     earth_velocity,
     force_angle,
@@ -54,7 +53,7 @@ def test_preliminary_input_by_hand_for_one_usv():
     # tau'_u = m11 (-k5 (-2) + r v) - m22 v r + du u = 120e3 * 1.1 - 17790 + 43000
     # tau'_v = m22 (-k5 (-1) - r u) + m11 u r + dv v = 177.9e3 * 0.3 + 24000 + 147000
     np.testing.assert_allclose(
-        preliminary_input(psi, nu, xi, hull, 0.5), [[157210.0, 224370.0]], rtol=1e-12
+        preliminary_input(psi, nu, xi, hull.m11, hull.m22, hull.du, hull.dv, 0.5), [[157210.0, 224370.0]], rtol=1e-12
     )
 
 
@@ -66,7 +65,7 @@ def test_preliminary_input_equals_matrix_form_of_eq24():
     nu = rng.normal(0, 2, (n, 3))
     xi = rng.normal(0, 3, (n, 3))
     k5 = 0.7
-    got = preliminary_input(psi, nu, xi, hull, k5)
+    got = preliminary_input(psi, nu, xi, hull.m11, hull.m22, hull.du, hull.dv, k5)
     for i in range(n):
         c, s = np.cos(psi[i]), np.sin(psi[i])
         J = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
@@ -119,9 +118,9 @@ def test_sliding_surface_uses_rate_and_wrapped_heading_error():
 
 def test_switching_term_sign_and_boundary_layer():
     S = np.array([-1.0, -0.05, 0.0, 0.02, 0.3])
-    np.testing.assert_array_equal(switching_term(S, YawSwitching.SIGN, 0.1), [-1.0, -1.0, 0.0, 1.0, 1.0])
+    np.testing.assert_array_equal(switching_term(S, False, 0.1), [-1.0, -1.0, 0.0, 1.0, 1.0])
     np.testing.assert_allclose(
-        switching_term(S, YawSwitching.BOUNDARY_LAYER, 0.1), [-1.0, -0.5, 0.0, 0.2, 1.0], rtol=1e-14
+        switching_term(S, True, 0.1), [-1.0, -0.5, 0.0, 0.2, 1.0], rtol=1e-14
     )
 
 

@@ -33,6 +33,11 @@ PAPER_HULL = dict(m11=120e3, m22=177.9e3, m33=636e5, du=215e2, dv=147e3, dr=802e
 NO_OBSTACLES = (np.zeros((0, 2)), np.zeros(0), np.zeros(0))
 
 
+def HULL_YAW(hull):
+    """The hull arrays yaw_moment takes."""
+    return hull.m11, hull.m22, hull.m33, hull.dr
+
+
 def hull_dynamics(x, tau, hull):
     """Right-hand side of Eq. 1 for states x = (x, y, psi, u, v, r), shape (n, 6)."""
     psi, u, v, r = x[:, 2], x[:, 3], x[:, 4], x[:, 5]
@@ -63,8 +68,8 @@ def test_yaw_moment_gives_eq28_on_the_yaw_row(mode):
     hull, nu, psi, psi_a, psi_a_dot, psi_ref = random_yaw_case(1)
     psi_a_ddot = heading_filter_acceleration(psi_a, psi_a_dot, psi_ref, params.zeta, params.omega)
     S = sliding_surface(psi, nu[:, 2], psi_a, psi_a_dot, params.lam)
-    sw = switching_term(S, mode, 0.5)
-    tau_r = yaw_moment(nu, psi_a_dot, psi_a_ddot, sw, hull, params.lam, params.k6)
+    sw = switching_term(S, mode is YawSwitching.BOUNDARY_LAYER, 0.5)
+    tau_r = yaw_moment(nu, psi_a_dot, psi_a_ddot, sw, *HULL_YAW(hull), params.lam, params.k6)
     u, v, r = nu.T
     r_dot = ((hull.m11 - hull.m22) * u * v - hull.dr * r + tau_r) / hull.m33
     eq28 = -params.lam * r + params.lam * psi_a_dot + psi_a_ddot - params.k6 * sw
@@ -83,8 +88,8 @@ def test_sliding_variable_decays_at_the_switching_rate(mode, width):
     nu[:, 2] += 0.2 * np.sign(sliding_surface(psi, nu[:, 2], psi_a, psi_a_dot, params.lam))
     S0 = sliding_surface(psi, nu[:, 2], psi_a, psi_a_dot, params.lam)
     assert np.all(np.abs(S0) > 0.2) and np.all(np.abs(S0) < width) != (mode is YawSwitching.SIGN)
-    sw = switching_term(S0, mode, width)
-    tau_r = yaw_moment(nu, psi_a_dot, psi_a_ddot, sw, hull, params.lam, params.k6)
+    sw = switching_term(S0, mode is YawSwitching.BOUNDARY_LAYER, width)
+    tau_r = yaw_moment(nu, psi_a_dot, psi_a_ddot, sw, *HULL_YAW(hull), params.lam, params.k6)
     tau = np.column_stack((np.full(n, 3e5), np.zeros(n), tau_r))
 
     def rhs(_, y):

@@ -28,8 +28,9 @@ from controller import (
 )
 
 H = 1e-6
-VANISH = dict(inside=InsideSafeRadius.VANISH, clamp_margin_m=0.5)
-CLAMP = dict(inside=InsideSafeRadius.CLAMP, clamp_margin_m=0.5)
+# VANISH is the clamp at r itself: the printed barrier and its gradient are 0 there.
+VANISH = dict(clamp_margin_m=0.0)
+CLAMP = dict(clamp_margin_m=0.5)
 BOTH = pytest.mark.parametrize("rule", [VANISH, CLAMP], ids=["vanish", "clamp"])
 
 
@@ -182,7 +183,7 @@ def test_dispersion_field_is_minus_gradient_of_half_dispersion_potential(seed):
 def test_combined_field_weights_and_matches_combined_potential(inside, seed):
     p, obstacles, r_o, R_o = scene(seed)
     params = ControllerParams(k1=3.0, k2=7.0, k3=0.4, inside_safe_radius=inside)
-    rule = dict(inside=inside, clamp_margin_m=params.clamp_margin_m)
+    rule = dict(clamp_margin_m=params.barrier_clamp_margin_m)
     aux = combined_auxiliary_field(p, obstacles, r_o, R_o, params)
     weighted = (
         3.0 * obstacle_field(p, obstacles, r_o, R_o, **rule)
@@ -239,7 +240,7 @@ def test_obstacle_dense_and_tree_searches_agree(n, m):
         s: set(zip(*(a.tolist() for a in obstacle_pairs_within(p, obstacles, R_o, s))))
         for s in NeighbourSearch
     }
-    assert found[NeighbourSearch.DENSE] == found[NeighbourSearch.TREE] == found[NeighbourSearch.AUTO]
+    assert found[NeighbourSearch.DENSE] == found[NeighbourSearch.GRID] == found[NeighbourSearch.AUTO]
     assert len(found[NeighbourSearch.DENSE]) > 0
     fields = [obstacle_field(p, obstacles, r_o, R_o, search=s, **CLAMP) for s in NeighbourSearch]
     for f in fields[1:]:

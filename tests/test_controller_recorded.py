@@ -42,8 +42,8 @@ def test_control_step_equals_the_recorded_numpy_outputs(group):
             if want.dtype == bool or np.issubdtype(want.dtype, np.integer):
                 assert np.array_equal(have, want), (label, key)
                 continue
-            err = np.abs(have - want) / np.maximum(1.0, np.abs(want))
-            err = np.where(have == want, 0.0, err)  # inf == inf
+            with np.errstate(invalid="ignore"):  # inf - inf where both are inf
+                err = np.where(have == want, 0.0, np.abs(have - want) / np.maximum(1.0, np.abs(want)))
             assert np.all(err <= TOL), (label, key, float(np.max(err)))
             worst = max(worst, float(np.max(err, initial=0.0)))
             if not np.array_equal(have, want) and args[0].shape[0] <= EXACT_UP_TO_N:

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from controller import (ControllerParams, HullModel, barrier_rate, braking_distance, braking_distance_slope,
-                        braking_reach, braking_reach_rate, safety_barrier, safety_constraints, safety_filter,
-                        surge_correction)
+                        braking_reach, braking_reach_rate, heading_components, safety_barrier, safety_constraints,
+                        safety_filter, surge_correction)
 
 # The paper's 13 m hull.
 M11, M22, M33, DU, DV, DR = 120e3, 177.9e3, 636e5, 215e2, 147e3, 802e4
@@ -16,6 +16,13 @@ T = 1.0e6
 
 def hull(n):
     return HullModel.uniform(n, m11=M11, m22=M22, m33=M33, du=DU, dv=DV, dr=DR)
+
+
+def reach(psi, nu, n):
+    """(S3) along n of USVs of the paper's hull heading psi, with their braking distance (S1)."""
+    one = np.ones(len(psi))
+    D = braking_distance(nu[:, 0], M11 * one, DU * one, T)
+    return braking_reach(*heading_components(np.cos(psi), np.sin(psi), n), nu, D, M22 * one, DV * one)
 
 
 def test_braking_distance_is_the_integral_of_the_surge_braking():
@@ -39,31 +46,28 @@ def test_braking_distance_slope_is_its_derivative():
 
 def test_braking_reach_by_hand():
     D10 = braking_distance(np.array([10.0]), M11, DU, T)[0]
-    one = np.ones(1)
     north, east = np.array([[1.0, 0.0]]), np.array([[0.0, 1.0]])
-    args = (M11 * one, M22 * one, DU * one, DV * one, T)
     # Heading north at 10 m/s: all of D ahead, nothing abeam, nothing astern.
     nu = np.array([[10.0, 0.0, 0.0]])
-    assert braking_reach(np.zeros(1), nu, north, *args)[0] == pytest.approx(D10)
-    assert braking_reach(np.zeros(1), nu, east, *args)[0] == 0.0
-    assert braking_reach(np.zeros(1), nu, -north, *args)[0] == 0.0
+    assert reach(np.zeros(1), nu, north)[0] == pytest.approx(D10)
+    assert reach(np.zeros(1), nu, east)[0] == 0.0
+    assert reach(np.zeros(1), nu, -north)[0] == 0.0
     # 60 deg off the bow: D cos 60.
     n60 = np.array([[0.5, math.sqrt(3) / 2]])
-    assert braking_reach(np.zeros(1), nu, n60, *args)[0] == pytest.approx(D10 / 2)
+    assert reach(np.zeros(1), nu, n60)[0] == pytest.approx(D10 / 2)
     # Sway 2 m/s to starboard (east when heading north): m22/dv * 2 towards east.
     nu = np.array([[0.0, 2.0, 0.0]])
-    assert braking_reach(np.zeros(1), nu, east, *args)[0] == pytest.approx(M22 / DV * 2.0)
+    assert reach(np.zeros(1), nu, east)[0] == pytest.approx(M22 / DV * 2.0)
     # Going astern at 10 m/s heading north: the reach is towards the south.
     nu = np.array([[-10.0, 0.0, 0.0]])
-    assert braking_reach(np.zeros(1), nu, -north, *args)[0] == pytest.approx(D10)
+    assert reach(np.zeros(1), nu, -north)[0] == pytest.approx(D10)
 
 
 def test_braking_reach_holds_for_the_braking_manoeuvre():
     """Integrating Eq. 1 at full reverse thrust, heading held: the advance along n never exceeds b(n)."""
     psi, nu0 = 0.4, np.array([9.0, 1.5, 0.0])
     n = np.array([[math.cos(0.9), math.sin(0.9)]])
-    one = np.ones(1)
-    b = braking_reach(np.array([psi]), nu0[None], n, M11 * one, M22 * one, DU * one, DV * one, T)[0]
+    b = reach(np.array([psi]), nu0[None], n)[0]
     u, v, pos, dt, advance = nu0[0], nu0[1], np.zeros(2), 1e-4, 0.0
     while u > 0 or abs(v) > 1e-6:
         tau = -T if u > 0 else 0.0
@@ -108,8 +112,11 @@ def test_reach_rate_gain_is_the_slope_over_m11():
     nu = np.array([[8.0, 0.0, 0.0]])
     n, n_dot = np.array([[1.0, 0.0]]), np.zeros((1, 2))
     one = np.ones(1)
-    drift, gain = braking_reach_rate(np.zeros(1), nu, n, n_dot, M11 * one, M22 * one, DU * one, DV * one, T)
-    Dp = braking_distance_slope(np.array([8.0]), M11, DU, T)[0]
+    D, Dp = braking_distance(nu[:, 0], M11, DU, T), braking_distance_slope(nu[:, 0], M11, DU, T)
+    cos, sin = np.ones(1), np.zeros(1)
+    drift, gain = braking_reach_rate(*heading_components(cos, sin, n), *heading_components(cos, sin, n_dot), nu, D,
+                                     Dp, M11 * one, M22 * one, DU * one, DV * one)
+    Dp = Dp[0]
     assert gain[0] == pytest.approx(Dp / M11)
     assert drift[0] == pytest.approx(Dp * (-DU * 8.0) / M11)
 

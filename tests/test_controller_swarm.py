@@ -63,12 +63,13 @@ def test_control_step_composes_the_layer_functions(virtual, limit):
         eta_dot_a[:, :2] += task_speed_limit_correction(p, e_h, aux.phi_dispersion, params.k4, limit)
     if virtual is VirtualControl.FEEDFORWARD:
         eta_dot_a = eta_dot_a + apply_task_jacobian_pinv(p, command.X_h_dot)
-    tau_p = preliminary_input(psi, nu, velocity_error(psi, nu, eta_dot_a), hull, params.k5_value)
+    tau_p = preliminary_input(psi, nu, velocity_error(psi, nu, eta_dot_a), hull.m11, hull.m22, hull.du, hull.dv,
+                              params.k5_value)
     ref = psi + force_angle(tau_p)
     acc = heading_filter_acceleration(state.psi_a, state.psi_a_dot, ref, params.zeta, params.omega)
     S = sliding_surface(psi, nu[:, 2], state.psi_a, state.psi_a_dot, params.lam)
-    switching = switching_term(S, params.yaw_switching, params.boundary_layer_width)
-    tau_r = yaw_moment(nu, state.psi_a_dot, acc, switching, hull, params.lam, params.k6)
+    switching = switching_term(S, params.yaw_switching == "boundary_layer", params.boundary_layer_width)
+    tau_r = yaw_moment(nu, state.psi_a_dot, acc, switching, hull.m11, hull.m22, hull.m33, hull.dr, params.lam, params.k6)
     tau, sat_u, sat_r = allocated_body_force(tau_p, tau_r, 1e6, 1e9)
 
     np.testing.assert_allclose(out.X_s, X_s, rtol=1e-15)

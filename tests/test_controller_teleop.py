@@ -27,7 +27,8 @@ def test_task_state_by_hand():
 
 
 def test_task_error_is_state_minus_command():
-    np.testing.assert_array_equal(task_error([1.0, 2.0, 90.0], [4.0, -1.0, 80.0]), [-3.0, 3.0, 10.0])
+    np.testing.assert_array_equal(task_error(np.array([1.0, 2.0, 90.0]), np.array([4.0, -1.0, 80.0])),
+                                  [-3.0, 3.0, 10.0])
 
 
 def test_jacobian_matches_central_differences(positions):
