@@ -29,6 +29,7 @@ from typing import IO, Sequence
 
 import numpy as np
 
+import controller
 from usv_swarm.localrun import RUN_DIR_ENV, LocalRun
 from usv_swarm.results import close_abandoned
 from usv_swarm.scenario import Scenario, load_scenario
@@ -301,6 +302,8 @@ def run_distributed(scenario: Scenario, out_dir: str | Path, mode: str, args=Non
     """
     out_dir = Path(out_dir)
     quiet = bool(getattr(args, "quiet", False))
+    # Compiled here, once, so that no node compiles within its start timeout.
+    controller.warm_up()
     options = []
     for attr in ("stale_periods", "start_timeout", "input_timeout"):
         if getattr(args, attr, None) is not None:

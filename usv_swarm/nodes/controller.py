@@ -20,6 +20,7 @@ import time
 import numpy as np
 import zenoh
 
+from controller import warm_up
 from plants import HULL_PARAMETER_ROLES
 from usv_swarm.loop import SwarmController
 from usv_swarm.nodes.common import (OPERATOR_LEAD, RECORDER_WINDOW, Clock, InputTimeout, Node, RunEnded, RunPlan,
@@ -129,6 +130,8 @@ def main(conf: zenoh.Config, node_args: dict, *, stale_periods: int = 5) -> int:
                 inputs["states"] = {p: node.ring(node.keys.state(p), MsgType.STATE) for p in plan.plants}
 
         tau = _TauPublisher(node, np.array(scenario.usv_ids, dtype=np.uint32))
+        # Before the token: a first step that compiled (or even loaded from the cache) would eat the timeouts.
+        warm_up()
         node.declare_alive()
         try:
             plan, hulls = coordinate_start(node, expected_inputs, declare_state_rings)

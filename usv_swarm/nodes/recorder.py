@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from controller import SigmaNormalisation, swarm_task_state, task_error
+from controller import SigmaNormalisation, swarm_task_state, task_error, warm_up
 from usv_swarm.nodes import EXIT_RUN_FAILED
 from usv_swarm.nodes.common import (OFF_CRITICAL_PATH_NICENESS, OPERATOR_LEAD, PROGRESS_EVERY, Clock, InputTimeout,
                                     Node, PeerLost, RunAborted, RunEnded, Stats, Terminated, float_view)
@@ -179,6 +179,7 @@ def main(conf: zenoh.Config, node_args: dict, out_dir: str | Path, *, stale_peri
         for key, kind in ((node.keys.state_all, "state"), (node.keys.tau, "tau"),
                           (node.keys.command, "command"), (node.keys.obstacles, "obstacles")):
             node.subscribe(key, kind)
+        warm_up()  # its e_h is the controller's compiled code, ready before the token
         node.declare_alive()
         try:
             plan = await_start(node, lambda plan: expected_inputs(plan) | {("tau", "tau")})
