@@ -76,14 +76,20 @@ if _PackageLocator not in caching.CacheImpl._locator_classes:
     caching.CacheImpl._locator_classes.insert(0, _PackageLocator)
 
 
+_uncached: list[str] = []
+
+
 def jit(func):
     """Compile `func` in nopython mode, cached on disk where a cache directory is writable."""
     options = dict(error_model="numpy")
     try:
         return numba.njit(cache=True, **options)(func)
     except RuntimeError as err:  # numba: "cannot cache function ...: no locator available"
-        warnings.warn(f"controller: {err}; compiling {func.__name__} without a cache (set NUMBA_CACHE_DIR "
-                      "to a writable directory to keep the compiled code)", RuntimeWarning, stacklevel=2)
+        if not _uncached:  # once per process, not once per function
+            warnings.warn(f"controller: {err}; the controller compiles in memory, about a minute in every "
+                          "process: set NUMBA_CACHE_DIR to a writable directory to keep it", RuntimeWarning,
+                          stacklevel=2)
+        _uncached.append(func.__name__)
         return numba.njit(**options)(func)
 
 
