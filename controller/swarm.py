@@ -4,8 +4,9 @@ Call order: build :class:`~controller.params.HullModel` and
 :class:`~controller.params.ControllerParams` once, start the filter with
 :func:`initial_filter_state` from the first measured poses, then every communication
 step call :func:`control_step` with the measured eta and nu and the filter state it
-returned last time. Nothing is cached between calls except the yaw-law gains and the
-filter's transition matrix per (params, dt).
+returned last time. Nothing is cached between calls but what follows from the parameters
+alone: the yaw-law gains and the filter's transition matrix per (params, dt), the fleet's
+limits per (params, n), the parameters as the compiled law takes them.
 
 The law itself is one compiled function, :func:`control_law`, that calls the layers' compiled
 equations in the order of the paper; :func:`control_step` checks its inputs, unpacks the hull
@@ -205,9 +206,15 @@ def control_law(eta, nu, X_h, X_h_dot, obstacles, obstacle_velocities, r_o, R_o,
                 m11, m22, m33, du, dv, dr, tau_u_max, tau_r_max, lam, k6, layer_width, zeta, omega, transition,
                 k1, k2, k3, k4, k5, usv_safe_m, usv_avoid_m, clamp_margin_m, mean_square, speed_limit,
                 speed_limit_mps, feedforward, boundary_layer, safety, safety_alpha, safety_margin_m):
-    """Eqs. 3-31 and the safety layer for one step: the fields of ControlOutput in order, then the next
-    filter state. Arguments: control_step's, the hull's arrays, the yaw gains (arrays of shape (n,) or
-    (1,)), the filter's `filter_transition`, and ControllerParams' values with its options as flags."""
+    """Eqs. 3-31 and the safety layer for one step, from control_step's arguments, the hull's arrays, the
+    yaw gains (arrays of shape (n,) or (1,)), the filter's `filter_transition`, and ControllerParams' values
+    with its options as flags.
+
+    Returns rows (tau_u, tau_r, psi_err, theta, S, next psi^a, next psi^a') of shape (7, n); rows
+    (saturated_u, saturated_r, safety active, braking, unavoidable USV, unavoidable obstacle) of shape
+    (6, n); rows (e_h, X_s) of shape (2, 3); then min_usv_distance_m, min_obstacle_distance_m,
+    usv_pairs_inside_safe, obstacle_pairs_inside_safe and min_safety_barrier_m.
+    """
     # A flag rather than the option's string: a string argument costs more to pass in than the step's sums.
     normalisation = _MEAN_SQUARE_VALUE if mean_square else _PRINTED_VALUE
     p, psi, r = eta[:, :2], eta[:, 2], nu[:, 2]
@@ -242,9 +249,16 @@ def control_law(eta, nu, X_h, X_h_dot, obstacles, obstacle_velocities, r_o, R_o,
         saturated_u = np.where(active, np.abs(tau_u) >= tau_u_max, saturated_u)
 
     next_psi_a, next_psi_a_dot = heading_filter_advance(psi_a, psi_a_dot, psi_ref, transition)
-    return (tau_u, tau[:, 2].copy(), wrap_angle(psi - psi_a), e_h, X_s, saturated_u, saturated_r, theta, S,
-            min_usv, min_obstacle, inside_usv, inside_obstacle, active, braking, unavoidable_usv,
-            unavoidable_obstacle, min_barrier, next_psi_a, next_psi_a_dot)
+    # Three arrays rather than fifteen: handing each array back to Python costs about half a microsecond.
+    per_usv = np.empty((7, eta.shape[0]))
+    per_usv[0], per_usv[1], per_usv[2], per_usv[3] = tau_u, tau[:, 2], wrap_angle(psi - psi_a), theta
+    per_usv[4], per_usv[5], per_usv[6] = S, next_psi_a, next_psi_a_dot
+    flags = np.empty((6, eta.shape[0]), dtype=np.bool_)
+    flags[0], flags[1], flags[2] = saturated_u, saturated_r, active
+    flags[3], flags[4], flags[5] = braking, unavoidable_usv, unavoidable_obstacle
+    task = np.empty((2, 3))
+    task[0], task[1] = e_h, X_s
+    return per_usv, flags, task, min_usv, min_obstacle, inside_usv, inside_obstacle, min_barrier
 
 
 def _as_gain(value) -> np.ndarray:
@@ -259,6 +273,18 @@ def _fleet_gains(params: ControllerParams, dt: float):
     for a in gains:
         a.flags.writeable = False
     return gains, filter_transition(g.zeta, g.omega, dt)
+
+
+@functools.lru_cache(maxsize=16)
+def _law_parameters(params: ControllerParams) -> tuple:
+    """control_law's arguments from k1 on: ControllerParams' values, its options as flags."""
+    limit = params.task_speed_limit_mps
+    return (params.k1, params.k2, params.k3, params.k4, params.k5_value, params.usv_safe_radius_m,
+            params.usv_avoid_radius_m, params.barrier_clamp_margin_m,
+            params.sigma_normalisation is SigmaNormalisation.MEAN_SQUARE,
+            limit is not None, 0.0 if limit is None else limit, params.virtual_control is VirtualControl.FEEDFORWARD,
+            params.yaw_switching is YawSwitching.BOUNDARY_LAYER, params.safety_filter is SafetyFilter.BRAKING_BARRIER,
+            params.safety_alpha, params.safety_margin_m)
 
 
 @functools.lru_cache(maxsize=16)
@@ -346,20 +372,24 @@ def control_step(
     _check_inputs(eta, nu, command, obstacles, r_o, R_o, hull, params, filter_state, dt, obs_vel)
 
     (lam, k6, layer_width, zeta, omega), transition = _gains(hull, params, float(dt))
-    limit = params.task_speed_limit_mps
     out = control_law(
         eta, nu, command.X_h, command.X_h_dot, obstacles, obs_vel, r_o, R_o,
         np.ascontiguousarray(filter_state.psi_a, dtype=float), np.ascontiguousarray(filter_state.psi_a_dot, dtype=float),
         hull.m11, hull.m22, hull.m33, hull.du, hull.dv, hull.dr, *_limits(hull, params),
-        lam, k6, layer_width, zeta, omega, transition,
-        params.k1, params.k2, params.k3, params.k4, params.k5_value, params.usv_safe_radius_m,
-        params.usv_avoid_radius_m, params.barrier_clamp_margin_m,
-        params.sigma_normalisation is SigmaNormalisation.MEAN_SQUARE,
-        limit is not None, 0.0 if limit is None else limit, params.virtual_control is VirtualControl.FEEDFORWARD,
-        params.yaw_switching is YawSwitching.BOUNDARY_LAYER, params.safety_filter is SafetyFilter.BRAKING_BARRIER,
-        params.safety_alpha, params.safety_margin_m,
+        lam, k6, layer_width, zeta, omega, transition, *_law_parameters(params),
     )  # fmt: skip
-    return ControlOutput(*out[:18]), FilterState(psi_a=out[18], psi_a_dot=out[19])
+    per_usv, flags, task, min_usv, min_obstacle, inside_usv, inside_obstacle, min_barrier = out
+    tau_u, tau_r, psi_err, theta, S, next_psi_a, next_psi_a_dot = per_usv
+    saturated_u, saturated_r, active, braking, unavoidable_usv, unavoidable_obstacle = flags
+    output = ControlOutput(
+        tau_u=tau_u, tau_r=tau_r, psi_err=psi_err, e_h=task[0], X_s=task[1], saturated_u=saturated_u,
+        saturated_r=saturated_r, theta=theta, sliding_surface=S, min_usv_distance_m=min_usv,
+        min_obstacle_distance_m=min_obstacle, usv_pairs_inside_safe=inside_usv,
+        obstacle_pairs_inside_safe=inside_obstacle, safety_active=active, safety_braking=braking,
+        safety_unavoidable_usv=unavoidable_usv, safety_unavoidable_obstacle=unavoidable_obstacle,
+        min_safety_barrier_m=min_barrier,
+    )  # fmt: skip
+    return output, FilterState(psi_a=next_psi_a, psi_a_dot=next_psi_a_dot)
 
 
 def warm_up() -> float:
