@@ -5,8 +5,9 @@ Call order: build :class:`~controller.params.HullModel` and
 :func:`initial_filter_state` from the first measured poses, then every communication
 step call :func:`control_step` with the measured eta and nu and the filter state it
 returned last time. Nothing is cached between calls but what follows from the parameters
-alone: the yaw-law gains and the filter's transition matrix per (params, dt), the fleet's
-limits per (params, n), the parameters as the compiled law takes them.
+alone: for a fleet without limits of its own under GainRule.GIVEN, the limits, yaw-law gains,
+the filter's transition matrix and the parameters as the compiled law takes them, per
+(params, n, dt); otherwise the transition matrix per (dt, zeta, omega).
 
 The law itself is one compiled function, :func:`control_law`, that calls the layers' compiled
 equations in the order of the paper; :func:`control_step` checks its inputs, unpacks the hull
@@ -261,21 +262,6 @@ def control_law(eta, nu, X_h, X_h_dot, obstacles, obstacle_velocities, r_o, R_o,
     return per_usv, flags, task, min_usv, min_obstacle, inside_usv, inside_obstacle, min_barrier
 
 
-def _as_gain(value) -> np.ndarray:
-    return np.atleast_1d(np.asarray(value, dtype=float))
-
-
-@functools.lru_cache(maxsize=16)
-def _fleet_gains(params: ControllerParams, dt: float):
-    """The yaw gains of GainRule.GIVEN as arrays of shape (1,), and the filter's transition."""
-    g = yaw_gains(None, params, dt)
-    gains = tuple(_as_gain(v) for v in (g.lam, g.k6, g.boundary_layer_width, g.zeta, g.omega))
-    for a in gains:
-        a.flags.writeable = False
-    return gains, filter_transition(g.zeta, g.omega, dt)
-
-
-@functools.lru_cache(maxsize=16)
 def _law_parameters(params: ControllerParams) -> tuple:
     """control_law's arguments from k1 on: ControllerParams' values, its options as flags."""
     limit = params.task_speed_limit_mps
@@ -287,27 +273,31 @@ def _law_parameters(params: ControllerParams) -> tuple:
             params.safety_alpha, params.safety_margin_m)
 
 
-@functools.lru_cache(maxsize=16)
-def _fleet_limits(params: ControllerParams, n: int) -> tuple[np.ndarray, np.ndarray]:
-    limits = (np.full(n, params.tau_u_max_n), np.full(n, params.tau_r_max_nm))
-    for a in limits:
-        a.flags.writeable = False
-    return limits
-
-
-def _limits(hull: HullModel, params: ControllerParams) -> tuple[np.ndarray, np.ndarray]:
-    """Each USV's (tau_u_max, tau_r_max), as `HullModel.surge_limit` and `yaw_limit` give them."""
-    if hull.tau_u_max_n is None and hull.tau_r_max_nm is None:
-        return _fleet_limits(params, hull.n)
-    return hull.surge_limit(params), hull.yaw_limit(params)
-
-
-def _gains(hull: HullModel, params: ControllerParams, dt: float):
-    if params.gains is GainRule.GIVEN:
-        return _fleet_gains(params, dt)
+def _hull_arguments(hull: HullModel, params: ControllerParams, dt: float) -> tuple:
+    """control_law's arguments from tau_u_max on: limits and yaw gains per USV, the filter's transition
+    (shape (4, n), or (4, 1) for one zeta and omega), the parameters."""
     g = yaw_gains(hull, params, dt)
-    return (tuple(_as_gain(v) for v in (g.lam, g.k6, g.boundary_layer_width, g.zeta, g.omega)),
-            filter_transition(g.zeta, g.omega, dt))
+    gains = [np.atleast_1d(np.asarray(v, dtype=float)) for v in (g.lam, g.k6, g.boundary_layer_width, g.zeta, g.omega)]
+    return (hull.surge_limit(params), hull.yaw_limit(params), *gains, filter_transition(g.zeta, g.omega, dt),
+            *_law_parameters(params))
+
+
+@functools.lru_cache(maxsize=16)
+def _fleet_arguments(params: ControllerParams, n: int, dt: float) -> tuple:
+    """`_hull_arguments` of n USVs without limits of their own under GainRule.GIVEN: params and dt alone
+    give them, so they are computed once (hashing ControllerParams once a step, not thrice)."""
+    hull = HullModel.uniform(n, m11=1.0, m22=1.0, m33=1.0, du=1.0, dv=1.0, dr=1.0)
+    arguments = _hull_arguments(hull, params, dt)
+    for a in arguments:
+        if isinstance(a, np.ndarray):
+            a.flags.writeable = False
+    return arguments
+
+
+def _arguments(hull: HullModel, params: ControllerParams, dt: float) -> tuple:
+    if params.gains is GainRule.GIVEN and hull.tau_u_max_n is None and hull.tau_r_max_nm is None:
+        return _fleet_arguments(params, hull.n, dt)
+    return _hull_arguments(hull, params, dt)
 
 
 def control_step(
@@ -371,12 +361,10 @@ def control_step(
                else np.ascontiguousarray(obstacle_velocities, dtype=float).reshape(-1, 2))
     _check_inputs(eta, nu, command, obstacles, r_o, R_o, hull, params, filter_state, dt, obs_vel)
 
-    (lam, k6, layer_width, zeta, omega), transition = _gains(hull, params, float(dt))
     out = control_law(
         eta, nu, command.X_h, command.X_h_dot, obstacles, obs_vel, r_o, R_o,
         np.ascontiguousarray(filter_state.psi_a, dtype=float), np.ascontiguousarray(filter_state.psi_a_dot, dtype=float),
-        hull.m11, hull.m22, hull.m33, hull.du, hull.dv, hull.dr, *_limits(hull, params),
-        lam, k6, layer_width, zeta, omega, transition, *_law_parameters(params),
+        hull.m11, hull.m22, hull.m33, hull.du, hull.dv, hull.dr, *_arguments(hull, params, float(dt)),
     )  # fmt: skip
     per_usv, flags, task, min_usv, min_obstacle, inside_usv, inside_obstacle, min_barrier = out
     tau_u, tau_r, psi_err, theta, S, next_psi_a, next_psi_a_dot = per_usv
