@@ -22,10 +22,13 @@ from ._jit import jit
 __all__ = ["ALL_USV_PAIRS_UP_TO", "DENSE_OBSTACLE_PAIRS_UP_TO", "NeighbourSearch", "obstacle_pairs_within",
            "usv_pairs_within"]
 
-#: Up to this many USVs every pair is tested; the grid costs more below it (bench_controller.py --pairs).
+# Where the grid starts to pay, by `python bench/bench_controller.py --pairs` (2026-12-15): USV pairs
+# within 20 m, 64 USVs 11.0 us dense / 11.9 grid, 100 USVs 14.5 / 13.3; USV-obstacle pairs within
+# 50 m, 100 x 200 27.5 / 94.2 (the grid's cells hold many obstacles), 1000 x 64 66.3 / 44.2.
+#: Up to this many USVs every pair is tested.
 ALL_USV_PAIRS_UP_TO = 64
 #: Up to this many USV-obstacle pairs every one is tested.
-DENSE_OBSTACLE_PAIRS_UP_TO = 8000
+DENSE_OBSTACLE_PAIRS_UP_TO = 25000
 
 
 class NeighbourSearch(enum.Enum):
