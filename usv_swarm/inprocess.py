@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from controller import warm_up
 from plants import CompositePlant, FmuPlant, Plant
 from usv_swarm.loop import SwarmController
 from usv_swarm.results import MetricsOnly, ResultsWriter
@@ -61,6 +62,7 @@ def run_inprocess(scenario: Scenario, out_dir: str | Path | None, *, progress: b
         controller = SwarmController(scenario.controller, plant.hull_parameters(), dt,
                                      scenario.actuator_limits(plant.vehicle_ids))
         obstacle_ids = [ob.id for ob in scenario.obstacles]
+        warm_up()  # the loop's time is the loop's, not numba's (a minute on a cold cache)
         started = time.perf_counter()
         r_r = scenario.controller.usv_safe_radius_m
         recorder = (MetricsOnly(r_r) if out_dir is None
