@@ -1,23 +1,33 @@
 """Controller time per step for swarms of several sizes.
 
-    python bench/bench_controller.py            # control_step, 6 / 100 / 1000 USVs
-    python bench/bench_controller.py --pairs    # dense vs tree USV-obstacle search
+    python bench/bench_controller.py            # control_step, 6 / 100 / 1000 USVs, safety layer on and off
+    python bench/bench_controller.py --pairs    # dense vs grid pair searches
+    python bench/bench_controller.py --compile  # numba: first call with an empty cache, then from the cache
 
 Swarms are drawn uniformly at the density of one USV per 420 m^2 (about three
 neighbours within R_r = 20 m each), with 5 obstacles, all at rest headings random;
 the hull is the paper's 13 m USV. The figure is the median over repeated calls of one
-step, measured after a warm-up (the filter's matrix exponential is cached by then).
+step, measured after a warm-up (compiled, and the filter's matrix exponential cached).
+--compile times fresh processes: `import controller` and the first control_step, once
+with an empty NUMBA_CACHE_DIR (compiles) and once more with the cache it left.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
-from controller import (
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from controller import (  # noqa: E402
     ControllerParams,
     HullModel,
     NeighbourSearch,
@@ -52,43 +62,69 @@ def _median_us(fn, repeats: int) -> float:
 
 def bench_control_step(sizes: list[int], m: int, repeats: int, seed: int) -> None:
     rng = np.random.default_rng(seed)
-    params = ControllerParams()
+    on, off = ControllerParams(), ControllerParams(safety_filter="off")
     print(f"control_step, {m} obstacles, median of {repeats} calls")
-    print(f"{'n':>6} {'us/step':>10} {'us/USV':>8} {'pairs<R_r':>10}")
+    print(f"{'n':>6} {'us/step':>10} {'us/USV':>8} {'no safety':>10} {'pairs<R_r':>10}")
     for n in sizes:
         eta, nu, obstacles, side = _swarm(n, m, rng)
         hull = HullModel.uniform(n, **PAPER_HULL)
         command = TaskCommand(X_h=np.array([side / 2, side / 2, 80.0]), X_h_dot=np.array([3.0, 4.0, 0.0]))
-        r_o = np.full(m, params.obstacle_safe_radius_m)
-        R_o = np.full(m, params.obstacle_avoid_radius_m)
+        r_o = np.full(m, on.obstacle_safe_radius_m)
+        R_o = np.full(m, on.obstacle_avoid_radius_m)
         state = initial_filter_state(eta)
-
-        def step():
-            return control_step(eta, nu, command, obstacles, r_o, R_o, hull, params, state, 0.01)
-
-        us = _median_us(step, repeats)
-        pairs = len(usv_pairs_within(eta[:, :2], params.usv_avoid_radius_m))
-        print(f"{n:>6} {us:>10.1f} {us / n:>8.2f} {pairs:>10}")
+        us_on, us_off = (
+            _median_us(lambda p=p: control_step(eta, nu, command, obstacles, r_o, R_o, hull, p, state, 0.01), repeats)
+            for p in (on, off))
+        pairs = len(usv_pairs_within(eta[:, :2], on.usv_avoid_radius_m))
+        print(f"{n:>6} {us_on:>10.1f} {us_on / n:>8.2f} {us_off:>10.1f} {pairs:>10}")
 
 
-def bench_obstacle_search(repeats: int, seed: int) -> None:
+def bench_pair_search(repeats: int, seed: int) -> None:
     rng = np.random.default_rng(seed)
-    print(f"USV-obstacle pair search, median of {repeats} calls [us]")
-    print(f"{'n':>6} {'m':>5} {'dense':>8} {'tree':>8} {'auto':>8}")
+    print(f"USV pairs within 20 m, median of {repeats} calls [us]")
+    print(f"{'n':>6} {'dense':>8} {'grid':>8} {'auto':>8}")
+    searches = (NeighbourSearch.DENSE, NeighbourSearch.GRID, NeighbourSearch.AUTO)
+    for n in (6, 32, 64, 100, 200, 1000):
+        p = np.ascontiguousarray(_swarm(n, 0, rng)[0][:, :2])
+        row = [_median_us(lambda s=s: usv_pairs_within(p, 20.0, s), repeats) for s in searches]
+        print(f"{n:>6} " + " ".join(f"{t:>8.1f}" for t in row))
+    print(f"USV-obstacle pairs within 50 m, median of {repeats} calls [us]")
+    print(f"{'n':>6} {'m':>5} {'dense':>8} {'grid':>8} {'auto':>8}")
     for n in (6, 100, 1000):
         for m in (1, 5, 8, 20, 64, 200):
             eta, _, obstacles, _ = _swarm(n, m, rng)
-            p, R = eta[:, :2], np.full(m, 50.0)
-            row = [
-                _median_us(lambda s=s: obstacle_pairs_within(p, obstacles, R, s), repeats)
-                for s in (NeighbourSearch.DENSE, NeighbourSearch.TREE, NeighbourSearch.AUTO)
-            ]
+            p, R = np.ascontiguousarray(eta[:, :2]), np.full(m, 50.0)
+            row = [_median_us(lambda s=s: obstacle_pairs_within(p, obstacles, R, s), repeats) for s in searches]
             print(f"{n:>6} {m:>5} " + " ".join(f"{t:>8.1f}" for t in row))
 
 
-def main(sizes: list[int], obstacles: int, repeats: int, seed: int, pairs: bool) -> None:
-    if pairs:
-        bench_obstacle_search(repeats, seed)
+_FIRST_STEP = """
+import time
+t0 = time.perf_counter()
+import controller
+t1 = time.perf_counter()
+controller.warm_up()
+t2 = time.perf_counter()
+print(f"{t1 - t0:.2f} {t2 - t1:.2f}")
+"""
+
+
+def bench_compile() -> None:
+    root = Path(__file__).resolve().parent.parent
+    with tempfile.TemporaryDirectory() as cache:
+        env = dict(os.environ, NUMBA_CACHE_DIR=cache, PYTHONPATH=str(root))
+        print("fresh process: import controller [s], first control step [s]")
+        for label in ("empty cache", "from the cache"):
+            out = subprocess.run([sys.executable, "-c", _FIRST_STEP], env=env, capture_output=True, text=True,
+                                 check=True).stdout.split()
+            print(f"{label:>15}: import {out[0]} s, first step {out[1]} s")
+
+
+def main(sizes: list[int], obstacles: int, repeats: int, seed: int, pairs: bool, compile_: bool) -> None:
+    if compile_:
+        bench_compile()
+    elif pairs:
+        bench_pair_search(repeats, seed)
     else:
         bench_control_step(sizes, obstacles, repeats, seed)
 
@@ -99,6 +135,7 @@ if __name__ == "__main__":
     parser.add_argument("--obstacles", type=int, default=5)
     parser.add_argument("--repeats", type=int, default=300)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--pairs", action="store_true", help="time the USV-obstacle pair search instead")
+    parser.add_argument("--pairs", action="store_true", help="time the pair searches instead")
+    parser.add_argument("--compile", action="store_true", help="time numba's compilation and cache instead")
     args = parser.parse_args()
-    main(args.sizes, args.obstacles, args.repeats, args.seed, args.pairs)
+    main(args.sizes, args.obstacles, args.repeats, args.seed, args.pairs, args.compile)
