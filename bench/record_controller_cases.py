@@ -2,9 +2,10 @@
 
     python3 bench/record_controller_cases.py           # re-record every case with the controller as it is
     python3 bench/record_controller_cases.py --moving  # re-record the moving-obstacle group only
+    python3 bench/record_controller_cases.py --moving --root ../main  # ... with another checkout's code
 
-The file was first written by the numpy controller (before issue 12's compiled step), so the test
-holds the compiled step to it. Cases, each one call of `controller.control_step`:
+The file was written by the numpy controller of commit 827b3c3 (before issue 12's compiled step,
+`--root` on a checkout of it), so the test holds the compiled step to it. Cases, each one call of `controller.control_step`:
 
 - steps of the paper's simulations 1 and 2 in process on the hull FMU, each run three ways: as the
   scenario file says (safety layer on), with the layer off, and under the "paper-printed" preset;
@@ -13,10 +14,10 @@ holds the compiled step to it. Cases, each one call of `controller.control_step`
   controllers: default, default without the safety layer, "paper-printed" with and without it, and
   a mixed fleet (two hulls, each with its own actuator limits, gains "from_hull", sigma "mean_square").
 
-Two groups, told apart by the obstacles' velocities: "static" (every obstacle at rest, or none) and
-"moving" (some obstacle moving: sim 2's ships and the random cases with ships). A change to how the
-controller treats moving obstacles re-records "moving" with `--moving` and leaves "static" as it was,
-which still has to pass unchanged.
+Two groups: "moving", the steps of sim 2 (whose ships move, even a step where they are at rest
+comes from a run they steered) and the random cases with ships; "static", the rest (every obstacle
+at rest, or none). A change to how the controller treats moving obstacles re-records "moving" with
+`--moving` and leaves "static" as it was, which still has to pass unchanged.
 
 Layout, for each group G: per case G/n, G/m, G/dt, G/params (row of `params_json`), G/label, G/X_h,
 G/X_h_dot and the scalar outputs; per USV (rows of all cases one after the other) G/eta, G/nu,
@@ -35,7 +36,10 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+# --root is read before the imports: the controller recorded is that checkout's (say, main's numpy
+# controller with a change this branch has not compiled yet); the file is still this one's.
+CODE_ROOT = Path(sys.argv[sys.argv.index("--root") + 1]).resolve() if "--root" in sys.argv[:-1] else ROOT
+sys.path.insert(0, str(CODE_ROOT))
 
 import controller  # noqa: E402
 import usv_swarm.loop  # noqa: E402
@@ -44,7 +48,7 @@ from usv_swarm.inprocess import run_inprocess  # noqa: E402
 from usv_swarm.scenario import load_scenario  # noqa: E402
 
 OUT = ROOT / "tests" / "data" / "controller_cases.npz"
-SCENARIOS = ROOT / "scenarios"
+SCENARIOS = CODE_ROOT / "scenarios"
 GROUPS = ("static", "moving")
 PAPER_HULL = dict(m11=120e3, m22=177.9e3, m33=636e5, du=215e2, dv=147e3, dr=802e4)
 OTTER = dict(m11=60.5, m22=137.5, m33=45.265, du=77.55443234836703, dv=30.602324560217358, dr=130.42232573467626)
@@ -83,10 +87,11 @@ class Case:
     label: str
     args: tuple      # control_step's positional arguments
     obstacle_velocities: np.ndarray
+    from_moving_run: bool = False
 
     @property
     def group(self) -> str:
-        return "moving" if np.any(self.obstacle_velocities != 0.0) else "static"
+        return "moving" if self.from_moving_run or np.any(self.obstacle_velocities != 0.0) else "static"
 
     def run(self):
         return controller.control_step(*self.args, obstacle_velocities=self.obstacle_velocities)
@@ -128,7 +133,8 @@ def sim_cases(name: str, variant: str) -> list[Case]:
     chosen = set(range(0, len(seen), EVERY_STEP))
     acting = [k for k, (_, a) in enumerate(seen) if a and k not in chosen]
     chosen |= set(acting[:: max(1, len(acting) // ACTIVE_STEPS)][:ACTIVE_STEPS])
-    return [seen[k][0] for k in sorted(chosen)]
+    moving = any(np.any(case.obstacle_velocities != 0.0) for case, _ in seen)
+    return [dataclasses.replace(seen[k][0], from_moving_run=moving) for k in sorted(chosen)]
 
 
 def random_controller(variant: str) -> ControllerParams:
@@ -235,7 +241,10 @@ def cases_of(group: dict[str, np.ndarray]):
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--moving", action="store_true", help="re-record the moving group only, keep static as it is")
+    ap.add_argument("--root", type=Path, default=ROOT, help="the checkout whose controller is recorded")
+    ap.add_argument("--out", type=Path, default=OUT, help="the file written (default: the test's)")
     args = ap.parse_args(argv)
+    out = args.out
     cases = random_cases()
     for name in ("paper_sim1_static_obstacles", "paper_sim2_moving_obstacles"):
         for variant in ("as_file", "safety_off", "printed"):
@@ -248,10 +257,10 @@ def main(argv=None) -> int:
             arrays |= {f"static/{k}": v for k, v in load_group(old, "static").items()}
     for g in GROUPS[1:] if args.moving else GROUPS:
         arrays |= {f"{g}/{k}": v for k, v in pack(groups[g]).items()}
-    OUT.parent.mkdir(exist_ok=True)
-    np.savez_compressed(OUT, **arrays)
+    out.parent.mkdir(exist_ok=True)
+    np.savez_compressed(out, **arrays)
     counts = ", ".join(f"{g} {len(groups[g])}" for g in GROUPS)
-    print(f"wrote {OUT} ({OUT.stat().st_size / 1e6:.2f} MB): cases {counts}")
+    print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB) with {controller.__file__}: cases {counts}")
     return 0
 
 
