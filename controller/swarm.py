@@ -4,23 +4,34 @@ Call order: build :class:`~controller.params.HullModel` and
 :class:`~controller.params.ControllerParams` once, start the filter with
 :func:`initial_filter_state` from the first measured poses, then every communication
 step call :func:`control_step` with the measured eta and nu and the filter state it
-returned last time. Nothing is cached between calls except the filter's transition
-matrix per dt.
+returned last time. Nothing is cached between calls but what follows from the parameters
+alone: for a fleet without limits of its own under GainRule.GIVEN, the limits, yaw-law gains,
+the filter's transition matrix and the parameters as the compiled law takes them, per
+(params, n, dt); otherwise the transition matrix per (dt, zeta, omega).
+
+The law itself is one compiled function, :func:`control_law`, that calls the layers' compiled
+equations in the order of the paper; :func:`control_step` checks its inputs, unpacks the hull
+and the parameters for it and packs what it returns. One call into compiled code per step: the
+step's cost was the fixed overhead of some eighty small numpy calls (docs/performance.md).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
+import time
 
 import numpy as np
 
+from ._jit import jit
 from .allocation import (
     allocated_body_force,
     earth_velocity,
+    filter_transition,
     force_angle,
     heading_filter_acceleration,
-    heading_filter_step,
+    heading_filter_advance,
     preliminary_input,
     sliding_surface,
     switching_term,
@@ -32,12 +43,15 @@ from .allocation import (
 )
 from .evasion import escape_input, ship_evasion
 from .gains import yaw_gains
-from .params import ControllerParams, HullModel, InsideSafeRadius, SafetyFilter, VirtualControl
-from .potentials import combined_auxiliary_field
-from .safety import safety_filter
-from .teleop import apply_task_jacobian_pinv, swarm_task_state, task_error
+from .params import (ControllerParams, GainRule, HullModel, SafetyFilter, SigmaNormalisation, VirtualControl,
+                     YawSwitching)
+from .potentials import auxiliary_field
+from .safety import safety_layer
+from .teleop import (_MEAN_SQUARE_VALUE, _PRINTED_VALUE, apply_task_jacobian_pinv, sigma_divisor, swarm_task_state,
+                     task_error)
 
-__all__ = ["ControlOutput", "FilterState", "TaskCommand", "control_step", "initial_filter_state"]
+__all__ = ["ControlOutput", "FilterState", "TaskCommand", "control_law", "control_step", "initial_filter_state",
+           "warm_up"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -143,6 +157,13 @@ class ControlOutput:
     safety_evasion_late: np.ndarray | None = None
 
 
+@jit
+def _obstacles_valid(r_o, R_o, margin_m, obstacle_velocities):
+    """(every 0 < r_o < R_o - margin, every velocity finite)"""
+    radii = bool(np.all((r_o > 0.0) & (r_o + margin_m < R_o)))
+    return radii, bool(np.all(np.isfinite(obstacle_velocities)))
+
+
 def _check_inputs(eta, nu, command, obstacle_positions, r_o, R_o, hull, params, filter_state, dt,
                   obstacle_velocities):
     # Ten positional parameters: a swapped argument must fail here, not deep in the law.
@@ -172,17 +193,142 @@ def _check_inputs(eta, nu, command, obstacle_positions, r_o, R_o, hull, params, 
             "obstacle_positions must have shape (m, 2) and both radii shape (m,), got "
             f"{obstacle_positions.shape}, {r_o.shape}, {R_o.shape}"
         )
+    if obstacle_velocities.shape != (m, 2):
+        raise ValueError(f"obstacle_velocities must be finite with shape ({m}, 2), got {obstacle_velocities.shape}")
     # CLAMP freezes the barrier at r + margin, which must lie inside the barrier's support.
-    margin = params.clamp_margin_m if params.inside_safe_radius is InsideSafeRadius.CLAMP else 0.0
-    if m and not np.all((r_o > 0.0) & (r_o + margin < R_o)):
+    margin = params.barrier_clamp_margin_m
+    radii_ok, velocities_ok = _obstacles_valid(r_o, R_o, margin, obstacle_velocities)
+    if not radii_ok:
         raise ValueError(
             f"each obstacle needs 0 < safe radius < avoid radius - {margin} m, "
             f"got safe {r_o.tolist()}, avoid {R_o.tolist()}"
         )
-    if obstacle_velocities.shape != (m, 2) or not np.all(np.isfinite(obstacle_velocities)):
+    if not velocities_ok:
         raise ValueError(f"obstacle_velocities must be finite with shape ({m}, 2), got {obstacle_velocities.shape}")
     if not (math.isfinite(dt) and dt > 0.0):
         raise ValueError(f"dt must be a positive finite number of seconds, got {dt!r}")
+
+
+@jit
+def control_law(eta, nu, X_h, X_h_dot, obstacles, obstacle_velocities, r_o, R_o, escaping, escape_tau, escape_theta,
+                evaded, psi_a, psi_a_dot,
+                m11, m22, m33, du, dv, dr, tau_u_max, tau_r_max, lam, k6, layer_width, zeta, omega, transition,
+                k1, k2, k3, k4, k5, usv_safe_m, usv_avoid_m, clamp_margin_m, mean_square, speed_limit,
+                speed_limit_mps, feedforward, boundary_layer, safety, safety_alpha, safety_margin_m):
+    """Eqs. 3-31 and the safety layer for one step, from control_step's arguments, the hull's arrays, the
+    yaw gains (arrays of shape (n,) or (1,)), the filter's `filter_transition`, and ControllerParams' values
+    with its options as flags. Rows where `escaping` take `escape_tau` and `escape_theta` for tau' and
+    Eq. 25's angle (ship evasion, S16); `evaded` is the obstacle each USV evades, -1 for none.
+
+    Returns rows (tau_u, tau_r, psi_err, theta, S, next psi^a, next psi^a') of shape (7, n); rows
+    (saturated_u, saturated_r, safety active, braking, unavoidable USV, unavoidable obstacle) of shape
+    (6, n); rows (e_h, X_s) of shape (2, 3); then min_usv_distance_m, min_obstacle_distance_m,
+    usv_pairs_inside_safe, obstacle_pairs_inside_safe and min_safety_barrier_m.
+    """
+    # A flag rather than the option's string: a string argument costs more to pass in than the step's sums.
+    normalisation = _MEAN_SQUARE_VALUE if mean_square else _PRINTED_VALUE
+    p, psi, r = eta[:, :2], eta[:, 2], nu[:, 2]
+    X_s = swarm_task_state(p, normalisation)
+    e_h = task_error(X_s, X_h)
+    phi, phi_dispersion, min_usv, min_obstacle, inside_usv, inside_obstacle = auxiliary_field(
+        p, obstacles, r_o, R_o, k1, k2, k3, usv_safe_m, usv_avoid_m, clamp_margin_m)
+
+    eta_dot_a = virtual_control(p, e_h, phi, k4, normalisation)
+    if speed_limit:
+        eta_dot_a[:, :2] += task_speed_limit_correction(p, e_h, phi_dispersion, k4, speed_limit_mps, normalisation)
+    if feedforward:
+        eta_dot_a += apply_task_jacobian_pinv(p, X_h_dot, normalisation)
+    xi = velocity_error(psi, nu, eta_dot_a)
+    tau_prime = preliminary_input(psi, nu, xi, m11, m22, du, dv, k5)
+
+    theta = force_angle(tau_prime)
+    for k in range(eta.shape[0]):
+        if escaping[k]:
+            tau_prime[k] = escape_tau[k]
+            theta[k] = escape_theta[k]
+    psi_ref = psi + theta
+    psi_a_ddot = heading_filter_acceleration(psi_a, psi_a_dot, psi_ref, zeta, omega)
+    S = sliding_surface(psi, r, psi_a, psi_a_dot, lam)
+    switching = switching_term(S, boundary_layer, layer_width)
+    tau_r = yaw_moment(nu, psi_a_dot, psi_a_ddot, switching, m11, m22, m33, dr, lam, k6)
+    tau, saturated_u, saturated_r = allocated_body_force(tau_prime, tau_r, tau_u_max, tau_r_max)
+    tau_u = tau[:, 0].copy()
+    active = np.zeros(eta.shape[0], dtype=np.bool_)
+    braking, unavoidable_usv, unavoidable_obstacle, min_barrier = active, active, active, np.inf
+    if safety:
+        # Between the task layer and the hull: every USV's surge force is capped, evading or not.
+        tau_u, active, braking, unavoidable_usv, unavoidable_obstacle, min_barrier = safety_layer(
+            eta, nu, tau_u, obstacles, obstacle_velocities, r_o, m11, m22, du, dv, tau_u_max, usv_safe_m,
+            safety_margin_m, safety_alpha, evaded)
+        saturated_u = np.where(active, np.abs(tau_u) >= tau_u_max, saturated_u)
+
+    next_psi_a, next_psi_a_dot = heading_filter_advance(psi_a, psi_a_dot, psi_ref, transition)
+    # Three arrays rather than fifteen: handing each array back to Python costs about half a microsecond.
+    per_usv = np.empty((7, eta.shape[0]))
+    per_usv[0], per_usv[1], per_usv[2], per_usv[3] = tau_u, tau[:, 2], wrap_angle(psi - psi_a), theta
+    per_usv[4], per_usv[5], per_usv[6] = S, next_psi_a, next_psi_a_dot
+    flags = np.empty((6, eta.shape[0]), dtype=np.bool_)
+    flags[0], flags[1], flags[2] = saturated_u, saturated_r, active
+    flags[3], flags[4], flags[5] = braking, unavoidable_usv, unavoidable_obstacle
+    task = np.empty((2, 3))
+    task[0], task[1] = e_h, X_s
+    return per_usv, flags, task, min_usv, min_obstacle, inside_usv, inside_obstacle, min_barrier
+
+
+def _law_parameters(params: ControllerParams) -> tuple:
+    """control_law's arguments from k1 on: ControllerParams' values, its options as flags."""
+    limit = params.task_speed_limit_mps
+    return (params.k1, params.k2, params.k3, params.k4, params.k5_value, params.usv_safe_radius_m,
+            params.usv_avoid_radius_m, params.barrier_clamp_margin_m,
+            params.sigma_normalisation is SigmaNormalisation.MEAN_SQUARE,
+            limit is not None, 0.0 if limit is None else limit, params.virtual_control is VirtualControl.FEEDFORWARD,
+            params.yaw_switching is YawSwitching.BOUNDARY_LAYER, params.safety_filter is SafetyFilter.BRAKING_BARRIER,
+            params.safety_alpha, params.safety_margin_m)
+
+
+def _hull_arguments(hull: HullModel, params: ControllerParams, dt: float) -> tuple:
+    """control_law's arguments from tau_u_max on: limits and yaw gains per USV, the filter's transition
+    (shape (4, n), or (4, 1) for one zeta and omega), the parameters."""
+    g = yaw_gains(hull, params, dt)
+    gains = [np.atleast_1d(np.asarray(v, dtype=float)) for v in (g.lam, g.k6, g.boundary_layer_width, g.zeta, g.omega)]
+    return (hull.surge_limit(params), hull.yaw_limit(params), *gains, filter_transition(g.zeta, g.omega, dt),
+            *_law_parameters(params))
+
+
+@functools.lru_cache(maxsize=16)
+def _fleet_arguments(params: ControllerParams, n: int, dt: float) -> tuple:
+    """`_hull_arguments` of n USVs without limits of their own under GainRule.GIVEN: params and dt alone
+    give them, so they are computed once (hashing ControllerParams once a step, not thrice)."""
+    hull = HullModel.uniform(n, m11=1.0, m22=1.0, m33=1.0, du=1.0, dv=1.0, dr=1.0)
+    arguments = _hull_arguments(hull, params, dt)
+    for a in arguments:
+        if isinstance(a, np.ndarray):
+            a.flags.writeable = False
+    return arguments
+
+
+def _arguments(hull: HullModel, params: ControllerParams, dt: float) -> tuple:
+    if params.gains is GainRule.GIVEN and hull.tau_u_max_n is None and hull.tau_r_max_nm is None:
+        return _fleet_arguments(params, hull.n, dt)
+    return _hull_arguments(hull, params, dt)
+
+
+def _escape(eta, nu, obstacles, obstacle_velocities, r_o, hull: HullModel, params: ControllerParams) -> tuple:
+    """Ship evasion (S9-S16) for control_law: escaping (n,), escape tau' (n, 2), escape angle (n,), the
+    obstacle evaded (n,), and the late flags (n,). Numpy, outside the compiled law: it runs only where a
+    moving obstacle is near (`ship_evasion` returns at once for static ones)."""
+    n = eta.shape[0]
+    escaping = np.zeros(n, dtype=np.bool_)
+    tau, theta, evaded = np.zeros((n, 2)), np.zeros(n), np.full(n, -1, dtype=np.intp)
+    if params.safety_filter is not SafetyFilter.BRAKING_BARRIER or not obstacles.shape[0]:
+        return escaping, tau, theta, evaded, escaping
+    psi = eta[:, 2]
+    w = earth_velocity(psi, nu)[:, :2]
+    ev = ship_evasion(eta[:, :2], w, obstacles, obstacle_velocities, r_o, hull.surge_limit(params) / hull.m11, params)
+    on = ev.active
+    if on.any():
+        tau[on], theta[on] = escape_input(psi[on], w[on], ev.velocity[on], hull.m11[on], hull.du[on], params.k5_value)
+    return on, tau, theta, np.asarray(ev.ship, dtype=np.intp), ev.late
 
 
 def control_step(
@@ -236,83 +382,49 @@ def control_step(
     FilterState
         Filter state for the next call.
     """
-    eta = np.asarray(eta, dtype=float)
-    nu = np.asarray(nu, dtype=float)
-    obstacles = np.asarray(obstacle_positions, dtype=float).reshape(-1, 2)
-    r_o = np.asarray(obstacle_safe_radius_m, dtype=float).reshape(-1)
-    R_o = np.asarray(obstacle_avoid_radius_m, dtype=float).reshape(-1)
+    # C-contiguous float arrays: the compiled law then has one specialisation whoever calls it.
+    eta = np.ascontiguousarray(eta, dtype=float)
+    nu = np.ascontiguousarray(nu, dtype=float)
+    obstacles = np.ascontiguousarray(obstacle_positions, dtype=float).reshape(-1, 2)
+    r_o = np.ascontiguousarray(obstacle_safe_radius_m, dtype=float).reshape(-1)
+    R_o = np.ascontiguousarray(obstacle_avoid_radius_m, dtype=float).reshape(-1)
     obs_vel = (np.zeros_like(obstacles) if obstacle_velocities is None
-               else np.asarray(obstacle_velocities, dtype=float).reshape(-1, 2))
+               else np.ascontiguousarray(obstacle_velocities, dtype=float).reshape(-1, 2))
     _check_inputs(eta, nu, command, obstacles, r_o, R_o, hull, params, filter_state, dt, obs_vel)
 
-    p, psi, r = eta[:, :2], eta[:, 2], nu[:, 2]
-    spread = params.sigma_normalisation
-    X_s = swarm_task_state(p, normalisation=spread)
-    e_h = task_error(X_s, command.X_h)
-    aux = combined_auxiliary_field(p, obstacles, r_o, R_o, params)
-
-    eta_dot_a = virtual_control(p, e_h, aux.phi, params.k4, normalisation=spread)
-    if params.task_speed_limit_mps is not None:
-        eta_dot_a[:, :2] += task_speed_limit_correction(
-            p, e_h, aux.phi_dispersion, params.k4, params.task_speed_limit_mps, normalisation=spread
-        )
-    if params.virtual_control is VirtualControl.FEEDFORWARD:
-        eta_dot_a += apply_task_jacobian_pinv(p, command.X_h_dot, normalisation=spread)
-    safety_on = params.safety_filter is SafetyFilter.BRAKING_BARRIER
-    evasion = None
-    if safety_on and obstacles.shape[0]:
-        w = earth_velocity(psi, nu)[:, :2]
-        evasion = ship_evasion(p, w, obstacles, obs_vel, r_o, hull.surge_limit(params) / hull.m11, params)
-    xi = velocity_error(psi, nu, eta_dot_a)
-    tau_prime = preliminary_input(psi, nu, xi, hull, params.k5_value)
-    theta = force_angle(tau_prime)
-    if evasion is not None and evasion.active.any():
-        # A ship closing on a USV is escaped by steering: the escape replaces the task's input.
-        on = evasion.active
-        tau_prime[on], theta[on] = escape_input(psi[on], w[on], evasion.velocity[on], hull.m11[on], hull.du[on],
-                                                params.k5_value)
-    psi_ref = psi + theta
-    psi_a, psi_a_dot = filter_state.psi_a, filter_state.psi_a_dot
-    gains = yaw_gains(hull, params, dt)
-    psi_a_ddot = heading_filter_acceleration(psi_a, psi_a_dot, psi_ref, gains.zeta, gains.omega)
-    S = sliding_surface(psi, r, psi_a, psi_a_dot, gains.lam)
-    switching = switching_term(S, params.yaw_switching, gains.boundary_layer_width)
-    tau_r = yaw_moment(nu, psi_a_dot, psi_a_ddot, switching, hull, gains.lam, gains.k6)
-    tau, saturated_u, saturated_r = allocated_body_force(
-        tau_prime, tau_r, hull.surge_limit(params), hull.yaw_limit(params)
-    )
-    no = np.zeros(eta.shape[0], dtype=bool)
-    safety = None
-    if safety_on:
-        # Between the task layer and the hull: every USV's surge force is capped, evading or not.
-        safety = safety_filter(eta, nu, tau[:, 0], obstacles, obs_vel, r_o, hull, params,
-                               evaded=None if evasion is None else evasion.ship)
-        tau[:, 0] = safety.tau_u
-        saturated_u = np.where(safety.active, np.abs(safety.tau_u) >= hull.surge_limit(params), saturated_u)
-
-    next_psi_a, next_psi_a_dot = heading_filter_step(
-        psi_a, psi_a_dot, psi_ref, gains.zeta, gains.omega, dt
-    )
+    escape = _escape(eta, nu, obstacles, obs_vel, r_o, hull, params)
+    out = control_law(
+        eta, nu, command.X_h, command.X_h_dot, obstacles, obs_vel, r_o, R_o, *escape[:4],
+        np.ascontiguousarray(filter_state.psi_a, dtype=float), np.ascontiguousarray(filter_state.psi_a_dot, dtype=float),
+        hull.m11, hull.m22, hull.m33, hull.du, hull.dv, hull.dr, *_arguments(hull, params, float(dt)),
+    )  # fmt: skip
+    per_usv, flags, task, min_usv, min_obstacle, inside_usv, inside_obstacle, min_barrier = out
+    tau_u, tau_r, psi_err, theta, S, next_psi_a, next_psi_a_dot = per_usv
+    saturated_u, saturated_r, active, braking, unavoidable_usv, unavoidable_obstacle = flags
     output = ControlOutput(
-        tau_u=tau[:, 0],
-        tau_r=tau[:, 2],
-        psi_err=wrap_angle(psi - psi_a),
-        e_h=e_h,
-        X_s=X_s,
-        saturated_u=saturated_u,
-        saturated_r=saturated_r,
-        theta=theta,
-        sliding_surface=S,
-        min_usv_distance_m=aux.min_usv_distance_m,
-        min_obstacle_distance_m=aux.min_obstacle_distance_m,
-        usv_pairs_inside_safe=aux.usv_pairs_inside_safe,
-        obstacle_pairs_inside_safe=aux.obstacle_pairs_inside_safe,
-        safety_active=no if safety is None else safety.active,
-        safety_braking=no if safety is None else safety.braking,
-        safety_unavoidable_usv=no if safety is None else safety.unavoidable_usv,
-        safety_unavoidable_obstacle=no if safety is None else safety.unavoidable_obstacle,
-        min_safety_barrier_m=math.inf if safety is None else safety.min_barrier_m,
-        safety_evading=no if evasion is None else evasion.active,
-        safety_evasion_late=no if evasion is None else evasion.late,
-    )
+        tau_u=tau_u, tau_r=tau_r, psi_err=psi_err, e_h=task[0], X_s=task[1], saturated_u=saturated_u,
+        saturated_r=saturated_r, theta=theta, sliding_surface=S, min_usv_distance_m=min_usv,
+        min_obstacle_distance_m=min_obstacle, usv_pairs_inside_safe=inside_usv,
+        obstacle_pairs_inside_safe=inside_obstacle, safety_active=active, safety_braking=braking,
+        safety_unavoidable_usv=unavoidable_usv, safety_unavoidable_obstacle=unavoidable_obstacle,
+        min_safety_barrier_m=min_barrier, safety_evading=escape[0], safety_evasion_late=escape[4],
+    )  # fmt: skip
     return output, FilterState(psi_a=next_psi_a, psi_a_dot=next_psi_a_dot)
+
+
+def warm_up() -> float:
+    """Compile what a control step and a recorder run, or load it from numba's cache; the seconds it took.
+
+    A process whose cache is empty or stale (a fresh clone, an edited controller/*.py) compiles for
+    about a minute on its first step (docs/performance.md): a node that must answer within a
+    timeout calls this before it declares itself alive, and the launcher before it starts them.
+    """
+    started = time.perf_counter()
+    eta = np.array([[0.0, 0.0, 0.0], [30.0, 0.0, 1.0]])
+    hull = HullModel.uniform(2, m11=1.0, m22=1.0, m33=1.0, du=1.0, dv=1.0, dr=1.0)
+    control_step(eta, np.zeros((2, 3)), TaskCommand(X_h=np.array([15.0, 0.0, 80.0])), np.array([[100.0, 0.0]]),
+                 np.array([25.0]), np.array([50.0]), hull, ControllerParams(), initial_filter_state(eta), 0.01)
+    states = np.zeros((2, 6))  # the recorder's call: a view into its states
+    task_error(swarm_task_state(states[:, :2], normalisation=SigmaNormalisation.PRINTED), np.zeros(3))
+    sigma_divisor(2, SigmaNormalisation.PRINTED)  # the scenario loader's
+    return time.perf_counter() - started

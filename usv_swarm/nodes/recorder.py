@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from controller import SigmaNormalisation, swarm_task_state, task_error
+from controller import SigmaNormalisation, swarm_task_state, task_error, warm_up
 from usv_swarm.nodes import EXIT_RUN_FAILED
 from usv_swarm.nodes.assembly import ReadySteps, StepAssembler
 from usv_swarm.nodes.common import (DATA_KINDS, OFF_CRITICAL_PATH_NICENESS, PROGRESS_EVERY, Clock, InputTimeout, Item,
@@ -126,6 +126,7 @@ def main(conf: zenoh.Config, node_args: dict, out_dir: str | Path, *, stale_peri
                 Queued(node, key, kind, _QUEUE_MESSAGES)
             else:  # realtime writes a step without its late pieces: it needs their order of arrival
                 node.subscribe(key, kind)
+        warm_up()  # its e_h is the controller's compiled code, ready before the token
         node.declare_alive()
         try:
             plan = await_start(node, lambda plan: expected_inputs(plan) | {("tau", "tau")})
