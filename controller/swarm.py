@@ -313,22 +313,31 @@ def _arguments(hull: HullModel, params: ControllerParams, dt: float) -> tuple:
     return _hull_arguments(hull, params, dt)
 
 
+@functools.lru_cache(maxsize=16)
+def _no_escape(n: int) -> tuple:
+    """`_escape` where no obstacle moves: read-only arrays made once per n (a step at n = 6 costs ~50 us)."""
+    arrays = (np.zeros(n, dtype=np.bool_), np.zeros((n, 2)), np.zeros(n), np.full(n, -1, dtype=np.intp))
+    for a in arrays:
+        a.flags.writeable = False
+    return (*arrays, arrays[0])
+
+
 def _escape(eta, nu, obstacles, obstacle_velocities, r_o, hull: HullModel, params: ControllerParams) -> tuple:
     """Ship evasion (S9-S16) for control_law: escaping (n,), escape tau' (n, 2), escape angle (n,), the
-    obstacle evaded (n,), and the late flags (n,). Numpy, outside the compiled law: it runs only where a
-    moving obstacle is near (`ship_evasion` returns at once for static ones)."""
+    obstacle evaded (n,), and the late flags (n,). Numpy, outside the compiled law: it runs only where an
+    obstacle moves."""
     n = eta.shape[0]
-    escaping = np.zeros(n, dtype=np.bool_)
-    tau, theta, evaded = np.zeros((n, 2)), np.zeros(n), np.full(n, -1, dtype=np.intp)
-    if params.safety_filter is not SafetyFilter.BRAKING_BARRIER or not obstacles.shape[0]:
-        return escaping, tau, theta, evaded, escaping
+    if (params.safety_filter is not SafetyFilter.BRAKING_BARRIER or not obstacles.shape[0]
+            or not obstacle_velocities.any()):
+        return _no_escape(n)
+    tau, theta = np.zeros((n, 2)), np.zeros(n)
     psi = eta[:, 2]
     w = earth_velocity(psi, nu)[:, :2]
     ev = ship_evasion(eta[:, :2], w, obstacles, obstacle_velocities, r_o, hull.surge_limit(params) / hull.m11, params)
     on = ev.active
     if on.any():
         tau[on], theta[on] = escape_input(psi[on], w[on], ev.velocity[on], hull.m11[on], hull.du[on], params.k5_value)
-    return on, tau, theta, np.asarray(ev.ship, dtype=np.intp), ev.late
+    return np.ascontiguousarray(on), tau, theta, np.asarray(ev.ship, dtype=np.intp), ev.late
 
 
 def control_step(
