@@ -151,3 +151,19 @@ def test_a_usv_clearing_the_bow_on_its_own_course_stands_on():
     # Slower, the same course meets the corridor: it escapes instead.
     slow = _evade([[60.0, -20.0]], w=[[0.0, 4.0]])
     assert slow.active[0] and not slow.standing_on[0]
+
+
+def test_evasion_flags_travel_in_tau_flags():
+    """The controller node's TAU flags carry evading and late (bits 6, 7), which the recorder counts."""
+    from types import SimpleNamespace
+
+    from usv_swarm.nodes.controller import tau_flags
+    from usv_swarm.wire import TauFlag
+    no = np.zeros(3, dtype=bool)
+    evading, late = np.array([True, True, False]), np.array([False, True, False])
+    out = SimpleNamespace(saturated_u=no, saturated_r=no, safety_active=no, safety_unavoidable_usv=no,
+                          safety_unavoidable_obstacle=no, safety_evading=evading, safety_evasion_late=late)
+    flags = tau_flags(out)
+    np.testing.assert_array_equal((flags & TauFlag.SAFETY_EVADING) != 0, evading)
+    np.testing.assert_array_equal((flags & TauFlag.SAFETY_EVASION_LATE) != 0, late)
+    assert not (flags & ~(TauFlag.SAFETY_EVADING | TauFlag.SAFETY_EVASION_LATE)).any()
