@@ -313,13 +313,11 @@ def _arguments(hull: HullModel, params: ControllerParams, dt: float) -> tuple:
     return _hull_arguments(hull, params, dt)
 
 
-@functools.lru_cache(maxsize=16)
 def _no_escape(n: int) -> tuple:
-    """`_escape` where no obstacle moves: read-only arrays made once per n (a step at n = 6 costs ~50 us)."""
-    arrays = (np.zeros(n, dtype=np.bool_), np.zeros((n, 2)), np.zeros(n), np.full(n, -1, dtype=np.intp))
-    for a in arrays:
-        a.flags.writeable = False
-    return (*arrays, arrays[0])
+    """`_escape` where no obstacle moves. Fresh writable arrays: read-only ones are another type to
+    numba, and the law would compile a second time mid-run when a ship starts to move."""
+    escaping = np.zeros(n, dtype=np.bool_)
+    return escaping, np.zeros((n, 2)), np.zeros(n), np.full(n, -1, dtype=np.intp), escaping
 
 
 def _escape(eta, nu, obstacles, obstacle_velocities, r_o, hull: HullModel, params: ControllerParams) -> tuple:
