@@ -67,8 +67,13 @@ def params_json(params: ControllerParams) -> str:
     return json.dumps({f.name: getattr(params, f.name) for f in dataclasses.fields(params)}, sort_keys=True)
 
 
+#: Fields added to ControllerParams after a group was recorded, at the value of the law it was
+#: recorded under (the circulation C1 came after the static group).
+RECORDED_BEFORE = {"obstacle_circulation": 0.0}
+
+
 def params_from_json(text: str) -> ControllerParams:
-    return ControllerParams(**json.loads(text))
+    return ControllerParams(**{**RECORDED_BEFORE, **json.loads(text)})
 
 
 def hull_rows(hull: HullModel) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""Ship evasion (S9-S16): the safety layer's steering lever against moving obstacles.
+"""Ship evasion (S9-S17): the safety layer's steering lever against moving obstacles.
 
 Surge alone cannot take a USV out of a ship's way: a ship bearing down on a USV at rest
 closes whatever the USV's thrust (docs/safety.md, assumption 4). Evasion is a backup
@@ -10,7 +10,8 @@ clears the ship's bow, stands on (holds that course and speed). Either way its p
 input (Eq. 24) is replaced by a force along that direction and the angle of Eq. 25 by the
 bow's or (backing out) the stern's onto it (S16); the heading filter and yaw law (Eqs.
 26-31) steer to it as to any other, and the braking barrier (S1-S8) still caps its surge
-against the other USVs and the static obstacles. (Through the virtual velocity instead, the
+against the other USVs and the static obstacles. The USVs in an escaping USV's lane run
+with it (S17): otherwise the barrier held it behind them. (Through the virtual velocity instead, the
 sway terms of Eq. 24 swung the force angle of a hull under way by up to 3 rad, and it
 backed out of the corridor at 2 m/s.)
 
@@ -30,13 +31,15 @@ from .allocation import wrap_angle
 from .params import ControllerParams
 
 __all__ = ["Evasion", "corridor_offset", "cross_track_stop", "closest_approach", "escape_time",
-           "escape_input", "evasion_direction", "ship_arrival_time", "ship_evasion", "ship_track_frame"]
+           "escape_input", "escape_lane_leader", "evasion_direction", "ship_arrival_time", "ship_evasion", "ship_track_frame"]
 
 #: Below this speed an obstacle is static: the braking barrier alone keeps clear of it [m/s].
 MOVING_MPS = 0.1
 #: Time before a USV's cross-track braking takes hold (S12): the turn of the thrust onto the new
 #: heading, of the order of the heading filter's response (Eq. 31) [s].
 REACTION_S = 1.0
+#: Within this time of the escape speed at full thrust the escape force eases off (S16) [s].
+ESCAPE_SETTLE_S = 0.25
 
 
 def ship_track_frame(p: np.ndarray, ships: np.ndarray, ship_velocities: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -95,22 +98,54 @@ def closest_approach(rel: np.ndarray, velocity: np.ndarray, ship_velocity: np.nd
 
 
 def escape_input(psi: np.ndarray, w: np.ndarray, escape_velocity: np.ndarray, m11: np.ndarray, du: np.ndarray,
-                 k5: float) -> tuple[np.ndarray, np.ndarray]:
+                 thrust_n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(S16) Preliminary input (tau'_u, tau'_v) of the escape, shape (k, 2), and the body angle to steer to [rad].
 
-    A force F = du max(v_e, w.e) + m11 k5 max(0, v_e - w.e) along the escape direction e: the
-    drag at the escape speed, or at the speed it already runs out at (an escape never slows
-    down), plus the speed-up the velocity gain asks for. The hull steers its bow
-    onto e, or, where e lies more than 90 deg off the bow, its stern (it backs out: no U-turn
-    in a ship's path), so the steering angle replaces Eq. 25's for these USVs.
+    A force F = min(T, du max(v_e, w.e) + m11 max(0, v_e - w.e) / t_s) along the escape direction
+    e: the drag at the escape speed, or at the speed it already runs out at (an escape never slows
+    down), plus full thrust T until it is within t_s = ESCAPE_SETTLE_S of the escape speed. A
+    backup manoeuvre spends the hull's reach: with a gentle speed-up (the velocity gain k5) a
+    USV at rest in a column of escaping USVs held every follower to its own slow start behind
+    it, and the ship ran the column down. The hull steers its bow onto e, or, where e lies more
+    than 90 deg off the bow, its stern (it backs out: no U-turn in a ship's path), so the
+    steering angle replaces Eq. 25's for these USVs.
     """
     v_e = np.hypot(escape_velocity[:, 0], escape_velocity[:, 1])
     e = escape_velocity / np.maximum(v_e, np.finfo(float).tiny)[:, None]
     along = np.einsum("ij,ij->i", w, e)
-    force = du * np.maximum(v_e, along) + m11 * k5 * np.maximum(0.0, v_e - along)
+    force = np.minimum(thrust_n, du * np.maximum(v_e, along) + m11 * np.maximum(0.0, v_e - along) / ESCAPE_SETTLE_S)
     theta = wrap_angle(np.arctan2(e[:, 1], e[:, 0]) - psi)
     steer = np.where(np.abs(theta) > 0.5 * np.pi, wrap_angle(theta - np.pi), theta)
     return force[:, None] * np.stack((np.cos(theta), np.sin(theta)), axis=1), steer
+
+
+def escape_lane_leader(p: np.ndarray, escapes: np.ndarray, active: np.ndarray, velocity: np.ndarray,
+                       lane_length_m: float, lane_width_m: float) -> np.ndarray:
+    """(S17) For each USV, the escaping USV whose escape it joins, -1 for none, shape (n,).
+
+    The lane of an escaping USV i runs from p_i along its escape velocity for `lane_length_m`
+    (R_a, where the barrier holds it back) and `lane_width_m` (r_r + margin) either side. A USV
+    in it that is not evading itself would hold i to its own pace behind it (the braking barrier
+    caps i's surge), so it escapes with i, at i's velocity, and blocks the lane of no one else
+    then; the USVs in its own lane join in turn. The nearest lane a USV is in wins; the index
+    returned is the USV that escapes of its own accord at the head of the chain.
+    """
+    n = p.shape[0]
+    root = np.where(escapes, np.arange(n), -1)
+    free = ~active
+    heads = np.flatnonzero(escapes)
+    while heads.size and free.any():
+        v = velocity[root[heads]]
+        e = v / np.maximum(np.hypot(v[:, 0], v[:, 1]), np.finfo(float).tiny)[:, None]
+        rel = p[None, :, :] - p[heads][:, None, :]
+        along = rel[..., 0] * e[:, 0:1] + rel[..., 1] * e[:, 1:2]
+        lateral = np.abs(rel[..., 1] * e[:, 0:1] - rel[..., 0] * e[:, 1:2])
+        blocks = free[None, :] & (along > 0.0) & (along < lane_length_m) & (lateral < lane_width_m)
+        joins = np.flatnonzero(blocks.any(axis=0))
+        root[joins] = root[heads[np.argmin(np.where(blocks[:, joins], along[:, joins], np.inf), axis=0)]]
+        free[joins] = False
+        heads = joins
+    return np.where(escapes, -1, root)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -143,14 +178,15 @@ class Evasion:
 
 def ship_evasion(p: np.ndarray, w: np.ndarray, obstacles: np.ndarray, obstacle_velocities: np.ndarray,
                  r_o: np.ndarray, accel_mps2: np.ndarray, params: ControllerParams) -> Evasion:
-    """The evasion of every USV from every moving obstacle (S9-S16).
+    """The evasion of every USV from every moving obstacle (S9-S17).
 
     `w` are the USVs' NED velocities [m/s], `accel_mps2` each one's full-thrust acceleration T/m11.
     Ship o concerns USV i when i's cross-track run (S14) reaches into the corridor and the ship
     arrives (S10) before i could be out of it with the lead (S11). If, both keeping their
     velocities, they would pass within rho_o (S15), i escapes the first such ship towards the
     side where its run ends (S12, S13); else i stands on: it holds its course and speed, which
-    clear the ship's bow, and is not braked for that ship.
+    clear the ship's bow, and is not braked for that ship. A USV in an escaper's lane escapes
+    with it (S17).
     """
     n = p.shape[0]
     moving = np.hypot(obstacle_velocities[:, 0], obstacle_velocities[:, 1]) >= MOVING_MPS
@@ -186,6 +222,12 @@ def ship_evasion(p: np.ndarray, w: np.ndarray, obstacles: np.ndarray, obstacle_v
     active = near.any(axis=1)
     velocity = np.where(escapes[:, None], v_e * evasion_direction(y_stop, ship_v)[rows, first],
                         np.where(active[:, None], w, 0.0))
+    leader = escape_lane_leader(p, escapes, active, velocity, params.usv_avoid_radius_m,
+                                params.usv_safe_radius_m + params.safety_margin_m)
+    joins = leader >= 0
+    velocity[joins], first[joins] = velocity[leader[joins]], first[leader[joins]]
+    escapes = escapes | joins
+    active = active | joins
     closest = closest_approach(p - ships[first], velocity, ship_v[first])
     late = active & (closest < r_o[index][first] + params.safety_margin_m)
     return Evasion(active=active, velocity=velocity, ship=np.where(active, index[first], -1), late=late,

@@ -112,6 +112,7 @@ PRESETS: Mapping[str, Mapping[str, Any]] = MappingProxyType({
         "inside_safe_radius": InsideSafeRadius.VANISH,
         "task_speed_limit_mps": None,
         "safety_filter": SafetyFilter.OFF,
+        "obstacle_circulation": 0.0,
     }),
 })
 
@@ -274,6 +275,11 @@ class ControllerParams:
         sway and overshoot of the escape [m].
     safety_evasion_speed_mps : float
         Speed of the escape velocity square to a ship's track (S12) [m/s]; within the hull's reach.
+    obstacle_circulation : float
+        Gain of the circulation round static obstacles (C1, controller.potentials), >= 0:
+        each pair's repulsion turned by 90 deg towards the target's side, times this. 0 is
+        the printed law, whose gradient field holds a swarm behind an obstacle that stands
+        between it and its target. A project addition.
     gains : GainRule or its string value
         "given": lam, k6, boundary_layer_width, zeta, omega as they are, for every USV;
         "from_hull": those are the paper's hull's, and each USV's follow from its M and D.
@@ -308,6 +314,7 @@ class ControllerParams:
     safety_ship_lead_s: float = 5.0
     safety_ship_buffer_m: float = 5.0
     safety_evasion_speed_mps: float = 5.0
+    obstacle_circulation: float = 1.0
     gains: GainRule = GainRule.GIVEN
 
     def __post_init__(self) -> None:
@@ -325,6 +332,12 @@ class ControllerParams:
                     f"ControllerParams.task_speed_limit_mps must be None or a positive finite number, got {value!r}"
                 )
             object.__setattr__(self, "task_speed_limit_mps", float(value))
+        value = self.obstacle_circulation
+        if not _is_real(value) or not math.isfinite(value) or value < 0:
+            raise ControllerParamsError(
+                f"ControllerParams.obstacle_circulation must be a finite number >= 0, got {value!r}"
+            )
+        object.__setattr__(self, "obstacle_circulation", float(value))
         if self.k5 is not None:
             if not _is_real(self.k5) or not math.isfinite(self.k5) or self.k5 <= 0:
                 raise ControllerParamsError(

@@ -52,6 +52,7 @@ __all__ = [
     "combined_potential",
     "dispersion_field",
     "dispersion_potential",
+    "obstacle_circulation_field",
     "obstacle_field",
     "obstacle_pairs_within",
     "obstacle_potential",
@@ -169,6 +170,27 @@ def _obstacle_terms(p, obstacles, r_o, R_o, clamp_margin_m, search):
 def obstacle_field(p, obstacles, r_o, R_o, clamp_margin_m, search=NeighbourSearch.AUTO):
     """Obstacle field phi_o = -sum_j dPhi_oj/dp, shape (n, 2) (Eqs. 10-11)."""
     return _obstacle_terms(p, obstacles, r_o, R_o, clamp_margin_m, search)[0]
+
+
+@jit
+def obstacle_circulation_field(p, obstacles, r_o, R_o, clamp_margin_m, goal, static, gain):
+    """Circulation round the static obstacles, shape (n, 2) (C1): gain |c| s_ij rot(p_i - q_j), not a gradient.
+
+    Each pair's repulsion (Eqs. 10-11) turned by 90 deg, scaled by `gain`, towards the side on
+    which `goal` (the target's position) lies seen from the obstacle: s_ij = sgn((p_i - q_j) x
+    (goal - q_j)), +1 (counter-clockwise) on the line itself. A gradient field has a rest
+    point where an obstacle stands between the swarm and its target; this one slides the USVs
+    round it. Only obstacles flagged `static`: ships are evaded (S9-S17).
+    """
+    i, j, diff, d = _obstacle_pairs(p, obstacles, R_o, NeighbourSearch.AUTO)
+    keep = static[j]
+    i, j, diff, d = i[keep], j[keep], diff[keep], d[keep]
+    c = np.abs(barrier_gradient_factor(d, r_o[j], R_o[j], clamp_margin_m))
+    to_goal = goal[None, :] - obstacles[j]
+    side = np.where(diff[:, 0] * to_goal[:, 1] - diff[:, 1] * to_goal[:, 0] >= 0.0, 1.0, -1.0)
+    turned = np.empty_like(diff)
+    turned[:, 0], turned[:, 1] = -diff[:, 1], diff[:, 0]
+    return _sum_rows(i, (gain * c * side)[:, None] * turned, p.shape[0])
 
 
 @jit

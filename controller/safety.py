@@ -191,7 +191,7 @@ def _constraints(eta, nu, obstacles, obstacle_velocities, r_o, D, Dp, m11, m22, 
                  evaded):
     """Rows i, j (-1 for an obstacle), obstacle index (-1 for a USV pair), (S4) h and (S6) drift, A_i, A_j
     of the USV pairs (iu, ju) and then of every USV-obstacle pair, USV by USV, but USV i with the
-    obstacle evaded[i] it is evading (S9-S16; -1 for none)."""
+    obstacle evaded[i] it is evading (S9-S17; -1 for none)."""
     n_usv, m, k_pair = eta.shape[0], obstacles.shape[0], iu.shape[0]
     cos, sin = np.cos(eta[:, 2]), np.sin(eta[:, 2])
     w = _velocity_earth(cos, sin, nu)

@@ -41,11 +41,11 @@ from .allocation import (
     wrap_angle,
     yaw_moment,
 )
-from .evasion import escape_input, ship_evasion
+from .evasion import MOVING_MPS, escape_input, ship_evasion
 from .gains import yaw_gains
 from .params import (ControllerParams, GainRule, HullModel, SafetyFilter, SigmaNormalisation, VirtualControl,
                      YawSwitching)
-from .potentials import auxiliary_field
+from .potentials import auxiliary_field, obstacle_circulation_field
 from .safety import safety_layer
 from .teleop import (_MEAN_SQUARE_VALUE, _PRINTED_VALUE, apply_task_jacobian_pinv, sigma_divisor, swarm_task_state,
                      task_error)
@@ -210,11 +210,21 @@ def _check_inputs(eta, nu, command, obstacle_positions, r_o, R_o, hull, params, 
 
 
 @jit
+def _add_circulation(eta_dot_a, p, obstacles, obstacle_velocities, r_o, R_o, clamp_margin_m, X_h, k1k4, circulation):
+    # k1 times C1 joins phi in Eq. 19: -k4 (J_s^T e_h - phi - k1 phi_c).
+    static = np.hypot(obstacle_velocities[:, 0], obstacle_velocities[:, 1]) < MOVING_MPS
+    field = obstacle_circulation_field(p, obstacles, r_o, R_o, clamp_margin_m, X_h[:2], static, circulation)
+    for k in range(p.shape[0]):
+        eta_dot_a[k, 0] += k1k4 * field[k, 0]
+        eta_dot_a[k, 1] += k1k4 * field[k, 1]
+
+
+@jit
 def control_law(eta, nu, X_h, X_h_dot, obstacles, obstacle_velocities, r_o, R_o, escaping, escape_tau, escape_theta,
                 evaded, psi_a, psi_a_dot,
                 m11, m22, m33, du, dv, dr, tau_u_max, tau_r_max, lam, k6, layer_width, zeta, omega, transition,
                 k1, k2, k3, k4, k5, usv_safe_m, usv_avoid_m, clamp_margin_m, mean_square, speed_limit,
-                speed_limit_mps, feedforward, boundary_layer, safety, safety_alpha, safety_margin_m):
+                speed_limit_mps, feedforward, boundary_layer, safety, safety_alpha, safety_margin_m, circulation):
     """Eqs. 3-31 and the safety layer for one step, from control_step's arguments, the hull's arrays, the
     yaw gains (arrays of shape (n,) or (1,)), the filter's `filter_transition`, and ControllerParams' values
     with its options as flags. Rows where `escaping` take `escape_tau` and `escape_theta` for tau' and
@@ -234,6 +244,9 @@ def control_law(eta, nu, X_h, X_h_dot, obstacles, obstacle_velocities, r_o, R_o,
         p, obstacles, r_o, R_o, k1, k2, k3, usv_safe_m, usv_avoid_m, clamp_margin_m)
 
     eta_dot_a = virtual_control(p, e_h, phi, k4, normalisation)
+    if circulation > 0.0 and obstacles.shape[0]:
+        _add_circulation(eta_dot_a, p, obstacles, obstacle_velocities, r_o, R_o, clamp_margin_m, X_h, k1 * k4,
+                         circulation)
     if speed_limit:
         eta_dot_a[:, :2] += task_speed_limit_correction(p, e_h, phi_dispersion, k4, speed_limit_mps, normalisation)
     if feedforward:
@@ -283,7 +296,7 @@ def _law_parameters(params: ControllerParams) -> tuple:
             params.sigma_normalisation is SigmaNormalisation.MEAN_SQUARE,
             limit is not None, 0.0 if limit is None else limit, params.virtual_control is VirtualControl.FEEDFORWARD,
             params.yaw_switching is YawSwitching.BOUNDARY_LAYER, params.safety_filter is SafetyFilter.BRAKING_BARRIER,
-            params.safety_alpha, params.safety_margin_m)
+            params.safety_alpha, params.safety_margin_m, params.obstacle_circulation)
 
 
 def _hull_arguments(hull: HullModel, params: ControllerParams, dt: float) -> tuple:
@@ -331,10 +344,11 @@ def _escape(eta, nu, obstacles, obstacle_velocities, r_o, hull: HullModel, param
     tau, theta = np.zeros((n, 2)), np.zeros(n)
     psi = eta[:, 2]
     w = earth_velocity(psi, nu)[:, :2]
-    ev = ship_evasion(eta[:, :2], w, obstacles, obstacle_velocities, r_o, hull.surge_limit(params) / hull.m11, params)
+    thrust = hull.surge_limit(params)
+    ev = ship_evasion(eta[:, :2], w, obstacles, obstacle_velocities, r_o, thrust / hull.m11, params)
     on = ev.active
     if on.any():
-        tau[on], theta[on] = escape_input(psi[on], w[on], ev.velocity[on], hull.m11[on], hull.du[on], params.k5_value)
+        tau[on], theta[on] = escape_input(psi[on], w[on], ev.velocity[on], hull.m11[on], hull.du[on], thrust[on])
     return np.ascontiguousarray(on), tau, theta, np.asarray(ev.ship, dtype=np.intp), ev.late
 
 

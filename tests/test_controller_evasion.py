@@ -1,11 +1,11 @@
-"""Ship evasion (S9-S14, controller/evasion.py): each equation by hand, then the switch-in rule."""
+"""Ship evasion (S9-S17, controller/evasion.py): each equation by hand, then the switch-in rule."""
 
 import numpy as np
 import pytest
 
 from controller import ControllerParams
-from controller.evasion import (REACTION_S, closest_approach, corridor_offset, cross_track_stop, escape_input,
-                                escape_time, evasion_direction, ship_arrival_time, ship_evasion, ship_track_frame)
+from controller.evasion import (ESCAPE_SETTLE_S, REACTION_S, closest_approach, corridor_offset, cross_track_stop,
+                                escape_input, escape_lane_leader, escape_time, evasion_direction, ship_arrival_time, ship_evasion, ship_track_frame)
 
 PARAMS = ControllerParams()
 # r_o = 25 m: rho = 25 + 0.5 (margin) + 5 (buffer).
@@ -112,15 +112,47 @@ def test_the_first_arriving_ship_is_evaded():
 
 
 def test_escape_input_by_hand():
-    m11, du, k5 = np.array([120e3, 120e3]), np.array([21.5e3, 21.5e3]), 0.5
-    # At rest, heading north: escape east (bow onto it) and south (stern first, the heading held).
-    tau, steer = escape_input(np.zeros(2), np.zeros((2, 2)), np.array([[0.0, 5.0], [-5.0, 0.0]]), m11, du, k5)
-    force = 21.5e3 * 5.0 + 120e3 * 0.5 * 5.0
-    np.testing.assert_allclose(tau, [[0.0, force], [-force, 0.0]], atol=1e-6)
+    m11, du, thrust = np.array([120e3, 120e3]), np.array([21.5e3, 21.5e3]), np.array([1e6, 1e6])
+    # At rest, heading north: escape east (bow onto it) and south (stern first, the heading held),
+    # both at full thrust: drag at 5 m/s plus 120e3 * 5 / 0.25 s is beyond 1 MN.
+    tau, steer = escape_input(np.zeros(2), np.zeros((2, 2)), np.array([[0.0, 5.0], [-5.0, 0.0]]), m11, du, thrust)
+    np.testing.assert_allclose(tau, [[0.0, 1e6], [-1e6, 0.0]], atol=1e-6)
     np.testing.assert_allclose(steer, [np.pi / 2, 0.0], atol=1e-12)
+    # Running out at 4.9 m/s: it eases off, drag plus the last 0.1 m/s over ESCAPE_SETTLE_S.
+    tau, _ = escape_input(np.zeros(1), np.array([[0.0, 4.9]]), np.array([[0.0, 5.0]]), m11[:1], du[:1], thrust[:1])
+    np.testing.assert_allclose(tau, [[0.0, 21.5e3 * 5.0 + 120e3 * 0.1 / ESCAPE_SETTLE_S]], atol=1e-6)
     # Already running out at 8 m/s: the drag at 8 m/s, no slowing down to 5.
-    tau, _ = escape_input(np.zeros(1), np.array([[0.0, 8.0]]), np.array([[0.0, 5.0]]), m11[:1], du[:1], k5)
+    tau, _ = escape_input(np.zeros(1), np.array([[0.0, 8.0]]), np.array([[0.0, 5.0]]), m11[:1], du[:1], thrust[:1])
     np.testing.assert_allclose(tau, [[0.0, 21.5e3 * 8.0]], atol=1e-6)
+
+
+def test_escape_lane_by_hand():
+    # USV 0 escapes east at 5 m/s. USV 1 is 12 m east of it (in its lane), USV 2 12 m east of
+    # USV 1 (in USV 1's lane once it joins), USV 3 12 m north of USV 1 (beside the lanes: 12 >
+    # r_r + margin = 10.5), USV 4 12 m west of USV 0 (behind it), USV 5 in the lane but standing
+    # on (active already): it keeps its own course.
+    p = np.array([[0.0, 0.0], [0.0, 12.0], [0.0, 24.0], [12.0, 12.0], [0.0, -12.0], [3.0, 5.0]])
+    escapes = np.array([True, False, False, False, False, False])
+    active = np.array([True, False, False, False, False, True])
+    velocity = np.zeros((6, 2))
+    velocity[0] = [0.0, 5.0]
+    leader = escape_lane_leader(p, escapes, active, velocity, 20.0, 10.5)
+    np.testing.assert_array_equal(leader, [-1, 0, 0, -1, -1, -1])
+    # Beyond the lane's length (20 m) nobody joins.
+    far = escape_lane_leader(p * [1.0, 2.0], escapes, active, velocity, 20.0, 10.5)
+    np.testing.assert_array_equal(far, [-1, -1, -1, -1, -1, -1])
+
+
+def test_a_usv_in_an_escapers_lane_escapes_with_it():
+    # USV 0 at rest 15 m east of a northbound ship's track, 60 m ahead, escapes east (S13). USV
+    # 1, 16 m east of it, is out of the corridor (31 m > rho = 30.5 m): alone it would not
+    # evade, but it stands in USV 0's lane (16 m < R_a = 20 m), so it runs east with it.
+    ev = _evade([[60.0, 15.0], [60.0, 31.0]])
+    assert ev.active.all() and not ev.standing_on.any()
+    np.testing.assert_allclose(ev.velocity, [[0.0, 5.0], [0.0, 5.0]])
+    assert (ev.ship == 0).all()
+    alone = _evade([[60.0, 31.0]])
+    assert not alone.active[0]
 
 
 def test_control_step_steers_an_evading_usv_and_leaves_the_others():

@@ -245,3 +245,23 @@ def test_obstacle_dense_and_tree_searches_agree(n, m):
     fields = [obstacle_field(p, obstacles, r_o, R_o, search=s, **CLAMP) for s in NeighbourSearch]
     for f in fields[1:]:
         np.testing.assert_allclose(f, fields[0], rtol=1e-12, atol=1e-12)
+
+
+def test_circulation_is_the_repulsion_turned_towards_the_target_side():
+    """C1 by hand: each pair's repulsion turned 90 deg, its sense by the target's side of the obstacle."""
+    from controller.potentials import obstacle_circulation_field
+    obstacle, r_o, R_o = np.zeros((1, 2)), np.array([25.0]), np.array([50.0])
+    # A USV south of the obstacle (x north), the target due north behind it: on the line, +1 (counter-
+    # clockwise): (p - q) = (-30, 0) turned is (0, -30), west. A USV a little east of the line goes east.
+    p = np.array([[-30.0, 0.0], [-30.0, 1.0], [-30.0, -1.0]])
+    goal = np.array([100.0, 0.0])
+    field = obstacle_circulation_field(p, obstacle, r_o, R_o, 0.5, goal, np.array([True]), 2.0)
+    repulsion = obstacle_field(p, obstacle, r_o, R_o, **CLAMP)
+    np.testing.assert_allclose(np.linalg.norm(field, axis=1), 2.0 * np.linalg.norm(repulsion, axis=1), rtol=1e-12)
+    np.testing.assert_allclose(np.einsum("ij,ij->i", field, repulsion), 0.0, atol=1e-9)
+    assert field[0, 1] < 0.0 and field[2, 1] < 0.0  # on the line, and west of it: round the west side
+    assert field[1, 1] > 0.0  # east of the line: round the east side
+    # Beyond R_o, and for a moving obstacle (ships are evaded instead), nothing.
+    assert not obstacle_circulation_field(np.array([[-60.0, 0.0]]), obstacle, r_o, R_o, 0.5, goal,
+                                          np.array([True]), 2.0).any()
+    assert not obstacle_circulation_field(p, obstacle, r_o, R_o, 0.5, goal, np.array([False]), 2.0).any()

@@ -30,6 +30,7 @@ from controller import (
     wrap_angle,
     yaw_moment,
 )
+from controller.potentials import obstacle_circulation_field
 
 PAPER_HULL = dict(m11=120e3, m22=177.9e3, m33=636e5, du=215e2, dv=147e3, dr=802e4)
 DT = 0.01
@@ -61,6 +62,10 @@ def test_control_step_composes_the_layer_functions(virtual, limit):
     eta_dot_a = virtual_control(p, e_h, aux.phi, params.k4)
     if limit is not None:
         eta_dot_a[:, :2] += task_speed_limit_correction(p, e_h, aux.phi_dispersion, params.k4, limit)
+    # The circulation round the (static) obstacles, C1, joins phi.
+    eta_dot_a[:, :2] += params.k4 * params.k1 * obstacle_circulation_field(
+        p, obstacles, r_o, R_o, params.barrier_clamp_margin_m, command.X_h[:2], np.ones(len(obstacles), dtype=bool),
+        params.obstacle_circulation)
     if virtual is VirtualControl.FEEDFORWARD:
         eta_dot_a = eta_dot_a + apply_task_jacobian_pinv(p, command.X_h_dot)
     tau_p = preliminary_input(psi, nu, velocity_error(psi, nu, eta_dot_a), hull.m11, hull.m22, hull.du, hull.dv,

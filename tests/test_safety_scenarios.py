@@ -1,25 +1,25 @@
 """The safety layer in closed loop on the hull FMU: the stress cases of issue 11 (scenarios/stress_*.toml).
 
 With the layer on (the default) no run may go below r_r between USVs or inside r_o of an
-obstacle; with it off the controller is the one before the layer, byte for byte.
+obstacle; with it off (and no circulation, C1) the controller is the one before the layer.
 """
 
 import dataclasses
-import hashlib
 
+import numpy as np
 import pytest
 
-from conftest import SCENARIOS
+from conftest import PROJECT_ROOT, SCENARIOS
 from usv_swarm.inprocess import run_inprocess
 from usv_swarm.scenario import load_scenario
 
 JITTER = ["stress_sim1_jitter_seed1", "stress_sim1_jitter_seed2", "stress_sim1_jitter_seed3"]
 
 
-def with_safety(scenario, mode, duration_s=None):
+def with_safety(scenario, mode, duration_s=None, **controller):
     run = scenario.run if duration_s is None else dataclasses.replace(scenario.run, duration_s=duration_s)
     return dataclasses.replace(scenario, run=run,
-                               controller=dataclasses.replace(scenario.controller, safety_filter=mode))
+                               controller=dataclasses.replace(scenario.controller, safety_filter=mode, **controller))
 
 
 def assert_safe(scenario, m):
@@ -65,19 +65,29 @@ def test_obstacle_on_the_target_path(usv3dof_fmu):
     assert_safe(scenario, m)
 
 
-# sha256 of the first 20 s of trajectory.csv of the paper's simulations, recorded with the
-# controller before the safety layer (commit 5d39dfe). If you change the law on purpose,
-# record the new digests; the safety layer must never change them.
-BEFORE_THE_LAYER = {
-    "paper_sim1_static_obstacles": "770ec3ac7597058649ba46e71b1fdffc909b15ed70206d50d6f3546a24b5d87c",
-    "paper_sim2_moving_obstacles": "f8192a0677cc310eb8a41b47c6a56a5d56c207883bd311f43f1c492f68715240",
-}
+# Every 10th step of the first 20 s of trajectory.csv of the paper's simulations, run with the
+# controller before the safety layer (commit 5d39dfe, numpy) on the machine of 2026-12-23; that
+# controller had no circulation (C1) either. A digest of the file held only on the machine that
+# made it: numpy's transcendental functions differ in the last bit between CPUs (the recorded
+# controller cases of another machine differ from this one's by up to 3.2e-14), so the check is
+# within 1e-9, far below any change of the law. Made by checking out 5d39dfe, running each scene
+# for 20 s with usv_swarm.inprocess.run_inprocess and keeping the columns below of every 10th step
+# of its trajectory.csv. If you change the law on purpose, record anew; the safety layer must
+# never change it.
+BEFORE_THE_LAYER = PROJECT_ROOT / "tests" / "data" / "before_the_layer.npz"
+SCENES = ("paper_sim1_static_obstacles", "paper_sim2_moving_obstacles")
 
 
-@pytest.mark.parametrize("name", sorted(BEFORE_THE_LAYER))
-def test_off_reproduces_the_results_before_the_layer_byte_for_byte(name, tmp_path, usv3dof_fmu):
-    scenario = with_safety(load_scenario(SCENARIOS / f"{name}.toml"), "off", duration_s=20.0)
+@pytest.mark.parametrize("name", SCENES)
+def test_off_reproduces_the_results_before_the_layer(name, tmp_path, usv3dof_fmu):
+    scenario = with_safety(load_scenario(SCENARIOS / f"{name}.toml"), "off", duration_s=20.0,
+                           obstacle_circulation=0.0)
     m = run_inprocess(scenario, tmp_path, progress=False)
     assert m["safety_interventions"] == 0 and m["safety_unavoidable_first"] is None
-    digest = hashlib.sha256((tmp_path / "trajectory.csv").read_bytes()).hexdigest()
-    assert digest == BEFORE_THE_LAYER[name]
+    with np.load(BEFORE_THE_LAYER) as ref:
+        columns, want = [str(c) for c in ref[name + "_columns"]], ref[name]
+    got = np.genfromtxt(tmp_path / "trajectory.csv", delimiter=",", names=True)
+    got = got.reshape(-1, len(scenario.usvs))[::10].reshape(-1)
+    have = np.column_stack([got[c] for c in columns])
+    assert have.shape == want.shape
+    np.testing.assert_allclose(have, want, rtol=1e-9, atol=1e-9)
