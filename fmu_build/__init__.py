@@ -7,7 +7,7 @@ Each model is a folder here (``usv3dof/``: ``variables.toml``, ``model.c``,
 two test hulls with foreign conventions, ``usv3dof_renamed`` and ``usv3dof_enu_deg``.
 """
 
-from ._build import DEFAULT_OUT_DIR, build_fmu, ensure_fmu
+from ._build import DEFAULT_OUT_DIR, build_fmu, ensure_fmu, list_models, model_names
 from ._errors import FmuBuildError
 
-__all__ = ["DEFAULT_OUT_DIR", "FmuBuildError", "build_fmu", "ensure_fmu"]
+__all__ = ["DEFAULT_OUT_DIR", "FmuBuildError", "build_fmu", "ensure_fmu", "list_models", "model_names"]

@@ -47,12 +47,28 @@ def _compiler() -> str:
     return os.environ.get("CC") or "cc"
 
 
+def model_names(source_root: Path = PACKAGE_DIR) -> list[str]:
+    """The buildable models: every folder of `source_root` with a variable table, sorted."""
+    return sorted(p.parent.name for p in source_root.glob(f"*/{TABLE}"))
+
+
+def list_models(source_root: Path = PACKAGE_DIR) -> list[tuple[str, str]]:
+    """(name, the table's [model] description) of every buildable model; a table that does not
+    load is listed with its error, so that one broken folder does not hide the others."""
+    out = []
+    for name in model_names(source_root):
+        try:
+            out.append((name, load_table(source_root / name / TABLE).description))
+        except FmuBuildError as exc:
+            out.append((name, f"(cannot be built: {exc})"))
+    return out
+
+
 def _model_dir(model: str, source_root: Path) -> Path:
     model_dir = source_root / model
     if not (model_dir / TABLE).is_file():
-        known = sorted(p.parent.name for p in source_root.glob(f"*/{TABLE}"))
         raise FmuBuildError(f"no model {model!r}: {model_dir / TABLE} does not exist; "
-                            f"available models: {', '.join(known)}")
+                            f"available models: {', '.join(model_names(source_root))}")
     return model_dir
 
 

@@ -16,8 +16,14 @@ EXIT_DEGRADED = 4
 
 
 def _cmd_build_fmu(args) -> int:
-    from fmu_build import FmuBuildError, build_fmu
+    from fmu_build import FmuBuildError, build_fmu, list_models
 
+    if args.list:
+        models = list_models()
+        width = max(len(name) for name, _ in models)
+        for name, description in models:
+            print(f"{name:<{width}}  {description}")
+        return 0
     try:
         path = build_fmu(args.model, Path(args.out) if args.out else None)
     except FmuBuildError as exc:
@@ -109,29 +115,34 @@ def _cmd_study(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from usv_swarm.cli_help import TOOL_DESCRIPTION, TOOL_EPILOG, HelpfulParser, command_text
     from usv_swarm.preflight import MAX_RESULT_BYTES, MAX_STEPS
     from bridge.node import add_bridge_arguments, add_export_arguments, run_export_from_args, run_from_args
     from usv_swarm.nodes import add_parquet_argument, add_timing_arguments, register_commands
     from usv_swarm.zenoh_config import add_zenoh_arguments
 
-    parser = argparse.ArgumentParser(prog="usv-swarm", description=__doc__)
-    sub = parser.add_subparsers(dest="command", required=True)
+    parser = HelpfulParser(prog="usv-swarm", description=TOOL_DESCRIPTION, epilog=TOOL_EPILOG)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND",
+                                title="commands (usv-swarm COMMAND --help for each)")
 
-    p = sub.add_parser("build-fmu", help="compile a hull FMU from fmu_build/")
-    p.add_argument("--model", default="usv3dof")
+    p = sub.add_parser("build-fmu", help="compile a hull FMU from fmu_build/", **command_text("build-fmu"))
+    p.add_argument("--model", default="usv3dof", help="the model folder in fmu_build/ (--list shows them)")
+    p.add_argument("--list", action="store_true", help="list the buildable models with their descriptions and exit")
     p.add_argument("--out", help="output folder (default: build/fmu in the project)")
     p.set_defaults(func=_cmd_build_fmu)
 
-    p = sub.add_parser("run", help="run a scenario and write its results folder")
-    p.add_argument("scenario", help="scenario TOML file")
+    p = sub.add_parser("run", help="run a scenario and write its results folder", **command_text("run"))
+    p.add_argument("scenario", help="scenario TOML file (docs/scenarios.md)")
     p.add_argument("--mode", choices=("inprocess", "lockstep", "realtime"), default="lockstep",
-                   help="inprocess: one process; lockstep/realtime: nodes as processes over Zenoh")
+                   help="lockstep (the default): every node its own process over Zenoh, each step waits for "
+                        "every input; realtime: the same nodes paced by the wall clock; inprocess: one process "
+                        "(an FMU that embeds Python still gets a plant process of its own)")
     p.add_argument("--out", help="results folder (default: results/<scenario name>)")
     p.add_argument("--no-plots", action="store_true", help="skip drawing plots/*.png")
     add_parquet_argument(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--plant-nodes", type=int, default=1, metavar="N",
-                   help="lockstep/realtime: split the swarm across N plant nodes (default 1)")
+                   help="lockstep/realtime: split the swarm across N plant nodes")
     p.add_argument("--overwrite", action="store_true",
                    help="replace a results folder that holds an earlier run, once the new run has recorded a step")
     p.add_argument("--long-run", action="store_true",
@@ -142,11 +153,12 @@ def build_parser() -> argparse.ArgumentParser:
     add_zenoh_arguments(p, swarm=False, endpoints=False)
     p.set_defaults(func=_cmd_run)
 
-    p = sub.add_parser("plot", help="redraw the plots of a results folder")
-    p.add_argument("results")
+    p = sub.add_parser("plot", help="redraw the plots of a results folder", **command_text("plot"))
+    p.add_argument("results", help="a results folder written by `usv-swarm run`")
     p.set_defaults(func=_cmd_plot)
 
-    p = sub.add_parser("study", help="N seeded runs per stress family on Dask: a table and plots (docs/study.md)")
+    p = sub.add_parser("study", help="N seeded runs per stress family on Dask: a table and plots (docs/study.md)",
+                       **command_text("study"))
     p.add_argument("spec", help="study spec TOML file")
     p.add_argument("--out", required=True, help="study folder: one results folder per run, study.csv, study.md, plots/")
     p.add_argument("--scheduler", metavar="ADDRESS",
@@ -158,11 +170,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_study)
 
     node_roles = register_commands(sub)
-    bridge_parser = node_roles.add_parser("bridge", help="MAVLink bridge: tau to a boat's autopilot, one link per USV")
+    bridge_parser = node_roles.add_parser("bridge", help="MAVLink bridge: tau to a boat's autopilot, one link per USV",
+                                          description="The MAVLink bridge: each USV's tau to its boat's autopilot "
+                                                      "as setpoints, its telemetry back (docs/mavlink.md, docs/hil.md).")
     add_bridge_arguments(bridge_parser)
     bridge_parser.set_defaults(func=run_from_args)
 
-    p = sub.add_parser("export-mavlink", help="write a finished run's tau as MAVLink tlogs (DIR/mavlink/usv<N>.tlog)")
+    p = sub.add_parser("export-mavlink", help="write a finished run's tau as MAVLink tlogs (DIR/mavlink/usv<N>.tlog)",
+                       **command_text("export-mavlink"))
     add_export_arguments(p)
     p.set_defaults(func=run_export_from_args)
     return parser

@@ -23,9 +23,9 @@ _HULL_KEYS = {"fmu", "frame", "angle_unit", "variables", "scale", "parameters", 
 
 
 def _builtin_models() -> list[str]:
-    import fmu_build
+    from fmu_build import model_names
 
-    return sorted(p.parent.name for p in Path(fmu_build.__file__).parent.glob("*/variables.toml"))
+    return model_names()
 
 
 def _variable_map(rd: Reader, raw: Any, path: str) -> dict[str, str]:

@@ -283,20 +283,23 @@ def make_pki(out_dir: str | Path, swarm: str, router_hosts: Sequence[str], nodes
 
 
 def add_certs_command(subparsers):
+    from usv_swarm.cli_help import command_text
+
     p = subparsers.add_parser("certs", help="make a CA, per-node certificates and the Zenoh configs "
-                                            "of a secure multi-host run (docs/security.md)")
+                                            "of a secure multi-host run (docs/security.md)",
+                              **command_text("certs"))
     p.add_argument("out", help="new folder for the CA, the router's and each node's files")
     p.add_argument("--swarm", required=True, help="swarm name: the access rules cover usv/<swarm>/<any run id>/**")
     p.add_argument("--router", action="append", required=True, metavar="HOST",
                    help="router address as the nodes reach it, IP or DNS name (repeatable: every one goes "
                         "into the router's certificate, the first is what the nodes connect to)")
-    p.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"router's TLS port (default {DEFAULT_PORT})")
+    p.add_argument("--port", type=int, default=DEFAULT_PORT, help="router's TLS port")
     p.add_argument("--listen-host", default="0.0.0.0",
                    help="address the router listens on (default 0.0.0.0: every interface)")
     p.add_argument("--node", action="append", metavar="ROLE/NAME",
                    help=f"a node to certify, ROLE one of {', '.join(ROLES)} (repeatable; default: "
                         f"{' '.join(DEFAULT_NODES)}); a MAVLink bridge serving mavlink USVs is plant/<its name>")
-    p.add_argument("--days", type=int, default=DEFAULT_DAYS, help=f"validity [days] (default {DEFAULT_DAYS})")
+    p.add_argument("--days", type=int, default=DEFAULT_DAYS, help="validity [days]")
     p.set_defaults(func=_cmd_certs)
 
 

@@ -32,11 +32,11 @@ def add_timing_arguments(parser: argparse.ArgumentParser) -> None:
     from usv_swarm.validation import positive_count, positive_seconds
 
     parser.add_argument("--start-timeout", type=positive_seconds, default=10.0, metavar="S",
-                        help="how long to wait for the other nodes at the start [s] (default 10)")
+                        help="how long to wait for the other nodes at the start [s]")
     parser.add_argument("--input-timeout", type=positive_seconds, default=5.0, metavar="S",
-                        help="a connected member silent this long ends the run [s] (default 5)")
+                        help="a connected member silent this long ends the run [s]")
     parser.add_argument("--stale-periods", type=positive_count, default=5, metavar="N",
-                        help="realtime: TAU more than N steps old means zero thrust (default 5)")
+                        help="realtime: TAU more than N steps old means zero thrust")
 
 
 def add_parquet_argument(parser: argparse.ArgumentParser) -> None:
@@ -55,6 +55,7 @@ def register_commands(subparsers):
     Returns the subparsers action of ``node``, so that other packages (the MAVLink
     bridge) can add their node roles beside the four of the co-simulation.
     """
+    from usv_swarm.cli_help import command_text
     from usv_swarm.zenoh_config import add_zenoh_arguments
 
     common = argparse.ArgumentParser(add_help=False)
@@ -66,23 +67,27 @@ def register_commands(subparsers):
     common.add_argument("--exit-with-parent", type=int, metavar="PID", help=argparse.SUPPRESS)
     add_zenoh_arguments(common)
 
-    p = subparsers.add_parser("node", help="run one node of the distributed co-simulation")
-    roles = p.add_subparsers(dest="role", required=True)
-    r = roles.add_parser("plant", parents=[common], help="host hulls of the swarm (FMU plants)")
+    p = subparsers.add_parser("node", help="run one node of the distributed co-simulation", **command_text("node"))
+    roles = p.add_subparsers(dest="role", required=True, metavar="ROLE", title="roles")
+    r = roles.add_parser("plant", parents=[common], help="host hulls of the swarm (FMU plants)",
+                         description="Host USVs of the swarm on their hull FMUs and step them.")
     r.add_argument("--usv", type=_id_list,
                    help="comma-separated USV ids to host (default: all but those with plant = \"mavlink\")")
     r.add_argument("--hold-s", type=float, default=1.0, metavar="S",
-                   help="after a failure, hold zero thrust this long before stopping [s] (default 1)")
-    roles.add_parser("controller", parents=[common], help="the swarm controller; coordinates the start")
+                   help="after a failure, hold zero thrust this long before stopping [s]")
+    roles.add_parser("controller", parents=[common], help="the swarm controller; coordinates the start",
+                     description="The swarm controller: tau for every USV each step; coordinates the start.")
     roles.add_parser("operator", parents=[common], help="plays the scenario's target and obstacles, "
-                                                        "takes teleop commands")
-    r = roles.add_parser("recorder", parents=[common], help="write the results folder as the run goes")
+                                                        "takes teleop commands",
+                     description="Plays the scenario's target and obstacles; takes `usv-swarm teleop` commands.")
+    r = roles.add_parser("recorder", parents=[common], help="write the results folder as the run goes",
+                         description="Writes the run's results folder as the run goes.")
     r.add_argument("--out", required=True, help="results folder")
     add_parquet_argument(r)
     r.add_argument("--progress", action="store_true", help="print 'progress <steps>' lines on stdout")
     p.set_defaults(func=_cmd_node)
 
-    p = subparsers.add_parser("teleop", help="send the operator node a live command X_h")
+    p = subparsers.add_parser("teleop", help="send the operator node a live command X_h", **command_text("teleop"))
     p.add_argument("--center", nargs=2, type=float, required=True, metavar=("X", "Y"),
                    help="swarm centre, north and east [m]")
     p.add_argument("--sigma", type=float, required=True, metavar="S",
@@ -92,11 +97,12 @@ def register_commands(subparsers):
                                       "without --connect/--zenoh-config: steer this user's one live local run "
                                       "(of this swarm, or --run-id)")
     p.add_argument("--timeout", type=float, default=5.0, metavar="S",
-                   help="how long to wait for the operator [s] (default 5)")
+                   help="how long to wait for the operator [s]")
     add_zenoh_arguments(p)
     p.set_defaults(func=_cmd_teleop)
 
-    p = subparsers.add_parser("router", help="run a Zenoh router (for nodes on several hosts)")
+    p = subparsers.add_parser("router", help="run a Zenoh router (for nodes on several hosts)",
+                              **command_text("router"))
     add_zenoh_arguments(p, swarm=False)
     p.set_defaults(func=_cmd_router)
     from usv_swarm.security import add_certs_command
