@@ -6,6 +6,7 @@
 
 from __future__ import annotations
 
+import warnings
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -15,6 +16,7 @@ import fmpy
 from fmpy import read_model_description
 from fmpy.validation import validate_fmu
 
+from plants.fmu_exporters import HullFmuWarning, known_defect
 from plants.hull import HULL_PARAMETER_ROLES, INITIAL_STATE_ROLES, STATE_ROLES, HullInterface
 
 #: The Real type's name per FMI version.
@@ -104,10 +106,12 @@ def check_hull_fmu(fmu_path: str | Path, interface: HullInterface,
     """Every reason `fmu_path` cannot serve as a hull with `interface`; empty when it can.
 
     Checked without loading the binary: the FMI version (2.0 or 3.0) and kind
-    (co-simulation), a binary for this platform, fmpy's validator, every mapped
-    variable (present, scalar, Real or Float64, causality: inputs for tau, outputs
-    for the state, parameters for the initial state and the values to set), each
-    variable mapped to one role only, and hull parameters > 0 after their scale.
+    (co-simulation), a binary for this platform, fmpy's validator (a finding that is a
+    known defect of the FMU's exporter, `plants.fmu_exporters`, is a `HullFmuWarning`
+    instead), every mapped variable (present, scalar, Real or Float64, causality:
+    inputs for tau, outputs for the state, parameters for the initial state and the
+    values to set), each variable mapped to one role only, and hull parameters > 0
+    after their scale. The declared units are `plants.fmu_units`' question.
     """
     parameter_values = parameter_values or {}
     path = str(fmu_path)
@@ -129,5 +133,12 @@ def check_hull_fmu(fmu_path: str | Path, interface: HullInterface,
         with zipfile.ZipFile(path) as zf:
             if binary not in zf.namelist():
                 problems.append(HullFmuProblem("fmu", path, f"no binary for this platform ({binary})"))
-    problems += [HullFmuProblem("fmu", path, f"fmpy's validator: {p}") for p in validate_fmu(path)]
+    for finding in validate_fmu(path):
+        defect = known_defect(md.generationTool, finding)
+        if defect is None:
+            problems.append(HullFmuProblem("fmu", path, f"fmpy's validator: {finding}"))
+        else:
+            warnings.warn(HullFmuWarning(f"{path}: accepted despite fmpy's validator ({finding}): {defect.name}, "
+                                         f"a known defect of {md.generationTool}; harmless for a hull, as "
+                                         f"{defect.harmless}"), stacklevel=2)
     return problems + variable_problems(md, interface, parameter_values, check_values=True)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import warnings
 from pathlib import Path
 
 #: Exit codes: bad input (scenario, arguments, results folder, a run refused before it
@@ -13,6 +14,7 @@ from pathlib import Path
 EXIT_BAD_INPUT = 2
 EXIT_RUN_FAILED = 3
 EXIT_DEGRADED = 4
+_python_format_warning = warnings.formatwarning
 
 
 def _cmd_build_fmu(args) -> int:
@@ -183,6 +185,15 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _format_warning(message, category, filename, lineno, line=None) -> str:
+    """The project's warnings as one line for the user; other packages' as Python prints them."""
+    from plants import HullFmuWarning
+
+    if issubclass(category, HullFmuWarning):
+        return f"usv-swarm: warning: {message}\n"
+    return _python_format_warning(message, category, filename, lineno, line)
+
+
 def main(argv: list[str] | None = None) -> int:
     from plants import PlantError
     from usv_swarm.distributed import DistributedRunError
@@ -193,6 +204,7 @@ def main(argv: list[str] | None = None) -> int:
     from usv_swarm.study import StudySpecError
 
     args = build_parser().parse_args(argv)
+    warnings.formatwarning = _format_warning
     try:
         return args.func(args)
     except (ScenarioError, ResultsFolderError, RunRefused, StudySpecError) as exc:

@@ -6,24 +6,35 @@ import time
 from pathlib import Path
 
 import numpy as np
+from fmpy import read_model_description
 
 from controller import warm_up
 from plants import CompositePlant, FmuPlant, Plant
+from plants.fmu_exporters import embedded_python
+from plants.process import ProcessPlant
 from usv_swarm.loop import SwarmController
 from usv_swarm.results import MetricsOnly, ResultsWriter
 from usv_swarm.results_parquet import wants_parquet
 from usv_swarm.scenario import HullSpec, Scenario, scenario_to_dict
 
 
-def _fmu_plant(hull: HullSpec, ids: tuple[int, ...]) -> FmuPlant:
-    return FmuPlant(hull.fmu_path(), ids, interface=hull.interface, parameter_values=hull.parameters,
-                    controller_model=hull.model, tau_limits=(hull.tau_u_max_n, hull.tau_r_max_nm))
+def _fmu_plant(hull: HullSpec, ids: tuple[int, ...]) -> Plant:
+    """The hull's plant; in a process of its own when its FMU embeds Python (`plants.process`)."""
+    path = hull.fmu_path()
+    kwargs = dict(interface=hull.interface, parameter_values=hull.parameters, controller_model=hull.model,
+                  tau_limits=(hull.tau_u_max_n, hull.tau_r_max_nm))
+    reason = embedded_python(path, read_model_description(str(path), validate=False))
+    if reason is not None:
+        return ProcessPlant(path, ids, reason=f"the FMU embeds Python: {reason}", **kwargs)
+    return FmuPlant(path, ids, **kwargs)
 
 
 def make_plant(scenario: Scenario, usv_ids=None) -> Plant:
     """The plant hosting `usv_ids` (default: every USV of the scenario), rows in that order.
 
-    One `FmuPlant` per hull model among them; several are joined in a `CompositePlant`.
+    One `FmuPlant` per hull model among them (a `ProcessPlant` for an FMU that embeds
+    Python, in this process's mode and in a plant node alike); several are joined in a
+    `CompositePlant`.
     """
     ids = scenario.usv_ids if usv_ids is None else tuple(int(i) for i in usv_ids)
     groups: dict[str, list[int]] = {}

@@ -102,7 +102,7 @@ def parse_scenario(raw: dict, source: str, base_dir: Path) -> Scenario:
     # Before every table with positions: lat/lon values are converted at its origin as they are read.
     geo = rd.read_geo(raw["geo"]) if "geo" in raw else None
 
-    hulls, hull_names, explicit_map = hulls_from(rd, raw, base_dir)
+    hulls, hull_names, given_keys = hulls_from(rd, raw, base_dir)
 
     controller = _controller_from(rd, raw.get("controller", {}))
 
@@ -232,7 +232,7 @@ def parse_scenario(raw: dict, source: str, base_dir: Path) -> Scenario:
     # The FMUs are opened last, after everything the file alone can tell, and only
     # for the hulls that run: a hull no USV uses costs no build and no validation.
     for name in sorted({u.hull for u in usvs} & set(hulls)):
-        check_fmu(rd, hulls[name], name in explicit_map)
+        hulls[name] = check_fmu(rd, hulls[name], given_keys[name])
     if rd.problems:
         raise ScenarioError(source, rd.problems)
     return Scenario(source=source, run=run, hulls=MappingProxyType(hulls), usvs=tuple(usvs), operator=operator,

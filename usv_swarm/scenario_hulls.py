@@ -3,12 +3,14 @@ conventions, parameters and the controller's model, and the checks of each used 
 
 from __future__ import annotations
 
+import dataclasses
 import re
 from pathlib import Path
 from typing import Any
 
 from plants import (HULL_PARAMETER_ROLES, INITIAL_STATE_ROLES, STATE_ROLES, HullInterface, USV3DOF_INTERFACE,
                     check_hull_fmu)
+from plants.fmu_units import hull_fmu_units
 from plants.hull import ANGLE_UNITS, FRAMES, SCALED_ROLES
 from usv_swarm.scenario_model import BUILTIN_FMU_PREFIX, DEFAULT_HULL, HullSpec
 from usv_swarm.scenario_reader import Reader
@@ -102,22 +104,26 @@ def _hull_from(rd: Reader, raw: Any, name: str, base_dir: Path) -> HullSpec | No
     return HullSpec(fmu=fmu, interface=interface, parameters=parameters, model=model, name=name, **limits)
 
 
-def check_fmu(rd: Reader, hull: HullSpec, explicit_map: bool):
-    """The FMU of a hull some USV uses: file, version, kind, validator, every mapped variable."""
+def check_fmu(rd: Reader, hull: HullSpec, given: set[str]) -> HullSpec:
+    """The FMU of a hull some USV uses: file, version, kind, validator, every mapped variable,
+    the units it declares. The hull back with the conversions those units imply
+    (`plants.fmu_units`); `given` are the keys its section has."""
     try:
         path = hull.fmu_path()
     except Exception as exc:  # FmuBuildError, or anything else ensure_fmu runs into
         rd.problem(f"{hull.key}.fmu", hull.fmu, f"cannot build the built-in hull: {exc}")
-        return
-    hint = "" if explicit_map else f" (without a {hull.key}.variables table the roles take usv3dof's names)"
-    for found in check_hull_fmu(path, hull.interface, hull.parameters):
+        return hull
+    interface, found_units = hull_fmu_units(path, hull.interface, angle_unit_given="angle_unit" in given)
+    hint = "" if "variables" in given else f" (without a {hull.key}.variables table the roles take usv3dof's names)"
+    for found in check_hull_fmu(path, interface, hull.parameters) + found_units:
         where = f"{hull.key}.{found.key}"
         value = hull.fmu if found.key == "fmu" else found.value
         rd.problem(where, value, found.message + (hint if found.key.startswith("variables.") else ""))
+    return dataclasses.replace(hull, interface=interface)
 
 
-def hulls_from(rd: Reader, raw: dict, base_dir: Path) -> tuple[dict[str, HullSpec], set[str], set[str]]:
-    """The hulls whose FMU and map are known, by name; every hull name defined; those whose section maps variables."""
+def hulls_from(rd: Reader, raw: dict, base_dir: Path) -> tuple[dict[str, HullSpec], set[str], dict[str, set[str]]]:
+    """The hulls whose FMU and map are known, by name; every hull name defined; the keys each section gives."""
     sections = {DEFAULT_HULL: raw.get("hull", {})}
     named = raw.get("hulls", {})
     if not isinstance(named, dict):
@@ -135,8 +141,8 @@ def hulls_from(rd: Reader, raw: dict, base_dir: Path) -> tuple[dict[str, HullSpe
         hull = _hull_from(rd, section, name, base_dir)
         if hull is not None:
             hulls[name] = hull
-    explicit = {name for name, section in sections.items() if isinstance(section, dict) and "variables" in section}
-    return hulls, set(sections), explicit
+    given = {name: set(section) if isinstance(section, dict) else set() for name, section in sections.items()}
+    return hulls, set(sections), given
 
 
 def hull_to_dict(hull: HullSpec) -> dict:
