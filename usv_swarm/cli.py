@@ -173,8 +173,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     node_roles = register_commands(sub)
     bridge_parser = node_roles.add_parser("bridge", help="MAVLink bridge: tau to a boat's autopilot, one link per USV",
-                                          description="The MAVLink bridge: each USV's tau to its boat's autopilot "
-                                                      "as setpoints, its telemetry back (docs/mavlink.md, docs/hil.md).")
+                                          description="The MAVLink bridge: each USV's tau to its boat's "
+                                                      "autopilot as setpoints, its telemetry back "
+                                                      "(docs/mavlink.md, docs/hil.md).")
     add_bridge_arguments(bridge_parser)
     bridge_parser.set_defaults(func=run_from_args)
 
