@@ -61,6 +61,8 @@ class ProcessPlant(Plant):
         self._proc = subprocess.Popen([sys.executable, "-c", "from plants.process import serve; serve()"],
                                       stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
         self._closed = False
+        #: Why no call goes to the child any more, once none does.
+        self._ended = "the plant is closed"
         self._state: np.ndarray | None = None
         self._time_s = 0.0
         try:
@@ -74,14 +76,15 @@ class ProcessPlant(Plant):
 
     def _call(self, method: str, *args):
         if self._closed:
-            raise PlantError(f"{method}() after close()")
+            raise PlantError(f"{method}() refused: {self._ended}")
         try:
             pickle.dump((method, args), self._proc.stdin, protocol=pickle.HIGHEST_PROTOCOL)
             self._proc.stdin.flush()
             reply = pickle.load(self._proc.stdout)
         except (BrokenPipeError, EOFError, pickle.UnpicklingError):
             code = self._end(kill=True)
-            raise PlantError(f"{self._where()} died during {method}(): {_exit_text(code)}") from None
+            self._ended = f"{self._where()} died during {method}(): {_exit_text(code)}"
+            raise PlantError(self._ended) from None
         if reply[0] == "ok":
             return reply[1]
         _, kind, message, vehicle_id, time_s, log = reply
@@ -119,14 +122,15 @@ class ProcessPlant(Plant):
             return
         try:
             self._call("close")
+            problem = None
         except PlantError as exc:
-            # The work is done and recorded; a model that crashes in its teardown costs nothing more.
-            warnings.warn(HullFmuWarning(f"{exc} (after the run: its results are complete)"), stacklevel=2)
-            return
+            problem = str(exc)
         code = self._end(kill=False)
-        if code != 0:
-            warnings.warn(HullFmuWarning(f"{self._where()} ended with {_exit_text(code)} after closing "
-                                         "(its results are complete)"), stacklevel=2)
+        if problem is None and code != 0:
+            problem = f"{self._where()} ended with {_exit_text(code)} after closing"
+        if problem is not None:
+            # The work is done and recorded: a model that fails in its teardown costs nothing more.
+            warnings.warn(HullFmuWarning(f"{problem} (after the run: its results are complete)"), stacklevel=2)
 
     def _end(self, *, kill: bool) -> int:
         """End the child (killed when `kill` or when it does not end in time); its exit code."""

@@ -126,6 +126,22 @@ def test_a_failure_in_the_plant_process_is_a_plant_error_naming_the_usv(py_hull)
     assert info.value.vehicle_id == 7 and "tau_u = nan is not finite" in info.value.log
 
 
+def test_a_plant_process_that_dies_during_the_run_is_a_plant_error_naming_it(py_hull):
+    import signal
+
+    from plants import PlantError
+
+    plant = ProcessPlant(py_hull, (4, 5), reason="test", interface=USV3DOF_INTERFACE)
+    plant.setup(np.zeros((2, 6)))
+    os.kill(plant.pid, signal.SIGKILL)
+    with pytest.raises(PlantError, match=r"the plant process of PyHull.fmu \(USV 4, 5; test\) died during "
+                                         r"step\(\): signal SIGKILL"):
+        plant.step(np.zeros((2, 2)), 0.1)
+    with pytest.raises(PlantError, match=r"hull_parameters\(\) refused: the plant process of PyHull.fmu .* died"):
+        plant.hull_parameters()
+    plant.close()  # nothing left to close: no second error
+
+
 def _cli(*args, env=None):
     return subprocess.run([sys.executable, "-m", "usv_swarm", *args], capture_output=True, text=True,
                           cwd=PROJECT_ROOT, timeout=300, env={**os.environ, **(env or {})})
