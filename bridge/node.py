@@ -273,11 +273,11 @@ def add_bridge_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPa
                         help="32-byte MAVLink 2 signing key; overrides [bridge] signing_key_file")
     parser.add_argument("--arm", action="store_true", help="arm every vehicle after the mode change")
     parser.add_argument("--mode", choices=("lockstep", "realtime"), default="realtime",
-                        help="the run's mode, with mavlink plants; only realtime can serve them (default)")
+                        help="the run's mode, with mavlink plants; only realtime can serve them")
     parser.add_argument("--start-timeout", type=float, default=10.0, metavar="S",
-                        help="with mavlink plants: how long to wait for the run to start [s] (default 10)")
+                        help="with mavlink plants: how long to wait for the run to start [s]")
     parser.add_argument("--input-timeout", type=float, default=5.0, metavar="S",
-                        help="with mavlink plants: how long to wait for the recorder at the end [s] (default 5)")
+                        help="with mavlink plants: how long to wait for the recorder at the end [s]")
     parser.add_argument("--exit-with-parent", type=int, metavar="PID", help=argparse.SUPPRESS)
     _add_zenoh_arguments(parser)
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
@@ -379,5 +379,6 @@ def run_export_from_args(args: argparse.Namespace) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(run_from_args(add_bridge_arguments(argparse.ArgumentParser(prog="python -m bridge.node"))
-                           .parse_args()))
+    from usv_swarm.cli_help import HelpfulParser
+
+    sys.exit(run_from_args(add_bridge_arguments(HelpfulParser(prog="python -m bridge.node")).parse_args()))

@@ -43,7 +43,9 @@ class FmuPlant(Plant):
     interface
         Which FMU variable plays which role and the FMU's conventions (default:
         the project's ``usv3dof``). States, inputs and hull parameters are
-        converted, so the Plant interface stays in the project's conventions.
+        converted, so the Plant interface stays in the project's conventions. It is
+        taken as given: the units the FMU declares are the scenario loader's to read
+        (`plants.fmu_units.resolve_declared_units`).
     parameter_values
         FMU parameter values by variable name, in the FMU's own units, either one
         mapping for all vehicles or one per vehicle; set before initialisation.

@@ -17,6 +17,10 @@ project value -> frame -> angle unit -> scale -> FMU value, and back in reverse.
 The initial-state parameters (x0 .. r0) are converted like their states; the hull
 parameters (m11 .. dr) only by their scale, as diagonal M and D do not change
 under the frame change, and the FMU must state them per radian.
+
+An interface converts exactly as it says; the scenario loader fills `angle_unit` and
+`scale` from the units the FMU declares, and refuses those that contradict them
+(`plants.fmu_units`).
 """
 
 from __future__ import annotations

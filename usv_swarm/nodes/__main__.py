@@ -4,12 +4,13 @@
 the main `usv-swarm` parser imports.
 """
 
-import argparse
 import sys
 
+from usv_swarm.cli_help import HelpfulParser
 from usv_swarm.nodes import register_commands
 
-parser = argparse.ArgumentParser(prog="python -m usv_swarm.nodes")
+# The same help as `usv-swarm node ...`: the subcommands' parsers take this class.
+parser = HelpfulParser(prog="python -m usv_swarm.nodes")
 register_commands(parser.add_subparsers(dest="command", required=True))
 args = parser.parse_args()
 sys.exit(args.func(args))
