@@ -36,6 +36,12 @@ RESULT_FILES = ("trajectory.csv", "obstacles.csv", "task_errors.csv")
 
 @pytest.fixture(scope="module")
 def py_hull(tmp_path_factory) -> Path:
+    import fmpy
+    import pythonfmu
+
+    # pythonfmu ships its export library prebuilt, for linux64 and win64 only.
+    if not (Path(pythonfmu.__file__).parent / "resources" / "binaries" / fmpy.platform).is_dir():
+        pytest.skip(f"pythonfmu {pythonfmu.__version__} has no export library for {fmpy.platform}")
     out = tmp_path_factory.mktemp("pythonfmu")
     proc = subprocess.run([sys.executable, "-m", "pythonfmu", "build", "-f", str(HULL_SOURCE), "-d", str(out)],
                           capture_output=True, text=True, timeout=120)
