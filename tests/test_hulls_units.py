@@ -169,3 +169,13 @@ def test_a_unit_of_the_wrong_quantity_or_split_between_a_state_and_its_start_is_
     assert [p.message for p in problems] == [
         "the FMU f.fmu declares 'psi0' (psi0) in 'rad' but 'psi' (psi) in 'deg': the initial state takes its "
         "state's conversion, so both need one unit"]
+
+
+def test_a_unit_given_through_a_declared_type_counts_as_the_variables_own(kn_deg_fmu):
+    from fmpy.model_description import SimpleType
+
+    md = _md(kn_deg_fmu)
+    tau_u = next(v for v in md.modelVariables if v.name == "tau_u")
+    tau_u.unit, tau_u.declaredType = None, SimpleType(name="Force_kN", type="Real", unit="kN")
+    interface, problems = resolve_declared_units(md, USV3DOF_INTERFACE, angle_unit_given=False, fmu="f.fmu")
+    assert problems == [] and interface.scale["tau_u"] == pytest.approx(1e-3)
