@@ -63,7 +63,8 @@ def _run(args, scenario, out: Path) -> dict:
     if args.mode == "inprocess":
         from usv_swarm.inprocess import run_inprocess
 
-        return run_inprocess(scenario, out, progress=not args.quiet, parquet=args.parquet)
+        return run_inprocess(scenario, out, progress=not args.quiet, parquet=args.parquet, mcap=args.mcap,
+                             foxglove_ws=args.foxglove_ws)
     from usv_swarm.distributed import run_distributed
 
     return run_distributed(scenario, out, mode=args.mode, args=args)
@@ -111,7 +112,7 @@ def _cmd_study(args) -> int:
 def build_parser() -> argparse.ArgumentParser:
     from usv_swarm.preflight import MAX_RESULT_BYTES, MAX_STEPS
     from bridge.node import add_bridge_arguments, add_export_arguments, run_export_from_args, run_from_args
-    from usv_swarm.nodes import add_parquet_argument, add_timing_arguments, register_commands
+    from usv_swarm.nodes import add_foxglove_arguments, add_parquet_argument, add_timing_arguments, register_commands
     from usv_swarm.zenoh_config import add_zenoh_arguments
 
     parser = argparse.ArgumentParser(prog="usv-swarm", description=__doc__)
@@ -129,6 +130,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="results folder (default: results/<scenario name>)")
     p.add_argument("--no-plots", action="store_true", help="skip drawing plots/*.png")
     add_parquet_argument(p)
+    add_foxglove_arguments(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--plant-nodes", type=int, default=1, metavar="N",
                    help="lockstep/realtime: split the swarm across N plant nodes (default 1)")

@@ -233,7 +233,8 @@ def split_usvs(usv_ids: Sequence[int], plant_nodes: int) -> list[list[int]]:
 
 
 def start_run(cluster: Cluster, scenario: Scenario, out_dir: Path, plant_nodes: int = 1,
-              progress: bool = True, parquet: str = "auto") -> NodeProcess:
+              progress: bool = True, parquet: str = "auto", mcap: str = "auto",
+              foxglove_ws: str | None = None) -> NodeProcess:
     """Add the run's nodes to `cluster`; return the recorder (its stdout carries progress lines).
 
     The FMU USVs are split across `plant_nodes` plant nodes; the mavlink USVs (if any) get
@@ -245,7 +246,8 @@ def start_run(cluster: Cluster, scenario: Scenario, out_dir: Path, plant_nodes: 
                                   f"a real autopilot needs --mode realtime, not {cluster.mode}")
     cluster.add("controller", "controller")
     cluster.add("operator", "operator")
-    recorder = cluster.add("recorder", "recorder", "--out", str(out_dir), "--parquet", parquet,
+    recorder = cluster.add("recorder", "recorder", "--out", str(out_dir), "--parquet", parquet, "--mcap", mcap,
+                           *(["--foxglove-ws", foxglove_ws] if foxglove_ws is not None else []),
                            *(["--progress"] if progress else []), stdout=subprocess.PIPE)
     if scenario.fmu_usv_ids:
         for ids in split_usvs(scenario.fmu_usv_ids, plant_nodes):
@@ -297,8 +299,8 @@ def run_distributed(scenario: Scenario, out_dir: str | Path, mode: str, args=Non
 
     `args` is the `run` command's namespace; optional attributes:
     ``zenoh_config``, ``plant_nodes`` (default 1), ``stale_periods``, ``start_timeout``,
-    ``input_timeout``, ``quiet``, ``parquet`` (default auto). A run that fails part way returns its metrics marked
-    incomplete; one that records nothing raises `DistributedRunError`.
+    ``input_timeout``, ``quiet``, ``parquet``, ``mcap`` (default auto), ``foxglove_ws``. A run that fails
+    part way returns its metrics marked incomplete; one that records nothing raises `DistributedRunError`.
     """
     out_dir = Path(out_dir)
     quiet = bool(getattr(args, "quiet", False))
@@ -312,7 +314,8 @@ def run_distributed(scenario: Scenario, out_dir: str | Path, mode: str, args=Non
                       zenoh_config=getattr(args, "zenoh_config", None), options=options, out_dir=out_dir)
     with cluster:
         recorder = start_run(cluster, scenario, out_dir, getattr(args, "plant_nodes", None) or 1,
-                             progress=not quiet, parquet=getattr(args, "parquet", None) or "auto")
+                             progress=not quiet, parquet=getattr(args, "parquet", None) or "auto",
+                             mcap=getattr(args, "mcap", None) or "auto", foxglove_ws=getattr(args, "foxglove_ws", None))
         if not quiet:
             print(f"run {cluster.run_id}: nodes {', '.join(n.name for n in cluster.nodes)}; "
                   f"logs in {cluster.log_dir}/", file=sys.stderr)

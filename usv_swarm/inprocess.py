@@ -11,6 +11,7 @@ from controller import warm_up
 from plants import CompositePlant, FmuPlant, Plant
 from usv_swarm.loop import SwarmController
 from usv_swarm.results import MetricsOnly, ResultsWriter
+from usv_swarm.results_mcap import foxglove_output
 from usv_swarm.results_parquet import wants_parquet
 from usv_swarm.scenario import HullSpec, Scenario, scenario_to_dict
 
@@ -44,11 +45,14 @@ def make_plant(scenario: Scenario, usv_ids=None) -> Plant:
 
 
 def run_inprocess(scenario: Scenario, out_dir: str | Path | None, *, progress: bool = True,
-                  plant: Plant | None = None, parquet: str = "auto") -> dict:
+                  plant: Plant | None = None, parquet: str = "auto", mcap: str = "auto",
+                  foxglove_ws: str | None = None) -> dict:
     """Run `scenario` in this process, write its results folder, return the metrics document.
 
     With `out_dir` None nothing is written: only the metrics are computed. `parquet`
-    (auto, on, off) says whether the Parquet files are written too (`usv_swarm.results_parquet`).
+    (auto, on, off) says whether the Parquet files are written too (`usv_swarm.results_parquet`), `mcap`
+    (auto, on, off) whether run.mcap is, `foxglove_ws` ([HOST:]PORT) where a live Foxglove server
+    listens (`usv_swarm.results_mcap`).
 
     Step k: read the plant state at t_k, compute tau from it, record, then hold
     tau over [t_k, t_k+1). The final state t_N is recorded with the control it would get.
@@ -67,9 +71,11 @@ def run_inprocess(scenario: Scenario, out_dir: str | Path | None, *, progress: b
         warm_up()  # the loop's time is the loop's, not numba's (a minute on a cold cache)
         started = time.perf_counter()
         r_r = scenario.controller.usv_safe_radius_m
+        rows = len(scenario.usv_ids) * (n_steps + 1)
         recorder = (MetricsOnly(r_r) if out_dir is None
-                    else ResultsWriter(out_dir, scenario_to_dict(scenario), r_r,
-                                       parquet=wants_parquet(parquet, len(scenario.usv_ids) * (n_steps + 1))))
+                    else ResultsWriter(out_dir, scenario_to_dict(scenario), r_r, parquet=wants_parquet(parquet, rows),
+                                       foxglove=foxglove_output(mcap, foxglove_ws, rows,
+                                                                scenario.controller.sigma_normalisation)))
         with recorder as writer:
             bar = tqdm(total=n_steps, unit="step", disable=not progress, desc=scenario.run.name,
                        mininterval=0.5)
@@ -84,7 +90,7 @@ def run_inprocess(scenario: Scenario, out_dir: str | Path | None, *, progress: b
                               obs_safe, obs_avoid, out.e_h, X_h[:2], out.saturated_u, out.saturated_r,
                               safety=(out.safety_active, out.safety_unavoidable_usv,
                                       out.safety_unavoidable_obstacle, out.safety_evading,
-                                      out.safety_evasion_late))
+                                      out.safety_evasion_late), sigma=X_h[2])
                 if k < n_steps:
                     plant.step(tau, dt)
                     bar.update()

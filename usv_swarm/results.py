@@ -27,7 +27,9 @@ Files (SI units, NED, rad):
 - ``task_errors.csv``: ``t, e1, e2, e3`` (Eq. 6) plus the target ``target_x, target_y``;
 - ``metrics.json`` (`usv_swarm.run_metrics`), ``scenario.toml``; ``plots/`` is drawn from these files;
 - with ``parquet``, ``trajectory.parquet``, ``obstacles.parquet``, ``task_errors.parquet``:
-  the same rows, columnar (`usv_swarm.results_parquet`).
+  the same rows, columnar (`usv_swarm.results_parquet`);
+- with ``foxglove``, ``run.mcap`` for Foxglove and/or a live Foxglove WebSocket server, fed the
+  same blocks (`usv_swarm.results_mcap`).
 """
 
 from __future__ import annotations
@@ -42,6 +44,7 @@ import numpy as np
 import tomli_w
 
 from usv_swarm.results_block import CSV_COLUMNS, StepBlock, csv_text
+from usv_swarm.results_mcap import MCAP_TMP_NAME, FoxgloveLog, FoxgloveOutput, LiveServerError
 from usv_swarm.results_parquet import ParquetTables, parquet_name
 from usv_swarm.run_metrics import RunMetrics
 
@@ -109,6 +112,7 @@ def close_abandoned(out_dir: Path, reason: str) -> dict | None:
             os.truncate(out_dir / name, size)
         # Without its footer (written at close) a Parquet file cannot be read.
         (out_dir / parquet_name(name)).unlink(missing_ok=True)
+    (out_dir / MCAP_TMP_NAME).unlink(missing_ok=True)  # neither can an MCAP file without its summary
     doc["incomplete_reason"] = reason
     (out_dir / _RESERVE).unlink(missing_ok=True)
     write_metrics(out_dir, doc)
@@ -126,15 +130,16 @@ class _BlockRecorder:
     def record(self, t: float, usv_ids, states: np.ndarray, tau: np.ndarray, psi_err: np.ndarray,
                obstacle_ids, obstacle_positions: np.ndarray, obstacle_safe_radius_m: np.ndarray,
                obstacle_avoid_radius_m: np.ndarray, e_h: np.ndarray, target: np.ndarray,
-               saturated_u: np.ndarray, saturated_r: np.ndarray, *, safety=None):
+               saturated_u: np.ndarray, saturated_r: np.ndarray, *, safety=None, sigma=None):
         """Append one step: states (n, 6), tau (n, 2), psi_err (n,), obstacles (m, 2), e_h (3,).
 
         `safety` = (active, unavoidable_usv, unavoidable_obstacle, evading, evasion_late), bool (n,) each: what the
-        safety layer did (the ``safety_*`` keys of metrics.json).
+        safety layer did (the ``safety_*`` keys of metrics.json). `sigma`: the commanded sigma_d [m^2], X_h[2]
+        (run.mcap draws the spread it asks for).
         """
         block = self._block_for(usv_ids, obstacle_ids)
         block.put(block.size, t, states, tau, psi_err, obstacle_positions, obstacle_safe_radius_m,
-                  obstacle_avoid_radius_m, e_h, target, saturated_u, saturated_r, safety)
+                  obstacle_avoid_radius_m, e_h, target, saturated_u, saturated_r, safety, sigma)
         block.size += 1
         self._t = t
         self._recorded()
@@ -142,7 +147,7 @@ class _BlockRecorder:
     def record_steps(self, t_s: np.ndarray, usv_ids, states: np.ndarray, tau: np.ndarray, psi_err: np.ndarray,
                      obstacle_ids, obstacle_positions: np.ndarray, obstacle_safe_radius_m: np.ndarray,
                      obstacle_avoid_radius_m: np.ndarray, e_h: np.ndarray, target: np.ndarray,
-                     saturated_u: np.ndarray, saturated_r: np.ndarray, *, safety=None):
+                     saturated_u: np.ndarray, saturated_r: np.ndarray, *, safety=None, sigma=None):
         """Append B consecutive steps: `record`'s arrays with a leading step axis, t_s (B,)."""
         done = 0
         while done < len(t_s):
@@ -152,7 +157,7 @@ class _BlockRecorder:
             block.put(slice(block.size, block.size + take), t_s[rows], states[rows], tau[rows], psi_err[rows],
                       obstacle_positions[rows], obstacle_safe_radius_m[rows], obstacle_avoid_radius_m[rows],
                       e_h[rows], target[rows], saturated_u[rows], saturated_r[rows],
-                      None if safety is None else [a[rows] for a in safety])
+                      None if safety is None else [a[rows] for a in safety], None if sigma is None else sigma[rows])
             block.size += take
             done += take
             self._t = float(t_s[done - 1])
@@ -213,11 +218,12 @@ class ResultsWriter(_BlockRecorder):
     step recorded, closes the files and marks the run incomplete with the reason.
     Any call that cannot write raises `ResultsWriteError` after cutting the files
     back to the last block written (see the module's docstring); a writer that could
-    not even start leaves nothing. With `parquet`, the Parquet files are written too.
+    not even start leaves nothing. With `parquet`, the Parquet files are written too; with
+    `foxglove`, run.mcap and/or the live server (with a server, each call's steps go out at once).
     """
 
     def __init__(self, out_dir: str | Path, scenario_document: dict, usv_safe_radius_m: float, *,
-                 parquet: bool = False):
+                 parquet: bool = False, foxglove: FoxgloveOutput | None = None):
         super().__init__(usv_safe_radius_m)
         self.out_dir = Path(out_dir)
         self._started = time.perf_counter()
@@ -225,6 +231,9 @@ class ResultsWriter(_BlockRecorder):
         self._finished = False
         self._files = {}
         self._parquet: ParquetTables | None = None
+        self.foxglove: FoxgloveLog | None = None
+        self._live = foxglove is not None and foxglove.ws is not None
+        self._logged = 0  # steps of the block already given to `foxglove`
         created = []
         try:
             self.out_dir.mkdir(parents=True, exist_ok=True)
@@ -241,6 +250,8 @@ class ResultsWriter(_BlockRecorder):
                 f.flush()
             if parquet:
                 self._parquet = ParquetTables(self.out_dir, CSV_COLUMNS)
+            if foxglove is not None:
+                self.foxglove = FoxgloveLog(self.out_dir, foxglove)
             self._committed = self._snapshot()
             created.append(self.out_dir / "metrics.json")
             write_metrics(self.out_dir, self._document(False, "running"))
@@ -248,10 +259,12 @@ class ResultsWriter(_BlockRecorder):
             self._close_files()
             if self._parquet is not None:
                 self._parquet.discard()
+            if self.foxglove is not None:
+                self.foxglove.discard()
             for path in created:
                 path.unlink(missing_ok=True)
-            raise ResultsWriteError(f"cannot write the results folder {self.out_dir}: {exc} "
-                                    "(nothing written)") from None
+            where = "" if isinstance(exc, LiveServerError) else f"cannot write the results folder {self.out_dir}: "
+            raise ResultsWriteError(f"{where}{exc} (nothing written)") from None
 
     def flush(self):
         """Write out every row recorded so far and a metrics.json describing exactly them."""
@@ -274,10 +287,19 @@ class ResultsWriter(_BlockRecorder):
     # -- internals --------------------------------------------------------------------
 
     def _recorded(self):
+        if self._live:
+            self._log_foxglove()
         if time.perf_counter() - self._last_flush > _FLUSH_PERIOD_S:
             self.flush()
         else:
             super()._recorded()
+
+    def _log_foxglove(self):
+        """Give `foxglove` the block's steps it has not had yet."""
+        block = self._block
+        if self.foxglove is not None and block is not None and block.size > self._logged:
+            self.foxglove.add(block, self._logged, block.size)
+            self._logged = block.size
 
     def _write_block(self):
         """Write the block's rows and flush them: the files' sizes and the metrics (with the entries
@@ -293,9 +315,11 @@ class ResultsWriter(_BlockRecorder):
                 if self._parquet is not None:
                     for name, columns in tables.items():
                         self._parquet.add(name, columns)
+                self._log_foxglove()
             except OSError as exc:
                 self._write_failed(exc)
             super()._write_block()
+        self._logged = 0
         self._committed = self._snapshot()
 
     def _snapshot(self) -> dict:
@@ -322,6 +346,8 @@ class ResultsWriter(_BlockRecorder):
         try:
             if self._parquet is not None:
                 self._parquet.close()
+            if self.foxglove is not None:
+                self.foxglove.close()
         except OSError as exc:
             self._write_failed(exc)
         self._close_files()
@@ -342,6 +368,9 @@ class ResultsWriter(_BlockRecorder):
         if self._parquet is not None:
             self._parquet.discard()
             self._parquet = None
+        if self.foxglove is not None:
+            self.foxglove.discard()
+            self.foxglove = None
         (self.out_dir / _RESERVE).unlink(missing_ok=True)
         when = "at the start" if self._t is None else f"at t = {self._t:.6g} s"
         file = f" ({exc.filename})" if exc.filename else ""

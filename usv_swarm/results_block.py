@@ -41,14 +41,15 @@ def csv_text(columns: dict[str, np.ndarray]) -> str:
         return ""
     # One cast for all float columns: a call into Arrow costs as much as a few hundred values.
     floats = [name for name in columns if name not in _ID_COLUMNS]
-    float_texts = _float_texts(np.concatenate([columns[name] for name in floats]))
+    float_texts = repr_texts(np.concatenate([columns[name] for name in floats]))
     texts = {name: float_texts.slice(i * rows, rows) for i, name in enumerate(floats)}
     texts.update((name, pc.cast(pa.array(np.ascontiguousarray(columns[name])), pa.string()))
                  for name in columns if name in _ID_COLUMNS)
     return "\n".join(pc.binary_join_element_wise(*(texts[name] for name in columns), ",").to_pylist()) + "\n"
 
 
-def _float_texts(values: np.ndarray) -> pa.StringArray:
+def repr_texts(values: np.ndarray) -> pa.StringArray:
+    """Each float of `values` as ``repr`` writes it (NaN as "nan"), formatted in C."""
     texts = pc.cast(pa.array(values), pa.string())
     magnitude = np.abs(values)
     integer = (values == np.trunc(values)) & (magnitude < _ARROW_BELOW)
@@ -79,6 +80,8 @@ class StepBlock:
         self.obstacle_avoid_radius_m = np.empty((c, m))
         self.e_h = np.empty((c, 3))
         self.target = np.empty((c, 2))
+        #: The commanded sigma_d [m^2] (X_h[2]), NaN where the caller did not give it: for run.mcap only.
+        self.sigma = np.empty(c)
         self.saturated = np.empty((2, c, n), dtype=bool)
         self.safety = np.empty((SAFETY_FLAGS, c, n), dtype=bool)
 
@@ -87,7 +90,7 @@ class StepBlock:
         return np.array_equal(self.usv_ids, usv_ids) and np.array_equal(self.obstacle_ids, obstacle_ids)
 
     def put(self, at, t_s, states, tau, psi_err, obstacle_positions, obstacle_safe_radius_m,
-            obstacle_avoid_radius_m, e_h, target, saturated_u, saturated_r, safety):
+            obstacle_avoid_radius_m, e_h, target, saturated_u, saturated_r, safety, sigma=None):
         """Store at index `at` (one step) or slice `at` (as many steps as the arrays' first axis)."""
         self.t_s[at] = t_s
         self.states[at] = states
@@ -98,6 +101,7 @@ class StepBlock:
         self.obstacle_avoid_radius_m[at] = obstacle_avoid_radius_m
         self.e_h[at] = e_h
         self.target[at] = target
+        self.sigma[at] = np.nan if sigma is None else sigma
         self.saturated[0, at] = saturated_u
         self.saturated[1, at] = saturated_r
         if safety is None:

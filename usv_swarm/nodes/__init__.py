@@ -49,6 +49,19 @@ def add_parquet_argument(parser: argparse.ArgumentParser) -> None:
                              "(USVs x steps) on, on, off")
 
 
+def add_foxglove_arguments(parser: argparse.ArgumentParser) -> None:
+    """run.mcap for Foxglove and the live Foxglove WebSocket server (`usv_swarm.results_mcap`)."""
+    from usv_swarm.results_mcap import AUTO_MAX_TRAJECTORY_ROWS, DEFAULT_WS_HOST, MCAP_CHOICES, ws_address_argument
+
+    parser.add_argument("--mcap", choices=MCAP_CHOICES, default="auto",
+                        help="also write run.mcap (poses, tau, task error, obstacles, target) to open in Foxglove: "
+                             f"auto (default) up to {AUTO_MAX_TRAJECTORY_ROWS:,} trajectory rows (USVs x steps), "
+                             "on, off")
+    parser.add_argument("--foxglove-ws", type=ws_address_argument, metavar="[HOST:]PORT",
+                        help="serve the same channels live to Foxglove over WebSocket at HOST:PORT "
+                             f"(HOST default {DEFAULT_WS_HOST}, this host only; PORT 0: any free port)")
+
+
 def register_commands(subparsers):
     """Add ``node``, ``teleop``, ``router`` and ``certs`` (`usv_swarm.security`) to the `usv-swarm` subcommands.
 
@@ -79,6 +92,7 @@ def register_commands(subparsers):
     r = roles.add_parser("recorder", parents=[common], help="write the results folder as the run goes")
     r.add_argument("--out", required=True, help="results folder")
     add_parquet_argument(r)
+    add_foxglove_arguments(r)
     r.add_argument("--progress", action="store_true", help="print 'progress <steps>' lines on stdout")
     p.set_defaults(func=_cmd_node)
 
@@ -189,7 +203,8 @@ def _cmd_node(args) -> int:
         from usv_swarm.nodes import recorder
 
         return recorder.main(conf, node_args, args.out, stale_periods=args.stale_periods,
-                             progress_lines=args.progress, parquet=args.parquet)
+                             progress_lines=args.progress, parquet=args.parquet, mcap=args.mcap,
+                             foxglove_ws=args.foxglove_ws)
     except ScenarioError as exc:
         log.error("%s", exc)
         return EXIT_BAD_INPUT

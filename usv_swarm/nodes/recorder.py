@@ -33,6 +33,7 @@ from usv_swarm.nodes.common import (DATA_KINDS, OFF_CRITICAL_PATH_NICENESS, PROG
 from usv_swarm.nodes.handshake import await_start
 from usv_swarm.nodes.controller import expected_inputs
 from usv_swarm.results import ResultsWriteError, ResultsWriter
+from usv_swarm.results_mcap import foxglove_output
 from usv_swarm.results_parquet import wants_parquet
 from usv_swarm.scenario import scenario_to_dict
 from usv_swarm.wire import TauFlag
@@ -86,7 +87,7 @@ def _record(writer: ResultsWriter, usv_ids, dt: float, block: ReadySteps, spread
                         (flags & TauFlag.SATURATED_U) != 0, (flags & TauFlag.SATURATED_R) != 0,
                         safety=((flags & TauFlag.SAFETY_ACTIVE) != 0, (flags & TauFlag.SAFETY_UNAVOIDABLE_USV) != 0,
                                 (flags & TauFlag.SAFETY_UNAVOIDABLE_OBSTACLE) != 0, (flags & TauFlag.SAFETY_EVADING) != 0,
-                                (flags & TauFlag.SAFETY_EVASION_LATE) != 0))
+                                (flags & TauFlag.SAFETY_EVASION_LATE) != 0), sigma=X_h[:, 2])
 
 
 def _store(node: Node, assembler: StepAssembler, items: list[Item], write) -> list[Item]:
@@ -111,7 +112,8 @@ def _store(node: Node, assembler: StepAssembler, items: list[Item], write) -> li
 
 
 def main(conf: zenoh.Config, node_args: dict, out_dir: str | Path, *, stale_periods: int = 5,
-         progress_lines: bool = False, parquet: str = "auto") -> int:
+         progress_lines: bool = False, parquet: str = "auto", mcap: str = "auto",
+         foxglove_ws: str | None = None) -> int:
     scenario = node_args["scenario"]
     os.nice(OFF_CRITICAL_PATH_NICENESS)
     # Read when the session starts Zenoh's runtime; a user's own setting stays.
@@ -138,8 +140,11 @@ def main(conf: zenoh.Config, node_args: dict, out_dir: str | Path, *, stale_peri
         assembler = StepAssembler(scenario.usv_ids, plan.plants, plan.n_steps, strict=strict, grace=stale_periods,
                                   clock=None if strict else Clock(plan.t0_wall_ns, plan.step_s))
         try:
+            rows = len(scenario.usv_ids) * (plan.n_steps + 1)
             with ResultsWriter(out_dir, scenario_to_dict(scenario), scenario.controller.usv_safe_radius_m,
-                               parquet=wants_parquet(parquet, len(scenario.usv_ids) * (plan.n_steps + 1))) as writer:
+                               parquet=wants_parquet(parquet, rows),
+                               foxglove=foxglove_output(mcap, foxglove_ws, rows,
+                                                        scenario.controller.sigma_normalisation)) as writer:
                 try:
                     extra = _run(node, assembler, writer, progress_lines)
                 except RunEnded as exc:
