@@ -231,7 +231,7 @@ class ResultsWriter(_BlockRecorder):
         self._finished = False
         self._files = {}
         self._parquet: ParquetTables | None = None
-        self.foxglove: FoxgloveLog | None = None
+        self._foxglove: FoxgloveLog | None = None
         self._live = foxglove is not None and foxglove.ws is not None
         self._logged = 0  # steps of the block already given to `foxglove`
         created = []
@@ -251,7 +251,7 @@ class ResultsWriter(_BlockRecorder):
             if parquet:
                 self._parquet = ParquetTables(self.out_dir, CSV_COLUMNS)
             if foxglove is not None:
-                self.foxglove = FoxgloveLog(self.out_dir, foxglove)
+                self._foxglove = FoxgloveLog(self.out_dir, foxglove)
             self._committed = self._snapshot()
             created.append(self.out_dir / "metrics.json")
             write_metrics(self.out_dir, self._document(False, "running"))
@@ -259,8 +259,8 @@ class ResultsWriter(_BlockRecorder):
             self._close_files()
             if self._parquet is not None:
                 self._parquet.discard()
-            if self.foxglove is not None:
-                self.foxglove.discard()
+            if self._foxglove is not None:
+                self._foxglove.discard()
             for path in created:
                 path.unlink(missing_ok=True)
             where = "" if isinstance(exc, LiveServerError) else f"cannot write the results folder {self.out_dir}: "
@@ -288,7 +288,10 @@ class ResultsWriter(_BlockRecorder):
 
     def _recorded(self):
         if self._live:
-            self._log_foxglove()
+            try:
+                self._log_foxglove()
+            except OSError as exc:
+                self._write_failed(exc)
         if time.perf_counter() - self._last_flush > _FLUSH_PERIOD_S:
             self.flush()
         else:
@@ -297,8 +300,8 @@ class ResultsWriter(_BlockRecorder):
     def _log_foxglove(self):
         """Give `foxglove` the block's steps it has not had yet."""
         block = self._block
-        if self.foxglove is not None and block is not None and block.size > self._logged:
-            self.foxglove.add(block, self._logged, block.size)
+        if self._foxglove is not None and block is not None and block.size > self._logged:
+            self._foxglove.add(block, self._logged, block.size)
             self._logged = block.size
 
     def _write_block(self):
@@ -346,8 +349,8 @@ class ResultsWriter(_BlockRecorder):
         try:
             if self._parquet is not None:
                 self._parquet.close()
-            if self.foxglove is not None:
-                self.foxglove.close()
+            if self._foxglove is not None:
+                self._foxglove.close()
         except OSError as exc:
             self._write_failed(exc)
         self._close_files()
@@ -368,9 +371,9 @@ class ResultsWriter(_BlockRecorder):
         if self._parquet is not None:
             self._parquet.discard()
             self._parquet = None
-        if self.foxglove is not None:
-            self.foxglove.discard()
-            self.foxglove = None
+        if self._foxglove is not None:
+            self._foxglove.discard()
+            self._foxglove = None
         (self.out_dir / _RESERVE).unlink(missing_ok=True)
         when = "at the start" if self._t is None else f"at t = {self._t:.6g} s"
         file = f" ({exc.filename})" if exc.filename else ""

@@ -313,11 +313,6 @@ class FoxgloveLog:
             self.discard()
             raise
 
-    @property
-    def ws_port(self) -> int | None:
-        """The live server's port (the one the system chose for port 0), None without a server."""
-        return None if self._server is None else self._server.port
-
     def add(self, block: StepBlock, start: int, stop: int):
         """Log steps `start` to `stop` (exclusive) of `block` on every channel, in step order."""
         steps = slice(start, stop)
@@ -363,7 +358,8 @@ class FoxgloveLog:
         if self._writer is not None:
             writer, self._writer = self._writer, None
             writer.close()
-            self._file.close()
+            file, self._file = self._file, None
+            file.close()
             os.replace(self._tmp, self.path)
 
     def discard(self):
@@ -373,8 +369,9 @@ class FoxgloveLog:
             writer, self._writer = self._writer, None
             writer.close()  # into a file that drops writes after a failure: it cannot fail
         if self._file is not None:
+            file, self._file = self._file, None
             try:
-                self._file.close()
+                file.close()
             except OSError:
                 pass  # the file goes anyway
         if self._tmp is not None:
