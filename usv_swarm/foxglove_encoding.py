@@ -38,7 +38,10 @@ class Template:
         self._slots: list[tuple[int, int]] = []  # (value index, byte offset)
         for j, marker in enumerate(markers(k)):
             pattern = np.float64(marker).astype("<f8").tobytes()
-            found = [i for i in range(len(encoded) - 7) if encoded[i:i + 8] == pattern]
+            found, at = [], encoded.find(pattern)
+            while at >= 0:
+                found.append(at)
+                at = encoded.find(pattern, at + 1)
             expected = (repeated or {}).get(j, 1)
             if len(found) != expected:
                 raise ValueError(f"template: marker {j} found {len(found)} times, expected {expected}")

@@ -29,7 +29,8 @@ run goes (zstd chunks of 1 MB) and renamed ``run.mcap`` when closed, finished or
 file is removed.
 
 `--mcap auto` (the default) writes it up to `AUTO_MAX_TRAJECTORY_ROWS` rows of
-trajectory.csv (USVs x steps); beyond, the file would cost minutes to write.
+trajectory.csv (USVs x steps); its cost, about 6 us of CPU a row (docs/performance.md), would
+reach a minute by 10^7 rows.
 """
 
 from __future__ import annotations
