@@ -95,7 +95,7 @@ def test_a_results_folder_of_an_earlier_run_is_refused_then_replaced_whole_with_
     assert (out / "plots" / "old.png").exists()
     proc = run_cli("run", str(path), "--mode", "inprocess", "--out", str(out), "--no-plots", "--overwrite")
     assert proc.returncode == 0, proc.stderr
-    assert sorted(p.name for p in out.iterdir()) == ["metrics.json", "obstacles.csv", "scenario.toml",
+    assert sorted(p.name for p in out.iterdir()) == ["metrics.json", "obstacles.csv", "run.mcap", "scenario.toml",
                                                       "task_errors.csv", "trajectory.csv"]
     assert json.loads((out / "metrics.json").read_text())["steps"] == 51
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out", "short.toml"]  # no staging folder left

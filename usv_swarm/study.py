@@ -143,7 +143,8 @@ def run_one(family: str, seed: int, duration_s: float | None, controller: dict, 
     target.parent.mkdir(parents=True, exist_ok=True)
     tmp = target.parent / f".{target.name}.tmp-{uuid.uuid4().hex}"
     try:
-        metrics = run_inprocess(scenario, tmp, progress=False)
+        # No run.mcap: thousands of runs are read through study.csv, not opened one by one in Foxglove.
+        metrics = run_inprocess(scenario, tmp, progress=False, mcap="off")
         if metrics.get("complete") is not True:
             raise RuntimeError(f"{family} seed {seed}: incomplete: {metrics.get('incomplete_reason')}")
         if target.exists():  # an interrupted run's leftovers
