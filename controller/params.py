@@ -277,9 +277,10 @@ class ControllerParams:
         Speed of the escape velocity square to a ship's track (S12) [m/s]; within the hull's reach.
     obstacle_circulation : float
         Gain of the circulation round static obstacles (C1, controller.potentials), >= 0:
-        each pair's repulsion turned by 90 deg towards the target's side, times this. 0 is
-        the printed law, whose gradient field holds a swarm behind an obstacle that stands
-        between it and its target. A project addition.
+        each pair's repulsion turned by 90 deg towards the target's side, times this. 0 (the
+        default) is the printed gradient field, which holds a swarm behind an obstacle that
+        stands between it and its target. An option, not a default: at 1.0 it frees that
+        swarm but spoils mixed_fleet (docs/paper-reproduction.md).
     gains : GainRule or its string value
         "given": lam, k6, boundary_layer_width, zeta, omega as they are, for every USV;
         "from_hull": those are the paper's hull's, and each USV's follow from its M and D.
@@ -314,7 +315,7 @@ class ControllerParams:
     safety_ship_lead_s: float = 5.0
     safety_ship_buffer_m: float = 5.0
     safety_evasion_speed_mps: float = 5.0
-    obstacle_circulation: float = 1.0
+    obstacle_circulation: float = 0.0
     gains: GainRule = GainRule.GIVEN
 
     def __post_init__(self) -> None:

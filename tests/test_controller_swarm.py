@@ -52,7 +52,7 @@ def make_case(n=7, m=2, seed=0):
 @pytest.mark.parametrize("virtual", list(VirtualControl))
 def test_control_step_composes_the_layer_functions(virtual, limit):
     eta, nu, command, obstacles, r_o, R_o, hull, state = make_case()
-    params = ControllerParams(virtual_control=virtual, task_speed_limit_mps=limit)
+    params = ControllerParams(virtual_control=virtual, task_speed_limit_mps=limit, obstacle_circulation=1.0)
     out, nxt = control_step(eta, nu, command, obstacles, r_o, R_o, hull, params, state, DT)
 
     p, psi = eta[:, :2], eta[:, 2]

@@ -54,7 +54,7 @@ def test_preset_selects_every_part_of_the_printed_law(tmp_path):
     # Only the law changes: the gains and distances stay the paper's.
     assert dataclasses.replace(c, virtual_control="feedforward", yaw_switching="boundary_layer",
                                inside_safe_radius="clamp", task_speed_limit_mps=5.0,
-                               safety_filter="braking_barrier", obstacle_circulation=1.0) == ControllerParams()
+                               safety_filter="braking_barrier") == ControllerParams()
 
 
 def test_keys_beside_the_preset_override_it(tmp_path):
