@@ -49,7 +49,7 @@ DEFAULT_DAYS = 365
 DEFAULT_NODES = ("controller/controller", "operator/operator", "recorder/recorder", "teleop/teleop",
                  "plant/plant-1")
 #: Roles a certificate can carry. A MAVLink bridge serving `plant = "mavlink"` USVs is a plant node.
-ROLES = ("controller", "plant", "operator", "recorder", "bridge", "teleop")
+ROLES = ("controller", "plant", "operator", "recorder", "bridge", "teleop", "console")
 
 
 class CertsError(ValueError):
@@ -82,9 +82,10 @@ def _node_rules(role: str, name: str, root: str) -> tuple[dict[str, list[str]], 
         egress = {**tokens, "query": [f"{root}/hull/{name}"]}
     elif role == "operator":
         inputs = [events_all]
-        ingress = {**own, **watch, "declare_queryable": [f"{root}/teleop"], "reply": [f"{root}/teleop"]}
+        asks = [f"{root}/teleop", f"{root}/stop"]
+        ingress = {**own, **watch, "declare_queryable": asks, "reply": asks}
         ingress["put"] = ingress["put"] + [f"{root}/command", f"{root}/obstacles"]
-        egress = {**tokens, "query": [f"{root}/teleop"]}
+        egress = {**tokens, "query": asks}
     elif role == "recorder":
         inputs = [f"{root}/state/*", f"{root}/tau", f"{root}/command", f"{root}/obstacles", events_all]
         ingress = {**own, **watch}
@@ -99,6 +100,11 @@ def _node_rules(role: str, name: str, root: str) -> tuple[dict[str, list[str]], 
         ingress = {"query": [f"{root}/teleop"], "declare_liveliness_subscriber": operators,
                    "liveliness_query": operators}
         egress = {"reply": [f"{root}/teleop"], "liveliness_token": operators}
+    elif role == "console":  # `usv-swarm console`: watches what the recorder does, steers and stops as teleop
+        inputs = [f"{root}/state/*", f"{root}/tau", f"{root}/command", f"{root}/obstacles", events_all]
+        asks = [f"{root}/teleop", f"{root}/stop"]
+        ingress = {**watch, "query": asks}
+        egress = {**tokens, "reply": asks}
     else:
         raise CertsError(f"--node {role}/{name}: role {role!r} is not one of {', '.join(ROLES)}")
     if inputs:

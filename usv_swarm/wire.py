@@ -209,6 +209,8 @@ class Keys:
         self.events_all = f"{root}/event/**"
         #: Queryable on the operator: a person's COMMAND; the reply (JSON) acknowledges it.
         self.teleop = f"{root}/teleop"
+        #: Queryable on the operator: a person's safe stop; the operator ends the run with an ``abort``.
+        self.stop = f"{root}/stop"
 
     def state(self, node: str) -> str:
         return f"{self.root}/state/{node}"

@@ -87,6 +87,10 @@ class Terminated(RunEnded):
     """This node was asked to stop (SIGTERM or Ctrl-C)."""
 
 
+class SafeStopAsked(RunEnded):
+    """A person asked the operator for a safe stop (`usv-swarm console`): the run ends as on any abort."""
+
+
 def scenario_digest(scenario: Scenario) -> str:
     """A short hash of the resolved scenario; FMU paths are left out as they differ between hosts."""
     doc = scenario_to_dict(scenario)
@@ -414,6 +418,8 @@ class Node:
             if kind == "alive":
                 self._on_alive(key, payload)
                 continue
+            if kind == "stop":  # queued by the operator's stop queryable (`usv_swarm.nodes.operator`)
+                raise SafeStopAsked(payload)
             if kind == "event":
                 item = self._on_event(key, payload)
             elif kind == "hull":

@@ -1,8 +1,10 @@
 """Operator node: plays the scenario's target and obstacles, or a person's live command.
 
 `usv-swarm teleop --center X Y --sigma S` sends a COMMAND to this node's
-queryable (`usv/<swarm>/teleop`); from then on X_h is that command with zero
-rate. The reply says which step it applies from.
+queryable (`usv/<swarm>/<run>/teleop`); from then on X_h is that command with zero
+rate. The reply says which step it applies from. A query on `usv/<swarm>/<run>/stop`
+(the console's safe-stop button) ends the run: the operator publishes an ``abort``
+naming who asked, and every node makes its safe stop (docs/protocol.md).
 
 lockstep: COMMAND and OBSTACLES run `OPERATOR_LEAD` steps ahead of the recorder's
 ``progress``, which is more than the controller may run ahead of it, so the
@@ -36,6 +38,7 @@ class Teleop:
         self.command: tuple[np.ndarray, int] | None = None
         key = node.keys.teleop
         node._decl.append(node.session.declare_queryable(key, self._on_query))
+        node._decl.append(node.session.declare_queryable(node.keys.stop, self._on_stop))
 
     def _on_query(self, query: zenoh.Query):
         try:
@@ -55,6 +58,22 @@ class Teleop:
         query.reply(self._node.keys.teleop,
                     json.dumps({"accepted": True, "node": self._node.name, "step": applies_from,
                                 "X_h": X_h.tolist()}))
+
+
+    def _on_stop(self, query: zenoh.Query):
+        """Queue the safe stop for the step loop: only the main thread may end the run (`Node.next`)."""
+        node = self._node
+        who = query.payload.to_string()[:200] if query.payload is not None else ""
+        if node.plan is None:
+            query.reply_err(json.dumps({"accepted": False, "reason": "the run has not started yet"}))
+            return
+        if node.step >= node.plan.n_steps:
+            # lockstep: every COMMAND is out, the controller and plants finish on their own.
+            query.reply_err(json.dumps({"accepted": False, "reason": "the operator has published the run's last "
+                                                                      "step; the run is ending by itself"}))
+            return
+        node.inbox.put(("stop", node.keys.stop, f"safe stop asked by {who or 'a person'} at step {node.step}"))
+        query.reply(node.keys.stop, json.dumps({"accepted": True, "node": node.name, "step": node.step}))
 
 
 class _Publisher:
