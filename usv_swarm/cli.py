@@ -181,6 +181,10 @@ def build_parser() -> argparse.ArgumentParser:
     add_bridge_arguments(bridge_parser)
     bridge_parser.set_defaults(func=run_from_args)
 
+    from usv_swarm.console import add_console_command
+
+    add_console_command(sub)
+
     p = sub.add_parser("export-mavlink", help="write a finished run's tau as MAVLink tlogs (DIR/mavlink/usv<N>.tlog)",
                        **command_text("export-mavlink"))
     add_export_arguments(p)

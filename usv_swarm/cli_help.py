@@ -74,6 +74,18 @@ examples:
 examples:
   usv-swarm teleop --center 100 50 --sigma 80 --scenario sim.toml
   usv-swarm teleop --center 0 0 --sigma 80 --swarm demo --run-id 3f2a --connect tcp/192.0.2.1:7447"""),
+    "console": ("The operator's web page (docs/console.md). Live: joins the running swarm as `usv-swarm teleop` "
+                "does and shows the USVs with headings and trails, the obstacles with r_o and R_o, the target "
+                "and the commanded spread, and the run's status; a click or drag on the map moves the target, "
+                "a slider sets sigma, a button makes the operator stop the run safely. With --replay it plays "
+                "a finished results folder with a time slider. It prints the URL to open, with the token "
+                "every request needs; it listens on 127.0.0.1 unless --host is given.",
+                """\
+examples:
+  usv-swarm console                                   this user's one live local run
+  usv-swarm console --run-id r5f0c2a9e61b7 --port 0   one of several, any free port
+  usv-swarm console --replay results/sim1
+  usv-swarm console --scenario sim1.toml --run-id r1 --zenoh-config pki/console/zenoh.json5 --host 0.0.0.0"""),
     "router": ("A Zenoh router that nodes on several hosts connect to (docs/deployment.md).",
                """\
 example:

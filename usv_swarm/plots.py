@@ -20,7 +20,7 @@ class ResultsFolderError(ValueError):
     """A folder that does not hold a run's results."""
 
 
-def _read(results_dir: Path, csv_name: str):
+def read_results_table(results_dir: Path, csv_name: str):
     """Table `csv_name`'s columns by name, None when it has no row; from Parquet if there is one."""
     parquet = results_dir / parquet_name(csv_name)
     path = parquet if parquet.is_file() else results_dir / csv_name
@@ -55,9 +55,9 @@ def plot_results(results_dir: str | Path) -> list[Path]:
     if missing:
         raise ResultsFolderError(f"{results_dir}: not a results folder (missing {', '.join(missing)})")
     scenario = tomllib.loads((results_dir / "scenario.toml").read_text(encoding="utf-8"))
-    traj = _read(results_dir, "trajectory.csv")
-    errs = _read(results_dir, "task_errors.csv")
-    obs = _read(results_dir, "obstacles.csv")
+    traj = read_results_table(results_dir, "trajectory.csv")
+    errs = read_results_table(results_dir, "task_errors.csv")
+    obs = read_results_table(results_dir, "obstacles.csv")
     if traj is None or errs is None:
         raise ResultsFolderError(f"{results_dir}: the run recorded no step (trajectory and task errors are empty)")
     plots = results_dir / "plots"
