@@ -167,6 +167,8 @@ class LiveRun:
                 self._status["steps_missed"] += msg.step - last - 1
             self._last_step[plant] = max(msg.step, last if last is not None else msg.step)
             status = self._status
+            if status["phase"] in ("waiting for the run", "starting"):  # joined after 'go'
+                status["phase"] = "running"
             if status["step"] is None or msg.step > status["step"]:
                 status["step"], status["t_s"] = msg.step, msg.t_s
                 now = time.monotonic()
@@ -242,7 +244,7 @@ class LiveRun:
                 status["zero_thrust_events"] += 1
             elif kind == "stale_input":
                 status["stale_input_events"] += 1
-            elif kind == "abort":
+            elif kind == "abort" and status["phase"] != "stopped":  # the first abort names the cause
                 status.update(phase="stopped", reason=f"{doc.get('role')} node '{node}': {doc.get('reason')}")
             elif kind == "finished":
                 status["nodes"][node] = dict(doc.get("stats") or {}, finished=True)

@@ -23,7 +23,7 @@ import time
 import numpy as np
 import zenoh
 
-from usv_swarm.nodes.common import OFF_CRITICAL_PATH_NICENESS, OPERATOR_LEAD, Clock, Node, RunEnded
+from usv_swarm.nodes.common import OFF_CRITICAL_PATH_NICENESS, OPERATOR_LEAD, Clock, Node, RunEnded, SafeStopAsked
 from usv_swarm.nodes.handshake import await_start
 from usv_swarm.scenario import Scenario
 from usv_swarm.validation import check_teleop_command
@@ -130,6 +130,10 @@ def main(conf: zenoh.Config, node_args: dict) -> int:
             node.log.error("%s", exc.reason)
             if node.plan is not None:
                 node.event("abort", reason=exc.reason)
+                if isinstance(exc, SafeStopAsked):
+                    # This node ends the run: it stays until the others have gone, so that each learns
+                    # why from the abort and not from this node's token vanishing first.
+                    node.wait_for_finish_of([n for n in node.plan.members if n != node.name], node.input_timeout_s)
             node.close()
             raise
         node.finish_run(stats)

@@ -186,7 +186,7 @@ function showStatus() {
       $("sigma-value").textContent = fmt(c.sigma, 0);
     }
   }
-  $("status").innerHTML = row("run", `${snap.swarm} / ${snap.run_id} (${s.mode || "?"})`) +
+  $("status").innerHTML = row("run", `${snap.swarm} / ${snap.run_id}${s.mode ? ` (${s.mode})` : ""}`) +
     row("phase", s.phase + (s.reason ? `: ${s.reason}` : ""), s.phase === "stopped") +
     row("step", s.step === null ? "-" : `${s.step}${s.n_steps ? ` of ${s.n_steps}` : ""}`) +
     row("t [s]", fmt(s.t_s, 2)) + row("real-time factor", fmt(s.rtf, 2)) +
