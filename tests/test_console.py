@@ -124,8 +124,12 @@ def test_a_click_on_the_map_moves_the_swarms_target_and_the_stop_button_ends_the
         with Console("--swarm", scenario.run.swarm) as console:
             page.goto(console.url)
             page.wait_for_function("() => usvConsole.positions().length === 4 && usvConsole.time() > 0.5")
-            # A point away from where the scenario's target goes, so only the click can put X_h there.
-            north, east = 150.0, 120.0
+            # A point up and left of the map's centre: north-west of the swarm, away from where the
+            # scenario's target goes (north-east), so only the click can put X_h there.
+            view = page.evaluate("usvConsole.view()")
+            box = page.locator("#map").bounding_box()
+            north = view["north0"] + 0.3 * box["height"] / view["scale"]
+            east = view["east0"] - 0.3 * box["width"] / view["scale"]
             x, y, metres_per_pixel = _pixel_of(page, north, east)
             page.mouse.click(x, y)
             # The operator publishes the person's X_h: wait until the page sees it come back.

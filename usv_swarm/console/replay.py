@@ -26,7 +26,10 @@ def load_replay(results_dir: Path) -> dict:
     """
     if not results_dir.is_dir():
         raise ResultsFolderError(f"{results_dir}: not a folder")
-    trajectory = read_results_table(results_dir, "trajectory.csv")
+    try:
+        trajectory = read_results_table(results_dir, "trajectory.csv")
+    except FileNotFoundError:
+        raise ResultsFolderError(f"{results_dir}: no trajectory.csv (not a folder written by usv-swarm run)") from None
     if trajectory is None:
         raise ResultsFolderError(f"{results_dir}: trajectory.csv has no rows (or is missing)")
     t_all = np.asarray(trajectory["t"], dtype=float)
@@ -37,15 +40,23 @@ def load_replay(results_dir: Path) -> dict:
         frames = np.append(frames, times[-1])  # the run's last state is always shown
     doc = {"kind": "replay", "folder": str(results_dir), "t": frames.tolist(), "stride": stride,
            "usv": _tracks(trajectory, "usv", frames, ("x", "y", "psi")), "obstacles": [], "target": None}
-    obstacles = read_results_table(results_dir, "obstacles.csv")
+    obstacles = _optional(results_dir, "obstacles.csv")
     if obstacles is not None:
         doc["obstacles"] = _tracks(obstacles, "obstacle", frames, ("x", "y", "radius_safe_m", "radius_avoid_m"))
-    errors = read_results_table(results_dir, "task_errors.csv")
+    errors = _optional(results_dir, "task_errors.csv")
     if errors is not None:
         index = _frame_index(np.asarray(errors["t"], dtype=float), frames)
         doc["target"] = {name: _values(np.asarray(errors[col], dtype=float), index)
                          for name, col in (("x", "target_x"), ("y", "target_y"))}
     return doc
+
+
+def _optional(results_dir: Path, name: str):
+    """A table the replay draws without: None when it is missing or empty."""
+    try:
+        return read_results_table(results_dir, name)
+    except FileNotFoundError:
+        return None
 
 
 def _frame_index(t: np.ndarray, frames: np.ndarray) -> np.ndarray:
