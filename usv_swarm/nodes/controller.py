@@ -165,7 +165,9 @@ def _run_lockstep(node: Node, swarm: SwarmInputs, controller: SwarmController, t
     commands: dict[int, Message] = {}
     obstacles: dict[int, Message] = {}
     recorded = -1
-    compute = Stats()
+    # compute: from the inputs to the TAU sent; control_law: the controller's step alone (the rest
+    # is decoding and encoding, which the in-process run does not do).
+    compute, law = Stats(), Stats()
     for k in range(plan.n_steps + 1):
         node.step = k
         while True:
@@ -205,10 +207,12 @@ def _run_lockstep(node: Node, swarm: SwarmInputs, controller: SwarmController, t
             swarm.put(plant, msg)
         X_h, X_h_dot = command_arrays(commands.pop(k))
         obs_pos, obs_vel, obs_safe, obs_avoid = obstacle_arrays(obstacles.pop(k))
+        law_started = time.perf_counter()
         out = controller.step(swarm.states, X_h, X_h_dot, obs_pos, obs_vel, obs_safe, obs_avoid)
+        law.add((time.perf_counter() - law_started) * 1e6)
         tau.publish(k, out)
         compute.add((time.perf_counter() - started) * 1e6)
-    return {"compute": compute.as_dict()}
+    return {"compute": compute.as_dict(), "control_law": law.as_dict()}
 
 
 def _run_realtime(node: Node, swarm: SwarmInputs, controller: SwarmController, tau: _TauPublisher,

@@ -110,7 +110,7 @@ def main(conf: zenoh.Config, node_args: dict, plant: Plant, *, stale_periods: in
 def _run_lockstep(node: Node, plant: Plant, states: _StatePublisher) -> dict:
     plan = node.plan
     rows = _TauRows(plant.vehicle_ids)
-    round_trip = Stats()
+    round_trip, stepping = Stats(), Stats()
     dt = plan.step_s
     controller = plan.controller
     states.publish(0)
@@ -132,10 +132,12 @@ def _run_lockstep(node: Node, plant: Plant, states: _StatePublisher) -> dict:
         if tau is None:
             node.drop(node.keys.tau, f"TAU without rows for USVs {list(plant.vehicle_ids)}")
             continue
-        round_trip.add((time.perf_counter() - sent) * 1e6)
+        received = time.perf_counter()
+        round_trip.add((received - sent) * 1e6)
         if k == plan.n_steps:
-            return {"round_trip": round_trip.as_dict()}
+            return {"round_trip": round_trip.as_dict(), "plant_step": stepping.as_dict()}
         plant.step(tau, dt)
+        stepping.add((time.perf_counter() - received) * 1e6)
         k += 1
         node.step = k
         sent = time.perf_counter()
