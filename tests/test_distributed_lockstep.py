@@ -88,6 +88,27 @@ def test_lockstep_equals_inprocess_with_the_mean_square_sigma(tmp_path):
 
 
 @pytest.mark.slow
+def test_eighty_usvs_over_two_plant_nodes_equal_inprocess_bit_for_bit(tmp_path):
+    # Beyond 64 USVs the controller pairs USVs by a grid and the recorder's metrics take a KD-tree
+    # per step: the large-swarm paths, with STATE from two nodes interleaved into one swarm.
+    import tomli_w
+
+    from usv_swarm.scenario_spread import paper_rms_radius_m, sim1_course_document
+
+    doc = sim1_course_document(80, paper_rms_radius_m(80), duration_s=1.0)
+    doc["run"]["swarm"] = f"t{uuid.uuid4().hex[:10]}"
+    path = tmp_path / "sim1_n80.toml"
+    path.write_text(tomli_w.dumps(doc), encoding="utf-8")
+    scenario = load_scenario(path)
+    run_inprocess(scenario, tmp_path / "inprocess", progress=False)
+    metrics = run_distributed(scenario, tmp_path / "lockstep", "lockstep",
+                              argparse.Namespace(plant_nodes=2, quiet=True))
+    assert metrics["complete"] and metrics["steps"] == scenario.run.n_steps + 1
+    assert metrics["plant_nodes"] == 2 and metrics["dropped_messages"] == 0
+    assert_same_results(tmp_path / "inprocess", tmp_path / "lockstep")
+
+
+@pytest.mark.slow
 def test_missing_node_times_out_naming_it(tmp_path):
     scenario_path = write_scenario(tmp_path, 1.0)
     with Cluster(scenario_path, "lockstep", tmp_path / "logs", options=["--start-timeout", "1.5"]) as cluster:
