@@ -2,7 +2,7 @@
 
 A USV with ``[[usv]] plant = "mavlink"`` is served by the bridge instead of an FMU
 plant node. In a realtime distributed run the bridge then takes that node's part in
-the start handshake (`usv_swarm.nodes.common`): it declares a plant token
+the start handshake (`usv_swarm.nodes.handshake`): it declares a plant token
 ``keys.alive("plant", name)``, answers the hull queryable ``keys.hull(name)`` with
 the `[bridge.hull]` parameters, probes its STATE key and listens to the TAU key.
 After ``go`` it publishes, at each tick of the run's clock, one STATE message of
@@ -31,8 +31,9 @@ from bridge.config import BridgeConfig
 from bridge.params import HullParams
 from bridge.stream import Bridge, Phase
 from plants import HULL_PARAMETER_ROLES
-from usv_swarm.nodes.common import Clock as TickClock
-from usv_swarm.nodes.common import Node, RunEnded, Terminated
+from usv_swarm.nodes.clocks import Clock as TickClock
+from usv_swarm.nodes.common import Node
+from usv_swarm.nodes.errors import RunEnded, Terminated
 from usv_swarm.nodes.handshake import await_start
 from usv_swarm.scenario import Scenario
 from usv_swarm.wire import STATE_DTYPE, Keys, MsgType, StateFlag, encode

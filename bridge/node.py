@@ -311,7 +311,7 @@ def _config_from_args(args: argparse.Namespace, scenario=None) -> BridgeConfig:
 
 def run_from_args(args: argparse.Namespace) -> int:
     """Run ``usv-swarm node bridge`` with parsed `args`; return the exit code."""
-    from usv_swarm.nodes.common import RunEnded, StartRefused
+    from usv_swarm.nodes.errors import RunEnded, StartRefused
     from usv_swarm.scenario import ScenarioError, load_geo_origin, load_scenario
 
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,

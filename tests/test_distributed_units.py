@@ -7,7 +7,9 @@ import numpy as np
 import pytest
 
 from usv_swarm.distributed import split_usvs
-from usv_swarm.nodes.common import Node, RunPlan, Stats, implausible_records, parse_alive_key
+from usv_swarm.nodes.checks import implausible_records
+from usv_swarm.nodes.clocks import Stats
+from usv_swarm.nodes.common import Node, RunPlan, parse_alive_key
 from usv_swarm.nodes.assembly import StepAssembler
 from usv_swarm.wire import (COMMAND_DTYPE, OBSTACLE_DTYPE, STATE_DTYPE, TAU_DTYPE, Keys, MsgType, TauFlag,
                             decode, encode)

@@ -26,7 +26,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from conftest import SCENARIOS
-from usv_swarm.nodes.common import Node, RunEnded, implausible_records
+from usv_swarm.nodes.checks import implausible_records
+from usv_swarm.nodes.common import Node
+from usv_swarm.nodes.errors import RunEnded
 from usv_swarm.scenario import Scenario, ScenarioError, load_scenario
 from usv_swarm.wire import (HEADER_SIZE, MAGIC, PROTOCOL_VERSION, RECORD_DTYPES, Keys, Message, MsgType, WireError,
                             decode, encode)

@@ -124,14 +124,14 @@ def _exit_with_parent(pid: int):
 
 
 def _raise_terminated(signum, _frame):
-    from usv_swarm.nodes.common import Terminated
+    from usv_swarm.nodes.errors import Terminated
 
     raise Terminated(f"stopped by {signal.Signals(signum).name}")
 
 
 def _cmd_node(args) -> int:
     from plants import PlantError
-    from usv_swarm.nodes.common import RunEnded, StartRefused
+    from usv_swarm.nodes.errors import RunEnded, StartRefused
     from usv_swarm.localrun import LocalRunError
     from usv_swarm.scenario import ScenarioError, load_scenario
     from usv_swarm.wire import DEFAULT_RUN_ID, Keys

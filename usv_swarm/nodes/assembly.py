@@ -13,7 +13,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from usv_swarm.nodes.common import OPERATOR_LEAD, PROGRESS_EVERY, Clock, float_view
+from usv_swarm.nodes.checks import float_view
+from usv_swarm.nodes.clocks import Clock
+from usv_swarm.nodes.common import OPERATOR_LEAD, PROGRESS_EVERY
 from usv_swarm.wire import MsgType, TauFlag
 
 

@@ -21,7 +21,9 @@ import time
 import numpy as np
 import zenoh
 
-from usv_swarm.nodes.common import OFF_CRITICAL_PATH_NICENESS, OPERATOR_LEAD, Clock, Node, RunEnded
+from usv_swarm.nodes.clocks import Clock
+from usv_swarm.nodes.common import OFF_CRITICAL_PATH_NICENESS, OPERATOR_LEAD, Node
+from usv_swarm.nodes.errors import RunEnded
 from usv_swarm.nodes.handshake import await_start
 from usv_swarm.scenario import Scenario
 from usv_swarm.validation import check_teleop_command

@@ -19,7 +19,10 @@ import numpy as np
 import zenoh
 
 from plants import Plant, PlantError
-from usv_swarm.nodes.common import Clock, InputTimeout, Node, RunAborted, RunEnded, Stats, Terminated, float_view
+from usv_swarm.nodes.checks import float_view
+from usv_swarm.nodes.clocks import Clock, Stats
+from usv_swarm.nodes.common import Node
+from usv_swarm.nodes.errors import InputTimeout, RunAborted, RunEnded, Terminated
 from usv_swarm.nodes.handshake import await_start
 from usv_swarm.wire import STATE_DTYPE, MsgType, StateFlag, TauFlag, encode
 

@@ -28,8 +28,11 @@ import zenoh
 from controller import SigmaNormalisation, swarm_task_state, task_error, warm_up
 from usv_swarm.nodes import EXIT_RUN_FAILED
 from usv_swarm.nodes.assembly import ReadySteps, StepAssembler
-from usv_swarm.nodes.common import (DATA_KINDS, OFF_CRITICAL_PATH_NICENESS, PROGRESS_EVERY, Clock, InputTimeout, Item,
-                                    Node, PeerLost, Queued, RunAborted, RunEnded, Stats, Terminated)
+from usv_swarm.nodes.checks import DATA_KINDS
+from usv_swarm.nodes.clocks import Clock, Stats
+from usv_swarm.nodes.common import OFF_CRITICAL_PATH_NICENESS, PROGRESS_EVERY, Node
+from usv_swarm.nodes.errors import InputTimeout, PeerLost, RunAborted, RunEnded, Terminated
+from usv_swarm.nodes.inbox import Item, Queued
 from usv_swarm.nodes.handshake import await_start
 from usv_swarm.nodes.controller import expected_inputs
 from usv_swarm.results import ResultsWriteError, ResultsWriter
