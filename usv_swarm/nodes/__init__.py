@@ -131,6 +131,7 @@ def _raise_terminated(signum, _frame):
 
 def _cmd_node(args) -> int:
     from plants import PlantError
+    from usv_swarm.nodes.common import node_runtime
     from usv_swarm.nodes.errors import RunEnded, StartRefused
     from usv_swarm.localrun import LocalRunError
     from usv_swarm.scenario import ScenarioError, load_scenario
@@ -139,6 +140,7 @@ def _cmd_node(args) -> int:
 
     if args.exit_with_parent:
         _exit_with_parent(args.exit_with_parent)
+    node_runtime()
     name = args.name or (f"plant-{args.usv[0]}" if args.role == "plant" and args.usv else args.role)
     log = logging.getLogger(f"usv_swarm.node.{name}")
     logging.basicConfig(level=logging.INFO, stream=sys.stderr,

@@ -10,6 +10,7 @@ import collections
 import hashlib
 import json
 import logging
+import os
 import queue
 import resource
 import time
@@ -39,6 +40,16 @@ OPERATOR_LEAD = RECORDER_WINDOW + 2 * PROGRESS_EVERY
 #: host with few cores they then yield to the plants and the controller, whose alternation is
 #: the run's critical path (sim 1 lockstep on 2 cores: about 15 % faster).
 OFF_CRITICAL_PATH_NICENESS = 10
+#: Zenoh's receiving, accepting and network tasks run on its application threads: a message then
+#: wakes one thread, not two handing over to each other. In the recorder: about a third less CPU
+#: for sim 1; in the plants and the controller: one wake-up less per message on the lockstep's
+#: critical path. Set for every node before its session starts Zenoh's runtime (`node_runtime`).
+ZENOH_RUNTIME = "(rx: (handover: app), acc: (handover: app), net: (handover: app))"
+
+
+def node_runtime():
+    """Make this process's Zenoh runtime the nodes' (`ZENOH_RUNTIME`); a user's own setting stays."""
+    os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)
 
 
 def scenario_digest(scenario: Scenario) -> str:

@@ -72,15 +72,18 @@ def obstacle_arrays(msg: Message) -> tuple[np.ndarray, np.ndarray, np.ndarray, n
             np.array(rec["radius_safe_m"]), np.array(rec["radius_avoid_m"]))
 
 
+#: Each flag's bit, in the order `tau_flags` stacks the `ControlOutput` fields.
+_FLAG_BITS = np.array([TauFlag.SATURATED_U, TauFlag.SATURATED_R, TauFlag.SAFETY_ACTIVE, TauFlag.SAFETY_UNAVOIDABLE_USV,
+                       TauFlag.SAFETY_UNAVOIDABLE_OBSTACLE, TauFlag.SAFETY_EVADING, TauFlag.SAFETY_EVASION_LATE],
+                      dtype=np.int64)
+
+
 def tau_flags(out) -> np.ndarray:
     """TAU.flags of each USV from a `ControlOutput`: saturation and what the safety layer did."""
-    return (np.where(out.saturated_u, TauFlag.SATURATED_U, 0)
-            | np.where(out.saturated_r, TauFlag.SATURATED_R, 0)
-            | np.where(out.safety_active, TauFlag.SAFETY_ACTIVE, 0)
-            | np.where(out.safety_unavoidable_usv, TauFlag.SAFETY_UNAVOIDABLE_USV, 0)
-            | np.where(out.safety_unavoidable_obstacle, TauFlag.SAFETY_UNAVOIDABLE_OBSTACLE, 0)
-            | np.where(out.safety_evading, TauFlag.SAFETY_EVADING, 0)
-            | np.where(out.safety_evasion_late, TauFlag.SAFETY_EVASION_LATE, 0))
+    # One product over the stacked flags instead of fourteen small array operations per step.
+    return _FLAG_BITS @ np.array([out.saturated_u, out.saturated_r, out.safety_active, out.safety_unavoidable_usv,
+                                  out.safety_unavoidable_obstacle, out.safety_evading, out.safety_evasion_late],
+                                 dtype=np.int64)
 
 
 class _TauPublisher:
@@ -164,8 +167,8 @@ def _run_lockstep(node: Node, swarm: SwarmInputs, controller: SwarmController, t
     plants = list(plan.plants)
     recorder = plan.names("recorder")[0]
     states: dict[int, dict[str, Message]] = {}
-    commands: dict[int, Message] = {}
-    obstacles: dict[int, Message] = {}
+    commands: dict[int, tuple] = {}
+    obstacles: dict[int, tuple] = {}
     recorded = -1
     # compute: from the inputs to the TAU sent; control_law: the controller's step alone (the rest
     # is decoding and encoding, which the in-process run does not do).
@@ -202,13 +205,16 @@ def _run_lockstep(node: Node, swarm: SwarmInputs, controller: SwarmController, t
                     node.drop(item.key, "STATE from a node or with USVs not in the run's plan")
                 else:
                     states.setdefault(item.msg.step, {})[item.source] = item.msg
+            elif item.kind == "command":
+                # The operator runs ahead: its messages become arrays while the step waits for STATE.
+                commands[item.msg.step] = command_arrays(item.msg)
             else:
-                (commands if item.kind == "command" else obstacles)[item.msg.step] = item.msg
+                obstacles[item.msg.step] = obstacle_arrays(item.msg)
         started = time.perf_counter()
         for plant, msg in states.pop(k).items():
             swarm.put(plant, msg)
-        X_h, X_h_dot = command_arrays(commands.pop(k))
-        obs_pos, obs_vel, obs_safe, obs_avoid = obstacle_arrays(obstacles.pop(k))
+        X_h, X_h_dot = commands.pop(k)
+        obs_pos, obs_vel, obs_safe, obs_avoid = obstacles.pop(k)
         law_started = time.perf_counter()
         out = controller.step(swarm.states, X_h, X_h_dot, obs_pos, obs_vel, obs_safe, obs_avoid)
         law.add((time.perf_counter() - law_started) * 1e6)

@@ -46,10 +46,6 @@ _LAST_CALL_S = 0.5
 #: and written in a few array operations whatever its size, and the producers may run
 #: `RECORDER_WINDOW` steps (about 1.5 s of sim 1) ahead, so they never wait for it.
 _BATCH_PERIOD_S = 0.1
-#: Zenoh's receiving and accepting tasks run on its application threads: a message then wakes
-#: one thread, not two handing over to each other (the recorder's Zenoh threads: about a third
-#: less CPU for sim 1). Nothing in the recorder waits on Zenoh's latency.
-_ZENOH_RUNTIME = "(rx: (handover: app), acc: (handover: app), net: (handover: app))"
 #: Each queued message holds the buffer its frame came in, of the link's batch size, until it is
 #: taken; links negotiate the smaller of their two sizes, so the recorder's bounds what a pause
 #: of its main thread pins (64 kB by default: 60 MB more peak memory on a loaded host for sim 1).
@@ -117,8 +113,6 @@ def main(conf: zenoh.Config, node_args: dict, out_dir: str | Path, *, stale_peri
          progress_lines: bool = False, parquet: str = "auto") -> int:
     scenario = node_args["scenario"]
     os.nice(OFF_CRITICAL_PATH_NICENESS)
-    # Read when the session starts Zenoh's runtime; a user's own setting stays.
-    os.environ.setdefault("ZENOH_RUNTIME", _ZENOH_RUNTIME)
     if json.loads(conf.get_json("transport/link/tx/batch_size")) > _LINK_BATCH_BYTES:
         conf.insert_json5("transport/link/tx/batch_size", str(_LINK_BATCH_BYTES))
     with zenoh.open(conf) as session:
