@@ -6,6 +6,8 @@ works on these objects only, in SI units and the scenario's NED frame.
 
 from __future__ import annotations
 
+import functools
+
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
@@ -216,15 +218,23 @@ class Scenario:
 
     def obstacle_arrays(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Obstacle positions (m, 2), velocities (m, 2), safe and avoidance radii (m,) at time t."""
-        m = len(self.obstacles)
-        pos = np.empty((m, 2))
-        vel = np.empty((m, 2))
-        for j, ob in enumerate(self.obstacles):
-            pos[j] = ob.track.position(t)
-            vel[j] = ob.track.velocity(t)
-        r_safe = np.array([ob.radius_safe_m for ob in self.obstacles], dtype=float)
-        r_avoid = np.array([ob.radius_avoid_m for ob in self.obstacles], dtype=float)
-        return pos, vel, r_safe, r_avoid
+        pos, vel, r_safe, r_avoid, moving = self._obstacle_constants
+        pos, vel = pos.copy(), vel.copy()
+        for j in moving:
+            track = self.obstacles[j].track
+            pos[j] = track.position(t)
+            vel[j] = track.velocity(t)
+        return pos, vel, r_safe.copy(), r_avoid.copy()
+
+    @functools.cached_property
+    def _obstacle_constants(self):
+        """What `obstacle_arrays` gives at every t, the positions of still obstacles included, and the
+        moving ones' indices: run loops call it every step (sim 1: a seventh of the in-process step)."""
+        still = [ob.track.position(0.0) if len(ob.track.t_s) == 1 else np.zeros(2) for ob in self.obstacles]
+        moving = [j for j, ob in enumerate(self.obstacles) if len(ob.track.t_s) > 1]
+        return (np.array(still, dtype=float).reshape(-1, 2), np.zeros((len(self.obstacles), 2)),
+                np.array([ob.radius_safe_m for ob in self.obstacles], dtype=float),
+                np.array([ob.radius_avoid_m for ob in self.obstacles], dtype=float), moving)
 
     def command(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """The operator's X_h = (x, y, sigma_d) and its time derivative at t."""
