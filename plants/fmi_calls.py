@@ -90,6 +90,16 @@ def doubles_at(buf, offset: int):
                        ctypes.POINTER(ctypes.c_double))
 
 
+#: An FMI function returning its status, without declared argument types: a step's calls then
+#: pass ctypes objects made once, where fmpy's prototypes convert every argument on every call
+#: (half of the ~2 us per hull and step). Every argument must be a ctypes object of the C type.
+_UNCHECKED = ctypes.CFUNCTYPE(ctypes.c_int)
+
+
+def _unchecked(function):
+    return _UNCHECKED(ctypes.cast(function, ctypes.c_void_p).value)
+
+
 class _Fmi2Instance:
     """One FMI 2.0 co-simulation instance; every call returns the FMI status."""
 
@@ -127,11 +137,12 @@ class _Fmi2Instance:
         return self._fns["fmi2GetReal"](self._c, vrs, n, values)
 
     def bind(self, in_vr, n_in: int, in_ptr, out_vr, n_out: int, out_ptr):
-        """(set_inputs(), do_step(t, h), get_outputs()), each returning the status."""
-        do_step = self._fns["fmi2DoStep"]
-        return (functools.partial(self._fns["fmi2SetReal"], self._c, in_vr, n_in, in_ptr),
-                lambda t, h: do_step(self._c, t, h, 1),
-                functools.partial(self._fns["fmi2GetReal"], self._c, out_vr, n_out, out_ptr))
+        """(set_inputs(), do_step(t, h), get_outputs()), each returning the status; t and h `ctypes.c_double`."""
+        c = ctypes.c_void_p(self._c)
+        do_step, true = _unchecked(self._fns["fmi2DoStep"]), ctypes.c_int(1)
+        return (functools.partial(_unchecked(self._fns["fmi2SetReal"]), c, in_vr, ctypes.c_size_t(n_in), in_ptr),
+                lambda t, h: do_step(c, t, h, true),
+                functools.partial(_unchecked(self._fns["fmi2GetReal"]), c, out_vr, ctypes.c_size_t(n_out), out_ptr))
 
     def initialize(self, start_time_s: float):
         """Yield (function, status) of the calls from instantiated to stepping."""
@@ -188,22 +199,24 @@ class _Fmi3Instance:
         return self._fns["fmi3GetFloat64"](self._c, vrs, n, values, n)
 
     def bind(self, in_vr, n_in: int, in_ptr, out_vr, n_out: int, out_ptr):
-        do_step = self._fns["fmi3DoStep"]
+        c = ctypes.c_void_p(self._c)
+        do_step, true = _unchecked(self._fns["fmi3DoStep"]), fmi3Boolean(True)
         event, terminate, early = (ctypes.byref(f) for f in self._flags)
         last = ctypes.byref(self._last_time)
         terminate_flag = self._flags[1]
 
         def step(t, h):
-            status = do_step(self._c, t, h, True, event, terminate, early, last)
+            status = do_step(c, t, h, true, event, terminate, early, last)
             # An FMU that asks to end the simulation cannot go on, whatever its status.
             if status <= STATUS_WARNING and terminate_flag.value:
                 self._asked_to_terminate = True
                 return STATUS_ERROR
             return status
 
-        return (functools.partial(self._fns["fmi3SetFloat64"], self._c, in_vr, n_in, in_ptr, n_in),
+        n_in, n_out = ctypes.c_size_t(n_in), ctypes.c_size_t(n_out)
+        return (functools.partial(_unchecked(self._fns["fmi3SetFloat64"]), c, in_vr, n_in, in_ptr, n_in),
                 step,
-                functools.partial(self._fns["fmi3GetFloat64"], self._c, out_vr, n_out, out_ptr, n_out))
+                functools.partial(_unchecked(self._fns["fmi3GetFloat64"]), c, out_vr, n_out, out_ptr, n_out))
 
     def initialize(self, start_time_s: float):
         yield "fmi3EnterInitializationMode", self._fns["fmi3EnterInitializationMode"](

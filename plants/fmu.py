@@ -239,11 +239,12 @@ class FmuPlant(Plant):
         self._in_view[:] = tau if self._identity else self.interface.tau_to_fmu(tau)
         t_now = self.time_s
         self._last_outputs[:] = self._out_view
+        t_arg, h_arg = ctypes.c_double(t_now), ctypes.c_double(dt_s)
         for i, (set_inputs, do_step, get_outputs) in enumerate(self._calls):
             status = set_inputs()
             if status:
                 self._call(i, "SetReal" if self.fmi_version == "2.0" else "SetFloat64", status)
-            status = do_step(t_now, dt_s)
+            status = do_step(t_arg, h_arg)
             if status:
                 # A Discard ends the run here: retrying the same step would loop forever.
                 self._call(i, "DoStep", status)
