@@ -26,6 +26,7 @@ from usv_swarm.loop import SwarmController
 from usv_swarm.nodes.checks import float_view
 from usv_swarm.nodes.clocks import Clock, Stats
 from usv_swarm.nodes.common import OPERATOR_LEAD, RECORDER_WINDOW, Node, RunPlan
+from usv_swarm.nodes.inbox import Queued
 from usv_swarm.nodes.errors import InputTimeout, RunEnded, StartRefused
 from usv_swarm.nodes.handshake import coordinate_start
 from usv_swarm.wire import TAU_DTYPE, Message, MsgType, TauFlag, encode
@@ -56,20 +57,72 @@ class SwarmInputs:
         self.states[self.rows[plant]] = float_view(MsgType.STATE, msg.records)
 
 
-def command_arrays(msg: Message) -> tuple[np.ndarray, np.ndarray]:
-    """X_h and X_h_dot from a COMMAND message."""
-    c = msg.records[0]
-    return (np.array([c["x"], c["y"], c["sigma"]]), np.array([c["x_dot"], c["y_dot"], c["sigma_dot"]]))
+def command_rows(records: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """X_h (N, 3) and X_h_dot (N, 3) from the records (N, 1) of N COMMAND messages."""
+    c = records[:, 0]
+    return (np.stack([c["x"], c["y"], c["sigma"]], axis=-1), np.stack([c["x_dot"], c["y_dot"], c["sigma_dot"]], axis=-1))
 
 
-def obstacle_arrays(msg: Message) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Positions (m, 2), velocities (m, 2), safe and avoidance radii (m,) from an OBSTACLES message.
+def obstacle_rows(records: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Positions (N, m, 2), velocities (N, m, 2), safe and avoidance radii (N, m) from N OBSTACLES messages.
 
-    The same four arrays, in the same order, as `Scenario.obstacle_arrays` gives the in-process run.
+    Row i holds the same four arrays, in the same order, as `Scenario.obstacle_arrays` gives the
+    in-process run.
     """
-    rec = msg.records
-    return (np.column_stack([rec["x"], rec["y"]]), np.column_stack([rec["vx"], rec["vy"]]),
-            np.array(rec["radius_safe_m"]), np.array(rec["radius_avoid_m"]))
+    return (np.stack([records["x"], records["y"]], axis=-1), np.stack([records["vx"], records["vy"]], axis=-1),
+            np.array(records["radius_safe_m"]), np.array(records["radius_avoid_m"]))
+
+
+#: Lockstep: messages each of the operator's inputs queues; it leads by at most `OPERATOR_LEAD` steps.
+_OPERATOR_QUEUE = 1 << 16
+#: Lockstep: how often the step loop looks at the operator's queues when it waits for them alone [s].
+_OPERATOR_POLL_S = 0.002
+
+
+class OperatorInputs:
+    """Lockstep: the operator's COMMAND and OBSTACLES as arrays by step, from queues Zenoh keeps itself.
+
+    The operator runs ahead and publishes a hundred steps at once. Through the inbox each of its
+    messages took the GIL on arrival, in the middle of the controller's step, and was decoded on its
+    own; from Zenoh's FIFO channels a batch is decoded in a few array operations (`Node.decode_many`)
+    when the step loop looks.
+    """
+
+    def __init__(self, node: Node):
+        self._node = node
+        self._queues = [Queued(node, node.keys.command, "command", _OPERATOR_QUEUE),
+                        Queued(node, node.keys.obstacles, "obstacles", _OPERATOR_QUEUE)]
+        self.steps = {"command": {}, "obstacles": {}}
+
+    def take(self, k: int) -> bool:
+        """Decode what came; whether anything did."""
+        came = False
+        for queued in self._queues:
+            for item in queued.take():
+                came = True
+                for steps, records in self._node.decode_many(item.kind, item.key, item.payloads):
+                    self.add(item.kind, item.key, steps, records, k)
+        return came
+
+    def add(self, kind: str, key: str, steps: np.ndarray, records: np.ndarray, k: int):
+        """Keep the messages for steps k to k + `OPERATOR_LEAD`; drop (and count) the others."""
+        if not len(steps):  # none usable (`decode_many` dropped them, or they were probes)
+            return
+        arrays = command_rows(records) if kind == "command" else obstacle_rows(records)
+        kept = self.steps[kind]
+        for i, step in enumerate(steps.tolist()):
+            if step < k:
+                self._node.drop(key, f"{kind} for step {step}, already past it")
+            elif step > k + OPERATOR_LEAD:
+                self._node.drop(key, f"{kind} for step {step}, more than {OPERATOR_LEAD} steps ahead of step {k}")
+            else:
+                kept[step] = tuple(a[i] for a in arrays)
+
+    def ready(self, k: int) -> bool:
+        return k in self.steps["command"] and k in self.steps["obstacles"]
+
+    def pop(self, k: int) -> tuple[tuple, tuple]:
+        return self.steps["command"].pop(k), self.steps["obstacles"].pop(k)
 
 
 #: Each flag's bit, in the order `tau_flags` stacks the `ControlOutput` fields.
@@ -123,17 +176,15 @@ def main(conf: zenoh.Config, node_args: dict, *, stale_periods: int = 5) -> int:
     with zenoh.open(conf) as session:
         node = Node(session, role="controller", **node_args)
         if node.mode == "lockstep":
-            for key, kind in ((node.keys.state_all, "state"), (node.keys.command, "command"),
-                              (node.keys.obstacles, "obstacles")):
-                node.subscribe(key, kind)
-            inputs = None
+            node.subscribe(node.keys.state_all, "state")
+            inputs = OperatorInputs(node)
         else:
             inputs = {"command": node.ring(node.keys.command, MsgType.COMMAND),
                       "obstacles": node.ring(node.keys.obstacles, MsgType.OBSTACLES)}
 
         def declare_state_rings(plan: RunPlan):
             # Declared before 'start', so the plants' probes prove these subscriptions too.
-            if inputs is not None:
+            if node.mode == "realtime":
                 inputs["states"] = {p: node.ring(node.keys.state(p), MsgType.STATE) for p in plan.plants}
 
         tau = _TauPublisher(node, np.array(scenario.usv_ids, dtype=np.uint32))
@@ -146,7 +197,7 @@ def main(conf: zenoh.Config, node_args: dict, *, stale_periods: int = 5) -> int:
             controller = SwarmController(scenario.controller, swarm.hull_parameters, scenario.run.step_s,
                                          scenario.actuator_limits())
             if node.mode == "lockstep":
-                stats = _run_lockstep(node, swarm, controller, tau)
+                stats = _run_lockstep(node, swarm, controller, tau, inputs)
             else:
                 stats = _run_realtime(node, swarm, controller, tau, inputs, stale_periods)
         except Exception as exc:
@@ -162,59 +213,55 @@ def main(conf: zenoh.Config, node_args: dict, *, stale_periods: int = 5) -> int:
     return 0
 
 
-def _run_lockstep(node: Node, swarm: SwarmInputs, controller: SwarmController, tau: _TauPublisher) -> dict:
+def _run_lockstep(node: Node, swarm: SwarmInputs, controller: SwarmController, tau: _TauPublisher,
+                  operator: OperatorInputs) -> dict:
     plan = node.plan
     plants = list(plan.plants)
     recorder = plan.names("recorder")[0]
     states: dict[int, dict[str, Message]] = {}
-    commands: dict[int, tuple] = {}
-    obstacles: dict[int, tuple] = {}
     recorded = -1
     # compute: from the inputs to the TAU sent; control_law: the controller's step alone (the rest
     # is decoding and encoding, which the in-process run does not do).
     compute, law = Stats(), Stats()
     for k in range(plan.n_steps + 1):
         node.step = k
+        silent_since = time.monotonic()
         while True:
+            if operator.take(k):
+                silent_since = time.monotonic()
             got = states.get(k, {})
-            if len(got) == len(plants) and k in commands and k in obstacles and k - recorded <= RECORDER_WINDOW:
+            has_states = len(got) == len(plants) and k - recorded <= RECORDER_WINDOW
+            if has_states and operator.ready(k):
                 break
-            item = node.next(node.input_timeout_s)
+            remaining = silent_since + node.input_timeout_s - time.monotonic()
+            item = node.next(min(remaining, _OPERATOR_POLL_S) if has_states else remaining)
             if item is None:
+                if time.monotonic() - silent_since < node.input_timeout_s:
+                    continue
                 missing = [f"STATE from plant '{p}'" for p in plants if p not in got]
-                missing += [f"{kind} from the operator" for kind, have in
-                            (("COMMAND", commands), ("OBSTACLES", obstacles)) if k not in have]
+                missing += [f"{kind.upper()} from the operator" for kind, have in operator.steps.items()
+                            if k not in have]
                 if k - recorded > RECORDER_WINDOW:
                     missing.append(f"progress from recorder '{recorder}' (at step {recorded})")
                 raise InputTimeout(f"step {k}: nothing received for {node.input_timeout_s:g} s; "
                                    f"waiting for {', '.join(missing)}")
+            silent_since = time.monotonic()
             if item.kind == "event":
                 if item.data["event"] == "progress" and item.source == recorder:
                     recorded = int(item.data["step"])
-                continue
-            if item.msg.step < k:
-                node.drop(item.key, f"{item.kind} for step {item.msg.step}, already past it")
-            elif item.kind == "state" and item.msg.step != k:
-                # A plant sends STATE k+1 only after TAU k: a later one is forged or broken.
+            elif item.kind != "state":  # the operator's, decoded during the handshake
+                operator.add(item.kind, item.key, np.array([item.msg.step]), item.msg.records[None], k)
+            elif item.msg.step != k:
+                # A plant sends STATE k+1 only after TAU k: another one is forged or broken.
                 node.drop(item.key, f"STATE for step {item.msg.step} while at step {k}")
-            elif item.msg.step > k + OPERATOR_LEAD:
-                node.drop(item.key, f"{item.kind} for step {item.msg.step}, more than {OPERATOR_LEAD} "
-                                    f"steps ahead of step {k}")
-            elif item.kind == "state":
-                if item.source not in swarm.ids or not swarm.accepts(item.source, item.msg):
-                    node.drop(item.key, "STATE from a node or with USVs not in the run's plan")
-                else:
-                    states.setdefault(item.msg.step, {})[item.source] = item.msg
-            elif item.kind == "command":
-                # The operator runs ahead: its messages become arrays while the step waits for STATE.
-                commands[item.msg.step] = command_arrays(item.msg)
+            elif item.source not in swarm.ids or not swarm.accepts(item.source, item.msg):
+                node.drop(item.key, "STATE from a node or with USVs not in the run's plan")
             else:
-                obstacles[item.msg.step] = obstacle_arrays(item.msg)
+                states.setdefault(item.msg.step, {})[item.source] = item.msg
         started = time.perf_counter()
         for plant, msg in states.pop(k).items():
             swarm.put(plant, msg)
-        X_h, X_h_dot = commands.pop(k)
-        obs_pos, obs_vel, obs_safe, obs_avoid = obstacles.pop(k)
+        (X_h, X_h_dot), (obs_pos, obs_vel, obs_safe, obs_avoid) = operator.pop(k)
         law_started = time.perf_counter()
         out = controller.step(swarm.states, X_h, X_h_dot, obs_pos, obs_vel, obs_safe, obs_avoid)
         law.add((time.perf_counter() - law_started) * 1e6)
@@ -246,8 +293,8 @@ def _run_realtime(node: Node, swarm: SwarmInputs, controller: SwarmController, t
             for plant, msg in latest.items():
                 if swarm.accepts(plant, msg):
                     swarm.put(plant, msg)
-            X_h, X_h_dot = command_arrays(command)
-            obs_pos, obs_vel, obs_safe, obs_avoid = obstacle_arrays(obstacles)
+            X_h, X_h_dot = (a[0] for a in command_rows(command.records[None]))
+            obs_pos, obs_vel, obs_safe, obs_avoid = (a[0] for a in obstacle_rows(obstacles.records[None]))
             out = controller.step(swarm.states, X_h, X_h_dot, obs_pos, obs_vel, obs_safe, obs_avoid)
             tau.publish(step, out)
             compute.add((time.perf_counter() - started) * 1e6)
