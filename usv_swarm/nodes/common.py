@@ -20,7 +20,7 @@ import numpy as np
 import zenoh
 
 from usv_swarm.nodes.errors import PeerLost, RunAborted, RunEnded
-from usv_swarm.nodes.inbox import Inbox, Item, Latest, direct_callback
+from usv_swarm.nodes.inbox import Inbox, Item, Latest
 from usv_swarm.scenario import Scenario, scenario_to_dict
 from usv_swarm.wire import PROBE_STEP, RECORD_DTYPES, Keys, MsgType, encode
 
@@ -156,7 +156,7 @@ class Node(Inbox):
         def on_sample(sample: zenoh.Sample):
             put((kind, str(sample.key_expr), sample.payload.to_bytes()))
 
-        self._decl.append(self.session.declare_subscriber(key, direct_callback(on_sample)))
+        self._decl.append(self.session.declare_subscriber(key, on_sample))
 
     def publisher(self, key: str, msg_type: MsgType) -> zenoh.Publisher:
         """A data publisher, probed during the handshake.
@@ -184,7 +184,7 @@ class Node(Inbox):
             put(("alive", str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
 
         self._decl.append(self.session.liveliness().declare_subscriber(
-            self.keys.alive_all, direct_callback(on_alive), history=True))
+            self.keys.alive_all, on_alive, history=True))
         self._decl.append(self.session.liveliness().declare_token(self.keys.alive(self.role, self.name)))
 
     # -- events ----------------------------------------------------------------------

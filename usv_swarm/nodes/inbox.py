@@ -50,16 +50,6 @@ class Item:
     role: str = ""
 
 
-def direct_callback(callback):
-    """`callback` run on the Zenoh thread that received the sample.
-
-    zenoh-python's default hands each sample to a Python thread of its own first: one more
-    thread to wake per message on the lockstep's critical path. Every callback here only
-    puts into the inbox, which never blocks.
-    """
-    return zenoh.handlers.Callback(callback, indirect=False)
-
-
 class Inbox:
     """The reading side of `usv_swarm.nodes.common.Node`, which holds the fields used here.
 
