@@ -86,8 +86,9 @@ print(json.dumps({"metrics": m}))
 """
 
 
-def scale_scenario(n: int, duration_s: float, folder: Path) -> Path:
-    """Simulation 1's course with n USVs, none starting within an obstacle's avoidance radius."""
+def scale_scenario(n: int, duration_s: float, folder: Path, layer: bool = True) -> Path:
+    """Simulation 1's course with n USVs, none starting within an obstacle's avoidance radius; `layer`
+    False turns the safety layer off."""
     extra = 0
     while True:
         doc = sim1_course_document(n + extra, paper_rms_radius_m(n), duration_s=duration_s)
@@ -98,8 +99,11 @@ def scale_scenario(n: int, duration_s: float, folder: Path) -> Path:
             break
         extra += n - len(usvs)
     doc["usv"] = [{**u, "id": i + 1} for i, u in enumerate(usvs[:n])]
-    doc["run"].update(name=f"scale_n{n}", swarm=f"scale{n}")
-    path = folder / f"scale_n{n}.toml"
+    name = f"scale_n{n}" + ("" if layer else "_layer_off")
+    doc["run"].update(name=name, swarm=f"scale{n}")
+    if not layer:
+        doc["controller"]["safety_filter"] = "off"
+    path = folder / f"{name}.toml"
     path.write_text(tomli_w.dumps(doc), encoding="utf-8")
     return path
 
@@ -174,6 +178,8 @@ def inprocess(scenario: Path, out: Path) -> dict:
 def lockstep(scenario: Path, out: Path, plant_nodes: int) -> dict:
     r, rss = _run(_DISTRIBUTED, str(scenario), str(out), "lockstep", str(plant_nodes))
     m = r["metrics"]
+    if not m["complete"]:
+        raise RuntimeError(f"{scenario.name}: lockstep run incomplete: {m.get('incomplete_reason')}")
     nodes, steps, loop = m["nodes"], m["steps"], m["loop_wall_time_s"]
     per_step = loop / steps * 1e6
     ctl = nodes["controller/controller"]
@@ -209,6 +215,7 @@ def tables(rows: list[tuple[int, dict, dict]], dt_s: float) -> str:
            "rest / recorder CPU | lockstep / in-process |",
            "|---|---|---|---|---|---|---|---|---|---|---|"]
     for n, ip, ls in rows:
+        n = n if isinstance(n, int) else f"{n[0]}, layer off"
         out.append(f"| {n} | in process | {ip['steps']} | {ip['per_step_us']:.0f} | "
                    f"{dt_s * 1e6 / ip['per_step_us']:.1f} | {ip['plant_us']:.0f} | {ip['controller_us']:.0f} | - | - | "
                    f"{ip['rest_us']:.0f} | |")
@@ -218,7 +225,8 @@ def tables(rows: list[tuple[int, dict, dict]], dt_s: float) -> str:
                    f"{ls['per_step_us'] / ip['per_step_us']:.2f} |")
     out += ["", "Resident set [MB], 10 % into the stepping -> its end:", "",
             "| n | in process | lockstep (every node) |", "|---|---|---|"]
-    out += [f"| {n} | {_rss_text(ip['rss'])} | {_rss_text(ls['rss'])} |" for n, ip, ls in rows]
+    out += [f"| {n if isinstance(n, int) else f'{n[0]}, layer off'} | {_rss_text(ip['rss'])} | {_rss_text(ls['rss'])} |"
+            for n, ip, ls in rows]
     return "\n".join(out)
 
 
@@ -228,6 +236,7 @@ def plot(rows: list[tuple[int, dict, dict]], dt_s: float, path: Path):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    rows = [r for r in rows if isinstance(r[0], int)]
     n = [r[0] for r in rows]
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
     ax.loglog(n, [r[1]["per_step_us"] / 1e3 for r in rows], "o-", label="in process")
@@ -247,7 +256,10 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--n", type=int, nargs="+", default=[6, 30, 100, 300, 1000])
     parser.add_argument("--steps", type=int, default=2000, help="steps of each run (memory: the longer, the clearer)")
-    parser.add_argument("--realtime", type=int, default=200, help="USVs of the realtime run (0: none)")
+    parser.add_argument("--layer-off", type=int, nargs="*", default=[1000],
+                        help="n to run again with the safety layer off (the rest of the stack alone)")
+    parser.add_argument("--realtime", type=int, default=200,
+                        help="USVs of the realtime runs, with the layer and without (0: none)")
     parser.add_argument("--realtime-duration", type=float, default=20.0, help="simulated seconds of the realtime run")
     parser.add_argument("--plot", type=Path, default=ROOT / "docs" / "figures" / "scale_step_time.png")
     args = parser.parse_args()
@@ -257,21 +269,27 @@ def main() -> int:
         tmp = Path(tmp)
         rows = []
         dt_s = 0.01
-        for n in args.n:
-            scenario = scale_scenario(n, args.steps * dt_s, tmp)
-            ip = inprocess(scenario, tmp / f"inprocess{n}")
-            ls = lockstep(scenario, tmp / f"lockstep{n}", 2 if n >= 2 else 1)
-            rows.append((n, ip, ls))
+        for n, layer in [(n, True) for n in args.n] + [(n, False) for n in args.layer_off]:
+            scenario = scale_scenario(n, args.steps * dt_s, tmp, layer)
+            ip = inprocess(scenario, tmp / f"inprocess{scenario.stem}")
+            try:
+                ls = lockstep(scenario, tmp / f"lockstep{scenario.stem}", 2 if n >= 2 else 1)
+            except RuntimeError as exc:  # say why and go on: the other rows still count
+                print(exc, file=sys.stderr)
+                continue
+            rows.append((n if layer else (n,), ip, ls))
             print(f"n = {n}: in process {ip['per_step_us']:.0f} us/step, lockstep {ls['per_step_us']:.0f} "
                   f"(complete {ls['complete']}, dropped {ls['dropped']}), load {os.getloadavg()[0]:.2f}",
                   file=sys.stderr)
         print(tables(rows, dt_s))
         plot(rows, dt_s, args.plot)
         print(f"\nplot: {args.plot}")
-        if args.realtime:
-            rt = realtime(scale_scenario(args.realtime, args.realtime_duration, tmp), tmp / "realtime", 2)
+        for layer in (True, False) if args.realtime else ():
+            scenario = scale_scenario(args.realtime, args.realtime_duration, tmp, layer)
+            rt = realtime(scenario, tmp / f"realtime{scenario.stem}", 2)
             j = rt["jitter"]
-            print(f"\nrealtime, {args.realtime} USVs on 2 plant nodes, {rt['steps']} steps: step jitter p99 "
+            print(f"\nrealtime, {args.realtime} USVs on 2 plant nodes, safety layer {'on' if layer else 'off'}, "
+                  f"{rt['steps']} steps: step jitter p99 "
                   f"{j['p99_us']:.0f} us (max {j['max_us']:.0f}), steps skipped {rt['steps_skipped']}, ticks skipped "
                   f"{rt['ticks_skipped']}, zero-thrust steps {rt['zero_thrust_steps']}, tick lateness p99 "
                   f"{rt['tick_late_p99_us']}, controller compute p99 {rt['compute_p99_us']:.0f} us, degraded "
