@@ -144,14 +144,15 @@ def _exit_with_parent(pid: int):
 
 
 def _raise_terminated(signum, _frame):
-    from usv_swarm.nodes.common import Terminated
+    from usv_swarm.nodes.errors import Terminated
 
     raise Terminated(f"stopped by {signal.Signals(signum).name}")
 
 
 def _cmd_node(args) -> int:
     from plants import PlantError
-    from usv_swarm.nodes.common import RunEnded, StartRefused
+    from usv_swarm.nodes.common import node_runtime
+    from usv_swarm.nodes.errors import RunEnded, StartRefused
     from usv_swarm.localrun import LocalRunError
     from usv_swarm.scenario import ScenarioError, load_scenario
     from usv_swarm.wire import DEFAULT_RUN_ID, Keys
@@ -159,6 +160,7 @@ def _cmd_node(args) -> int:
 
     if args.exit_with_parent:
         _exit_with_parent(args.exit_with_parent)
+    node_runtime()
     name = args.name or (f"plant-{args.usv[0]}" if args.role == "plant" and args.usv else args.role)
     log = logging.getLogger(f"usv_swarm.node.{name}")
     logging.basicConfig(level=logging.INFO, stream=sys.stderr,
