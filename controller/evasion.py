@@ -11,9 +11,9 @@ input (Eq. 24) is replaced by a force along that direction and the angle of Eq. 
 bow's or (backing out) the stern's onto it (S16); the heading filter and yaw law (Eqs.
 26-31) steer to it as to any other, and the braking barrier (S1-S8) still caps its surge
 against the other USVs and the static obstacles. The USVs in an escaping USV's lane run
-with it (S17): otherwise the barrier held it behind them. (Through the virtual velocity instead, the
-sway terms of Eq. 24 swung the force angle of a hull under way by up to 3 rad, and it
-backed out of the corridor at 2 m/s.)
+with it (S17): otherwise the barrier held it behind them. (Through the virtual velocity
+instead, the sway terms of Eq. 24 swung the force angle of a hull under way by up to 3 rad,
+and it backed out of the corridor at 2 m/s.)
 
 Conventions: ship o at q_o with velocity w_o != 0, track direction a_o = w_o/|w_o|, its left
 normal c_o = (-a_y, a_x). For USV i at p_i: along-track s = (p_i - q_o).a_o (> 0 ahead of the
@@ -31,7 +31,8 @@ from .allocation import wrap_angle
 from .params import ControllerParams
 
 __all__ = ["Evasion", "corridor_offset", "cross_track_stop", "closest_approach", "escape_time",
-           "escape_input", "escape_lane_leader", "evasion_direction", "ship_arrival_time", "ship_evasion", "ship_track_frame"]
+           "escape_input", "escape_lane_leader", "evasion_direction", "ship_arrival_time", "ship_evasion",
+           "ship_track_frame"]
 
 #: Below this speed an obstacle is static: the braking barrier alone keeps clear of it [m/s].
 MOVING_MPS = 0.1
@@ -126,9 +127,9 @@ def escape_lane_leader(p: np.ndarray, escapes: np.ndarray, active: np.ndarray, v
     The lane of an escaping USV i runs from p_i along its escape velocity for `lane_length_m`
     (R_a, where the barrier holds it back) and `lane_width_m` (r_r + margin) either side. A USV
     in it that is not evading itself would hold i to its own pace behind it (the braking barrier
-    caps i's surge), so it escapes with i, at i's velocity, and blocks the lane of no one else
-    then; the USVs in its own lane join in turn. The nearest lane a USV is in wins; the index
-    returned is the USV that escapes of its own accord at the head of the chain.
+    caps i's surge), so it escapes with i, at i's velocity; the USVs in its own lane join in
+    turn. The nearest lane a USV is in wins; the index returned is the USV at the head of the
+    chain, the one that escapes of its own accord.
     """
     n = p.shape[0]
     root = np.where(escapes, np.arange(n), -1)
