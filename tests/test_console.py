@@ -8,6 +8,7 @@ has them at the slider's time. Skipped, saying why, without Chromium or Playwrig
 
 from __future__ import annotations
 
+import http.client
 import json
 import os
 import re
@@ -17,6 +18,7 @@ import sys
 import threading
 import time
 import urllib.error
+import urllib.parse
 import urllib.request
 from pathlib import Path
 
@@ -211,6 +213,18 @@ def test_every_request_needs_the_token_and_bad_input_says_which_option(tmp_path)
             assert info.value.code == 403, url
         with urllib.request.urlopen(console.url.replace("/?", "/api/snapshot?"), timeout=30) as reply:
             assert json.loads(reply.read())["kind"] == "replay"
+        # The page's files need no token, but no path leaves their folder: this .js is the project's own.
+        (PROJECT_ROOT / "controller" / "__init__.js").write_text("secret")
+        try:
+            # http.client sends the path as it is (a browser would fold the '..' first).
+            address = urllib.parse.urlsplit(bare)
+            link = http.client.HTTPConnection(address.hostname, address.port, timeout=30)
+            link.request("GET", "/static/" + "../" * 3 + "controller/__init__.js")
+            reply = link.getresponse()
+            assert reply.status == 403 and b"secret" not in reply.read()  # not a page file: the token is asked
+            link.close()
+        finally:
+            (PROJECT_ROOT / "controller" / "__init__.js").unlink()
 
 
 def test_the_console_certificate_may_watch_steer_and_stop_but_publishes_nothing():
