@@ -8,7 +8,6 @@ The page is served by `usv_swarm.console.server`; docs/console.md describes it.
 
 from __future__ import annotations
 
-import argparse
 import secrets
 import signal
 import sys
@@ -17,21 +16,12 @@ from pathlib import Path
 
 from usv_swarm.console.live import LiveRun
 from usv_swarm.console.server import ConsoleServer
+from usv_swarm.validation import port_number
 
 EXIT_BAD_INPUT = 2
 EXIT_RUN_FAILED = 3
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8765
-
-
-def _port(text: str) -> int:
-    try:
-        port = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a port number, got {text!r}") from None
-    if not 0 <= port <= 65535:
-        raise argparse.ArgumentTypeError(f"must be 0-65535, got {text!r}")
-    return port
 
 
 def add_console_command(subparsers):
@@ -47,7 +37,7 @@ def add_console_command(subparsers):
     p.add_argument("--host", default=DEFAULT_HOST,
                    help="address the web server binds to; anything but 127.0.0.1 lets other hosts reach it "
                         "(the token still guards it)")
-    p.add_argument("--port", type=_port, default=DEFAULT_PORT, help="web server port (0: any free port)")
+    p.add_argument("--port", type=port_number, default=DEFAULT_PORT, help="web server port (0: any free port)")
     add_zenoh_arguments(p)
     p.set_defaults(func=_cmd_console)
 
