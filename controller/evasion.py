@@ -31,7 +31,7 @@ from .allocation import wrap_angle
 from .params import ControllerParams
 
 __all__ = ["Evasion", "corridor_offset", "cross_track_stop", "closest_approach", "escape_time",
-           "escape_input", "escape_lane_leader", "evasion_direction", "ship_arrival_time", "ship_evasion",
+           "escape_input", "escape_lane_leader", "escape_velocity", "evasion_direction", "ship_arrival_time", "ship_evasion",
            "ship_track_frame"]
 
 #: Below this speed an obstacle is static: the braking barrier alone keeps clear of it [m/s].
@@ -78,6 +78,21 @@ def evasion_direction(y_stop: np.ndarray, ship_velocities: np.ndarray) -> np.nda
     a = ship_velocities / np.maximum(speed, MOVING_MPS)[:, None]
     side = np.where(y_stop < 0.0, -1.0, 1.0)
     return side[..., None] * np.stack((-a[:, 1], a[:, 0]), axis=1)[None, :, :]
+
+
+def escape_velocity(direction: np.ndarray, along_mps: np.ndarray, ship_velocities: np.ndarray,
+                    speed_mps: float) -> np.ndarray:
+    """(S13) Escape velocity v_e e + max(0, w.a_o) a_o: out at v_e, keeping the run ahead along the track, shape (k, 2).
+
+    `direction` e (k, 2) and `along_mps` w.a_o (k,) of each escaping USV, `ship_velocities` (k, 2)
+    of the ship it escapes. The switch-in (S10) credits the USV's run ahead of the ship; an escape
+    square to the track at v_e alone dropped it, and a USV running just ahead of a ship's bow
+    was run down while it escaped sideways at 5 m/s from a ship at 8 (ship-crossing seeds 91,
+    198). Running towards the ship (w.a_o < 0) is not kept.
+    """
+    speed = np.hypot(ship_velocities[:, 0], ship_velocities[:, 1])
+    a = ship_velocities / np.maximum(speed, MOVING_MPS)[:, None]
+    return speed_mps * direction + np.maximum(0.0, along_mps)[:, None] * a
 
 
 def corridor_offset(y: np.ndarray, y_stop: np.ndarray) -> np.ndarray:
@@ -221,7 +236,9 @@ def ship_evasion(p: np.ndarray, w: np.ndarray, obstacles: np.ndarray, obstacle_v
     first = np.where(escapes, np.argmin(np.where(threat, t_arr, np.inf), axis=1),
                      np.argmin(np.where(stand_on, t_arr, np.inf), axis=1))
     active = near.any(axis=1)
-    velocity = np.where(escapes[:, None], v_e * evasion_direction(y_stop, ship_v)[rows, first],
+    velocity = np.where(escapes[:, None],
+                        escape_velocity(evasion_direction(y_stop, ship_v)[rows, first], along_mps[rows, first],
+                                        ship_v[first], v_e),
                         np.where(active[:, None], w, 0.0))
     leader = escape_lane_leader(p, escapes, active, velocity, params.usv_avoid_radius_m,
                                 params.usv_safe_radius_m + params.safety_margin_m)

@@ -5,7 +5,7 @@ import pytest
 
 from controller import ControllerParams
 from controller.evasion import (ESCAPE_SETTLE_S, REACTION_S, closest_approach, corridor_offset, cross_track_stop,
-                                escape_input, escape_lane_leader, escape_time, evasion_direction, ship_arrival_time, ship_evasion, ship_track_frame)
+                                escape_input, escape_lane_leader, escape_time, escape_velocity, evasion_direction, ship_arrival_time, ship_evasion, ship_track_frame)
 
 PARAMS = ControllerParams()
 # r_o = 25 m: rho = 25 + 0.5 (margin) + 5 (buffer).
@@ -48,6 +48,29 @@ def test_evasion_direction_is_square_to_the_track_away_from_it():
     d = evasion_direction(np.array([[-4.0], [4.0], [0.0]]), v)
     np.testing.assert_allclose(d[:, 0], [[-1.0, 0.0], [1.0, 0.0], [1.0, 0.0]])
     assert np.allclose(d[:, 0] @ (v[0] / 3.0), 0.0)
+
+
+def test_escape_velocity_by_hand():
+    # A ship sailing north (NED x) at 8 m/s; escapes east and west of its track.
+    ship_v = np.array([[8.0, 0.0], [8.0, 0.0]])
+    e = np.array([[0.0, 1.0], [0.0, -1.0]])
+    v = escape_velocity(e, np.array([7.0, -3.0]), ship_v, 5.0)
+    # The run ahead (7 m/s along the ship's track) is kept, the run towards the ship is not.
+    np.testing.assert_allclose(v, [[7.0, 5.0], [0.0, -5.0]])
+
+
+def test_a_usv_just_ahead_of_the_bow_keeps_running_ahead_while_it_escapes():
+    # Ship-crossing seeds 91 and 198: a USV 31 m ahead of a ship at 8 m/s, crossing its track at
+    # 7.4 m/s along and 4.5 m/s across, would pass 30.3 m from its centre (inside rho = 30.5 m).
+    # Square to the track at 5 m/s it lost its run ahead and the ship closed at 8 m/s (13.9 m
+    # from the centre, inside r_o; the runs went 6.1 m inside). Keeping the run ahead: 30.4 m.
+    p, w = np.array([[31.0, -3.0]]), np.array([[7.4, 4.5]])
+    ev = _evade(p, w=w)
+    assert ev.active[0] and not ev.standing_on[0]
+    np.testing.assert_allclose(ev.velocity[0], [7.4, 5.0])
+    assert not ev.late[0]
+    assert closest_approach(p, ev.velocity, NORTH_8)[0] == pytest.approx(30.4, abs=0.05)
+    assert closest_approach(p, np.array([[0.0, 5.0]]), NORTH_8)[0] < 25.0
 
 
 def test_corridor_offset_by_hand():
