@@ -3,11 +3,15 @@
     python bench/bench_controller.py            # control_step, 6 / 100 / 1000 USVs, safety layer on and off
     python bench/bench_controller.py --pairs    # dense vs grid pair searches
     python bench/bench_controller.py --compile  # numba: first call with an empty cache, then from the cache
+    python bench/bench_controller.py --cutoff   # safety layer: the swarm's widest pair cutoff (S8) vs each pair's
 
 Swarms are drawn uniformly at the density of one USV per 420 m^2 (about three
 neighbours within R_r = 20 m each), with 5 obstacles, all at rest headings random;
 the hull is the paper's 13 m USV. The figure is the median over repeated calls of one
 step, measured after a warm-up (compiled, and the filter's matrix exponential cached).
+--cutoff runs the safety layer at n = 1000 over the pairs within the swarm-wide cutoff
+(near + 2 max rho, what S8 was before each pair had its own) and within each pair's own
+(near + rho_i + rho_j), with 0, 1 and 10 USVs at 15 m/s among the rest, in one process.
 --compile times fresh processes: `import controller` and the first control_step, once
 with an empty NUMBA_CACHE_DIR (compiles) and once more with the cache it left.
 """
@@ -32,9 +36,12 @@ from controller import (  # noqa: E402
     HullModel,
     NeighbourSearch,
     TaskCommand,
+    candidate_pairs,
     control_step,
     initial_filter_state,
     obstacle_pairs_within,
+    pair_cutoff_m,
+    safety_filter,
     usv_pairs_within,
 )
 
@@ -98,6 +105,29 @@ def bench_pair_search(repeats: int, seed: int) -> None:
             print(f"{n:>6} {m:>5} " + " ".join(f"{t:>8.1f}" for t in row))
 
 
+def bench_cutoff(repeats: int, seed: int, n: int = 1000) -> None:
+    rng = np.random.default_rng(seed)
+    params = ControllerParams()
+    print(f"safety layer, {n} USVs, 5 obstacles at rest, median of {repeats} calls")
+    print(f"{'at 15 m/s':>9} {'swarm pairs':>11} {'us':>8} {'own pairs':>10} {'us':>8} {'ratio':>6}")
+    for fast in (0, 1, 10):
+        eta, nu, obstacles, _ = _swarm(n, 5, rng)
+        nu[:fast] = [15.0, 0.5, 0.1]
+        hull = HullModel.uniform(n, **PAPER_HULL)
+        tau = rng.uniform(-1e5, 3e5, n)
+        r_o = np.full(5, params.obstacle_safe_radius_m)
+        still = np.zeros_like(obstacles)
+        widest = 1.01 * pair_cutoff_m(eta, nu, hull, params).max()
+        swarm_pairs = usv_pairs_within(np.ascontiguousarray(eta[:, :2]), widest)
+        swarm_pairs = (swarm_pairs[:, 0].copy(), swarm_pairs[:, 1].copy())
+        own_pairs = candidate_pairs(eta, nu, hull, params)
+        us_swarm, us_own = (_median_us(lambda p=p: safety_filter(eta, nu, tau, obstacles, still, r_o, hull, params,
+                                                                 pairs=p), repeats)
+                            for p in (swarm_pairs, own_pairs))
+        print(f"{fast:>9} {swarm_pairs[0].size:>11} {us_swarm:>8.0f} {own_pairs[0].size:>10} {us_own:>8.0f} "
+              f"{us_swarm / us_own:>6.1f}")
+
+
 _FIRST_STEP = """
 import time
 t0 = time.perf_counter()
@@ -120,8 +150,11 @@ def bench_compile() -> None:
             print(f"{label:>15}: import {out[0]} s, first step {out[1]} s")
 
 
-def main(sizes: list[int], obstacles: int, repeats: int, seed: int, pairs: bool, compile_: bool) -> None:
-    if compile_:
+def main(sizes: list[int], obstacles: int, repeats: int, seed: int, pairs: bool, compile_: bool,
+         cutoff: bool) -> None:
+    if cutoff:
+        bench_cutoff(repeats, seed)
+    elif compile_:
         bench_compile()
     elif pairs:
         bench_pair_search(repeats, seed)
@@ -137,5 +170,6 @@ if __name__ == "__main__":
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--pairs", action="store_true", help="time the pair searches instead")
     parser.add_argument("--compile", action="store_true", help="time numba's compilation and cache instead")
+    parser.add_argument("--cutoff", action="store_true", help="time the safety layer's pair cutoff (S8) instead")
     args = parser.parse_args()
-    main(args.sizes, args.obstacles, args.repeats, args.seed, args.pairs, args.compile)
+    main(args.sizes, args.obstacles, args.repeats, args.seed, args.pairs, args.compile, args.cutoff)

@@ -50,6 +50,7 @@ __all__ = [
     "candidate_usv_pairs",
     "heading_components",
     "pair_cutoff_m",
+    "pair_reach_m",
     "safety_barrier",
     "safety_constraints",
     "safety_filter",
@@ -122,58 +123,72 @@ def barrier_rate(n, w_rel, rate_i, rate_j):
 
 
 @jit
-def _cutoff_m(nu, obstacle_velocities, D, Dp, m11, m22, du, dv, T, near_m, alpha):
+def pair_reach_m(nu, D, Dp, m11, m22, du, dv, T, near_m, alpha):
+    """(S8) Each USV's share rho_i = bmax_i + (|w_i| + B_i) / alpha of the pair cutoff R_ij = r + rho_i + rho_j [m]."""
     u, v, r = nu[:, 0], nu[:, 1], nu[:, 2]
-    w_max = max(0.0, np.hypot(u, v).max())
-    if obstacle_velocities.shape[0]:
-        w_max = max(w_max, np.hypot(obstacle_velocities[:, 0], obstacle_velocities[:, 1]).max())
-    turn = np.abs(r) + 2.0 * w_max / near_m
+    speed = np.hypot(u, v)
+    turn = np.abs(r) + 2.0 * max(0.0, speed.max()) / near_m
     sway_run = m22 / dv
     b_max = D + sway_run * np.abs(v)
     rate_max = (Dp * (np.abs(m22 * v * r) + du * np.abs(u) + T) / m11 + D * turn
                 + sway_run * (np.abs((m11 * u * r + dv * v) / m22) + np.abs(v) * turn))
-    return near_m + 2.0 * b_max.max() + 2.0 * (w_max + rate_max.max()) / alpha
+    return b_max + (speed + rate_max) / alpha
 
 
 def _hull_arrays(hull: HullModel, params: ControllerParams):
     return hull.m11, hull.m22, hull.du, hull.dv, hull.surge_limit(params)
 
 
-def pair_cutoff_m(eta: np.ndarray, nu: np.ndarray, obstacle_velocities: np.ndarray, hull: HullModel,
-                  params: ControllerParams) -> float:
-    """(S8) A distance beyond which no USV pair's condition (S6) can fail, whatever the surge forces.
+def pair_cutoff_m(eta: np.ndarray, nu: np.ndarray, hull: HullModel, params: ControllerParams) -> np.ndarray:
+    """(S8) R_ij, shape (n, n): beyond it USV pair (i, j)'s condition (S6) cannot fail, whatever the surge forces.
 
-    For a pair at distance d: h >= d - r - margin - bmax_i - bmax_j with bmax = D + (m22/dv)|v|
-    (S3 with |c|, |s| <= 1), |n.w_rel| <= |w_i| + |w_j|, and |db/dt| <= B for any tau_u in
-    [-T, T] (S5 with |c|, |s| <= 1, |c'|, |s'| <= |r| + |n'|, |n'| <= |w_i| + |w_j| over d,
-    d at least r + margin). The residual (S6) is then positive when
-    d > r + margin + 2 bmax + 2 (W + B) / alpha, with the swarm's largest bmax, speed W and B.
+    For a pair at distance d: h >= d - r - bmax_i - bmax_j with bmax = D + (m22/dv)|v| and r
+    = r_r + margin (S3 with |c|, |s| <= 1), |n.w_rel| <= |w_i| + |w_j|, and |db_i/dt| <= B_i
+    for any tau_u in [-T, T] (S5 with |c|, |s| <= 1, |c'|, |s'| <= |r_i| + |n'|, |n'| <=
+    2 W / r, W the swarm's largest speed, d at least r). The residual (S6) is then positive
+    when d > r + rho_i + rho_j, rho_i = bmax_i + (|w_i| + B_i) / alpha: each pair's own reach,
+    not the fastest USV's.
     """
     m11, m22, du, dv, T = _hull_arrays(hull, params)
     u = nu[:, 0]
-    return float(_cutoff_m(nu, obstacle_velocities, braking_distance(u, m11, du, T),
-                           braking_distance_slope(u, m11, du, T), m11, m22, du, dv, T,
-                           params.usv_safe_radius_m + params.safety_margin_m, params.safety_alpha))
+    near_m = params.usv_safe_radius_m + params.safety_margin_m
+    rho = pair_reach_m(nu, braking_distance(u, m11, du, T), braking_distance_slope(u, m11, du, T), m11, m22, du, dv,
+                       T, near_m, params.safety_alpha)
+    return near_m + rho[:, None] + rho[None, :]
 
 
 @jit
-def candidate_usv_pairs(eta, nu, obstacle_velocities, D, Dp, m11, m22, du, dv, T, near_m, alpha):
+def _pairs_within_reach(p, pairs, rho, near_m):
+    """The rows (i, j) of `pairs` with |p_i - p_j| <= 1.01 (near_m + rho_i + rho_j), in their order."""
+    keep = np.empty(pairs.shape[0], dtype=np.bool_)
+    for k in range(pairs.shape[0]):
+        i, j = pairs[k, 0], pairs[k, 1]
+        dx, dy = p[i, 0] - p[j, 0], p[i, 1] - p[j, 1]
+        reach = 1.01 * (near_m + rho[i] + rho[j])
+        keep[k] = dx * dx + dy * dy <= reach * reach
+    return pairs[keep]
+
+
+@jit
+def candidate_usv_pairs(eta, nu, D, Dp, m11, m22, du, dv, T, near_m, alpha):
     """The USV pairs (i, j), i < j, the layer must consider: all for a small swarm, else those within (S8)."""
     if eta.shape[0] <= ALL_PAIRS_UP_TO:
         pairs = usv_pairs_within(eta[:, :2], np.inf)
     else:
-        # 1 % beyond the bound: the bound is exact arithmetic, the distances are floats.
-        cutoff_m = 1.01 * _cutoff_m(nu, obstacle_velocities, D, Dp, m11, m22, du, dv, T, near_m, alpha)
-        pairs = usv_pairs_within(eta[:, :2], cutoff_m)
+        # 1 % beyond the bound: the bound is exact arithmetic, the distances are floats. The grid
+        # search takes the widest reach; each pair then keeps its own.
+        rho = pair_reach_m(nu, D, Dp, m11, m22, du, dv, T, near_m, alpha)
+        pairs = _pairs_within_reach(eta[:, :2], usv_pairs_within(eta[:, :2], 1.01 * (near_m + 2.0 * rho.max())),
+                                    rho, near_m)
     return pairs[:, 0].copy(), pairs[:, 1].copy()
 
 
-def candidate_pairs(eta: np.ndarray, nu: np.ndarray, obstacle_velocities: np.ndarray, hull: HullModel,
+def candidate_pairs(eta: np.ndarray, nu: np.ndarray, hull: HullModel,
                     params: ControllerParams) -> tuple[np.ndarray, np.ndarray]:
     """The USV pairs i < j the layer must consider (:func:`candidate_usv_pairs`)."""
     m11, m22, du, dv, T = _hull_arrays(hull, params)
     u = nu[:, 0]
-    return candidate_usv_pairs(eta, nu, obstacle_velocities, braking_distance(u, m11, du, T),
+    return candidate_usv_pairs(eta, nu, braking_distance(u, m11, du, T),
                                braking_distance_slope(u, m11, du, T), m11, m22, du, dv, T,
                                params.usv_safe_radius_m + params.safety_margin_m, params.safety_alpha)
 
@@ -258,7 +273,7 @@ def safety_constraints(eta: np.ndarray, nu: np.ndarray, obstacles: np.ndarray, o
     m11, m22, du, dv, T = _hull_arrays(hull, params)
     u = nu[:, 0]
     D, Dp = braking_distance(u, m11, du, T), braking_distance_slope(u, m11, du, T)
-    iu, ju = candidate_pairs(eta, nu, obstacle_velocities, hull, params) if pairs is None else pairs
+    iu, ju = candidate_pairs(eta, nu, hull, params) if pairs is None else pairs
     return _Constraints(*_constraints(eta, nu, obstacles, obstacle_velocities, r_o, D, Dp, m11, m22, du, dv,
                                       params.usv_safe_radius_m, params.safety_margin_m,
                                       np.asarray(iu, dtype=np.intp), np.asarray(ju, dtype=np.intp),
@@ -331,7 +346,7 @@ def safety_layer(eta, nu, tau_u_nominal, obstacles, obstacle_velocities, r_o, m1
     evades (-1 none): the fields of SafetyResult."""
     u = nu[:, 0]
     D, Dp = braking_distance(u, m11, du, T), braking_distance_slope(u, m11, du, T)
-    iu, ju = candidate_usv_pairs(eta, nu, obstacle_velocities, D, Dp, m11, m22, du, dv, T, usv_r_m + margin_m, alpha)
+    iu, ju = candidate_usv_pairs(eta, nu, D, Dp, m11, m22, du, dv, T, usv_r_m + margin_m, alpha)
     return _layer_over(eta, nu, tau_u_nominal, obstacles, obstacle_velocities, r_o, D, Dp, m11, m22, du, dv, T,
                        usv_r_m, margin_m, alpha, iu, ju, evaded)
 

@@ -172,7 +172,7 @@ def test_filter_reports_an_unavoidable_ship():
     assert not res.unavoidable_obstacle.any() and not res.active.any()
 
 
-@pytest.mark.parametrize("n, spacing_m, seed, pruned", [(60, 6.0, 1, False), (200, 8.0, 2, True),
+@pytest.mark.parametrize("n, spacing_m, seed, pruned", [(60, 6.0, 1, True), (200, 8.0, 2, True),
                                                         (400, 25.0, 3, True)])
 def test_pairs_beyond_the_cutoff_never_change_the_filter(n, spacing_m, seed, pruned):
     """(S8) Over every pair or only those within the cutoff, the layer gives the same forces and flags.
@@ -193,12 +193,41 @@ def test_pairs_beyond_the_cutoff_never_change_the_filter(n, spacing_m, seed, pru
     ship_v = np.array([[0.0, 9.0], [7.0, 0.0]])
     r_o = np.array([25.0, 25.0])
     every = np.triu_indices(n, k=1)
-    near = candidate_pairs(eta, nu, ship_v, hull(n), params)
+    near = candidate_pairs(eta, nu, hull(n), params)
     assert (near[0].size < every[0].size) is pruned
     assert np.all(np.hypot(*(eta[near[1], :2] - eta[near[0], :2]).T) <= 1.01 * pair_cutoff_m(
-        eta, nu, ship_v, hull(n), params))
+        eta, nu, hull(n), params)[near])
     full = safety_filter(eta, nu, tau, ships, ship_v, r_o, hull(n), params, pairs=every)
     fast = safety_filter(eta, nu, tau, ships, ship_v, r_o, hull(n), params)
     assert full.active.any()  # the case is one where the layer works
     for field in ("tau_u", "active", "braking", "unavoidable_usv", "unavoidable_obstacle"):
         assert np.array_equal(getattr(full, field), getattr(fast, field)), field
+
+
+def test_no_pair_beyond_its_own_cutoff_can_fail():
+    """(S8) Beyond R_ij the residual of (S6) is positive at its least over tau_i, tau_j in [-T, T].
+
+    A fast USV among slow ones, the case the per-pair cutoff is for: its pairs reach far, the slow
+    ones' pairs do not; the least residual over the forces (it is affine in them) is checked for
+    every pair, with random speeds, sways and turn rates.
+    """
+    from controller import pair_cutoff_m
+
+    rng = np.random.default_rng(7)
+    params = ControllerParams()
+    n = 300
+    eta = np.column_stack([rng.uniform(-400.0, 400.0, (n, 2)), rng.uniform(-math.pi, math.pi, n)])
+    nu = np.column_stack([rng.uniform(-2.0, 6.0, n), rng.uniform(-1.5, 1.5, n), rng.uniform(-0.5, 0.5, n)])
+    nu[0] = [15.0, 1.0, 0.4]
+    every = np.triu_indices(n, k=1)
+    empty = np.zeros((0, 2))
+    c = safety_constraints(eta, nu, empty, empty, np.zeros(0), hull(n), params, pairs=every)
+    least = c.drift - np.abs(c.A_i) * T - np.abs(c.A_j) * T + params.safety_alpha * c.h
+    cutoff = pair_cutoff_m(eta, nu, hull(n), params)[every]
+    d = np.hypot(*(eta[every[1], :2] - eta[every[0], :2]).T)
+    beyond = d > cutoff
+    assert beyond.sum() > 0.9 * d.size
+    assert np.all(least[beyond] > 0.0)
+    # The bound is not idle: within it some pairs can fail, and the fast USV reaches farther.
+    assert np.any(least[~beyond] < 0.0)
+    assert cutoff[every[0] == 0].min() > 2.0 * np.median(cutoff[every[0] != 0])
