@@ -4,13 +4,13 @@ Surge alone cannot take a USV out of a ship's way: a ship bearing down on a USV 
 closes whatever the USV's thrust (docs/safety.md, assumption 4). Evasion is a backup
 manoeuvre with a switch-in test from the hull's reach. Each ship is predicted on a straight
 track at its current velocity. A USV in a ship's corridor ahead of it, whose time to run
-out sideways is not comfortably shorter than the ship's time to arrive, either escapes
-square to the track, away from it, at the evasion speed, or, when its own course already
-clears the ship's bow, stands on (holds that course and speed). Either way its preliminary
-input (Eq. 24) is replaced by a force along that direction and the angle of Eq. 25 by the
-bow's or (backing out) the stern's onto it (S16); the heading filter and yaw law (Eqs.
-26-31) steer to it as to any other, and the braking barrier (S1-S8) still caps its surge
-against the other USVs and the static obstacles. The USVs in an escaping USV's lane run
+out sideways is not comfortably shorter than the ship's time to arrive, either escapes (runs
+out square to the track at the evasion speed, keeping pace with the ship while ahead of its
+centre), or, when its own course already clears the ship's bow, stands on (holds that course
+and speed). Either way its preliminary input (Eq. 24) is replaced by a force along that
+velocity and the angle of Eq. 25 by the bow's or (backing out) the stern's onto it (S16);
+the heading filter and yaw law (Eqs. 26-31) steer to it as to any other, and the braking
+barrier (S1-S8) still caps its surge against the other USVs and the static obstacles. The USVs in an escaping USV's lane run
 with it (S17): otherwise the barrier held it behind them. (Through the virtual velocity
 instead, the sway terms of Eq. 24 swung the force angle of a hull under way by up to 3 rad,
 and it backed out of the corridor at 2 m/s.)
@@ -56,10 +56,14 @@ def ship_track_frame(p: np.ndarray, ships: np.ndarray, ship_velocities: np.ndarr
 def ship_arrival_time(s: np.ndarray, closing_mps: np.ndarray, rho: np.ndarray) -> np.ndarray:
     """(S10) t_arr = max(0, s - rho) / closing speed: when the ship's corridor front reaches the USV [s].
 
-    inf for a USV the ship has passed (s <= -rho) or does not close on (closing speed <= 0).
+    0 for a USV abeam of the ship (-rho < s <= rho), whatever the speeds: the front is there, and
+    a USV keeping pace alongside a ship while it drifts into its side is in its way (ship-crossing
+    seed 32, 21.9 m inside r_o when this waited for the ship to close along the track). inf for
+    a USV the ship has passed (s <= -rho) or, ahead of it, does not close on (closing speed <= 0).
     """
-    ahead = (s > -rho) & (closing_mps > 0.0)
-    return np.where(ahead, np.maximum(0.0, s - rho) / np.where(ahead, closing_mps, 1.0), np.inf)
+    abeam = (s > -rho) & (s <= rho)
+    ahead = (s > rho) & (closing_mps > 0.0)
+    return np.where(abeam, 0.0, np.where(ahead, (s - rho) / np.where(ahead, closing_mps, 1.0), np.inf))
 
 
 def escape_time(y: np.ndarray, rho: np.ndarray, speed_mps: float, lead_s: float) -> np.ndarray:
@@ -80,19 +84,23 @@ def evasion_direction(y_stop: np.ndarray, ship_velocities: np.ndarray) -> np.nda
     return side[..., None] * np.stack((-a[:, 1], a[:, 0]), axis=1)[None, :, :]
 
 
-def escape_velocity(direction: np.ndarray, along_mps: np.ndarray, ship_velocities: np.ndarray,
-                    speed_mps: float) -> np.ndarray:
-    """(S13) Escape velocity v_e e + max(0, w.a_o) a_o: out at v_e, keeping the run ahead along the track, shape (k, 2).
+def escape_velocity(direction: np.ndarray, ahead: np.ndarray, ship_velocities: np.ndarray, speed_mps: float,
+                    top_speed_mps: np.ndarray) -> np.ndarray:
+    """(S13) Escape velocity v_e e + a_o min(|w_o|, sqrt(V^2 - v_e^2)) if ahead of the ship's centre (s > 0), else v_e e.
 
-    `direction` e (k, 2) and `along_mps` w.a_o (k,) of each escaping USV, `ship_velocities` (k, 2)
-    of the ship it escapes. The switch-in (S10) credits the USV's run ahead of the ship; an escape
-    square to the track at v_e alone dropped it, and a USV running just ahead of a ship's bow
-    was run down while it escaped sideways at 5 m/s from a ship at 8 (ship-crossing seeds 91,
-    198). Running towards the ship (w.a_o < 0) is not kept.
+    `direction` e (k, 2), `ahead` (k,) and `top_speed_mps` V = T/du (k,) of each escaping USV,
+    `ship_velocities` w_o (k, 2) of the ship it escapes; shape (k, 2). Ahead of the centre the
+    USV keeps pace with the ship as far as its top speed allows after the run out at v_e, so in
+    the ship's frame it runs straight out sideways and the ship does not close on it; behind, it
+    lets the ship pass. Square to the track at v_e alone, a USV just ahead of a ship's bow was
+    run down while it escaped sideways at 5 m/s from a ship at 8 (ship-crossing seeds 91, 198).
+    Keeping its own run ahead instead fed back on itself: the escape's speed-up raised the run
+    it kept, and a USV ran out at 26 m/s (seed 32).
     """
-    speed = np.hypot(ship_velocities[:, 0], ship_velocities[:, 1])
-    a = ship_velocities / np.maximum(speed, MOVING_MPS)[:, None]
-    return speed_mps * direction + np.maximum(0.0, along_mps)[:, None] * a
+    ship_speed = np.hypot(ship_velocities[:, 0], ship_velocities[:, 1])
+    a = ship_velocities / np.maximum(ship_speed, MOVING_MPS)[:, None]
+    pace = np.minimum(ship_speed, np.sqrt(np.maximum(0.0, top_speed_mps ** 2 - speed_mps ** 2)))
+    return speed_mps * direction + np.where(ahead, pace, 0.0)[:, None] * a
 
 
 def corridor_offset(y: np.ndarray, y_stop: np.ndarray) -> np.ndarray:
@@ -193,15 +201,18 @@ class Evasion:
 
 
 def ship_evasion(p: np.ndarray, w: np.ndarray, obstacles: np.ndarray, obstacle_velocities: np.ndarray,
-                 r_o: np.ndarray, accel_mps2: np.ndarray, params: ControllerParams) -> Evasion:
+                 r_o: np.ndarray, accel_mps2: np.ndarray, top_speed_mps: np.ndarray,
+                 params: ControllerParams) -> Evasion:
     """The evasion of every USV from every moving obstacle (S9-S17).
 
-    `w` are the USVs' NED velocities [m/s], `accel_mps2` each one's full-thrust acceleration T/m11.
+    `w` are the USVs' NED velocities [m/s], `accel_mps2` each one's full-thrust acceleration T/m11,
+    `top_speed_mps` its top speed T/du.
     Ship o concerns USV i when i's cross-track run (S14) reaches into the corridor and the ship
     arrives (S10) before i could be out of it with the lead (S11). If, both keeping their
-    velocities, they would pass within rho_o (S15), i escapes the first such ship towards the
-    side where its run ends (S12, S13); else i stands on: it holds its course and speed, which
-    clear the ship's bow, and is not braked for that ship. A USV in an escaper's lane escapes
+    velocities, they would pass within rho_o (S15), or i is abeam of the ship (-rho_o < s <=
+    rho_o), i escapes the first such ship towards the side where its run ends (S12, S13); else
+    i stands on: it holds its course and speed, which clear the ship's bow, and is not braked
+    for that ship. A USV in an escaper's lane escapes
     with it (S17).
     """
     n = p.shape[0]
@@ -226,9 +237,12 @@ def ship_evasion(p: np.ndarray, w: np.ndarray, obstacles: np.ndarray, obstacle_v
     on_course = closest_approach(rel.reshape(-1, 2), np.repeat(w, len(index), axis=0),
                                  np.tile(ship_v, (n, 1))).reshape(n, -1) < rho
     near = (y_near < rho) & (t_arr <= escape_time(y_near, rho, v_e, lead))
-    threat = on_course & near
+    # Abeam, a course that clears the ship now is no promise: holding it alongside a ship kept a
+    # USV there for 48 s (seed 32) and the swarm with it. It leaves the corridor instead.
+    abeam = (s > -rho) & (s <= rho)
+    threat = near & (on_course | abeam)
     # Across the ship's bow on a course that clears it: braking (S6) would stop it in the way.
-    stand_on = near & ~on_course
+    stand_on = near & ~threat
     if not near.any():
         return none
     rows = np.arange(n)
@@ -237,8 +251,8 @@ def ship_evasion(p: np.ndarray, w: np.ndarray, obstacles: np.ndarray, obstacle_v
                      np.argmin(np.where(stand_on, t_arr, np.inf), axis=1))
     active = near.any(axis=1)
     velocity = np.where(escapes[:, None],
-                        escape_velocity(evasion_direction(y_stop, ship_v)[rows, first], along_mps[rows, first],
-                                        ship_v[first], v_e),
+                        escape_velocity(evasion_direction(y_stop, ship_v)[rows, first], s[rows, first] > 0.0,
+                                        ship_v[first], v_e, top_speed_mps),
                         np.where(active[:, None], w, 0.0))
     leader = escape_lane_leader(p, escapes, active, velocity, params.usv_avoid_radius_m,
                                 params.usv_safe_radius_m + params.safety_margin_m)

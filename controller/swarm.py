@@ -345,7 +345,7 @@ def _escape(eta, nu, obstacles, obstacle_velocities, r_o, hull: HullModel, param
     psi = eta[:, 2]
     w = earth_velocity(psi, nu)[:, :2]
     thrust = hull.surge_limit(params)
-    ev = ship_evasion(eta[:, :2], w, obstacles, obstacle_velocities, r_o, thrust / hull.m11, params)
+    ev = ship_evasion(eta[:, :2], w, obstacles, obstacle_velocities, r_o, thrust / hull.m11, thrust / hull.du, params)
     on = ev.active
     if on.any():
         tau[on], theta[on] = escape_input(psi[on], w[on], ev.velocity[on], hull.m11[on], hull.du[on], thrust[on])

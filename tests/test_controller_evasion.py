@@ -24,12 +24,13 @@ def test_track_frame_by_hand():
 
 
 def test_arrival_time_by_hand():
-    s = np.array([[50.0, -31.0, 50.0, 10.0]])
-    closing = np.array([[8.0, 8.0, -1.0, 8.0]])
-    t = ship_arrival_time(s, closing, np.full((1, 4), RHO))
+    s = np.array([[50.0, -31.0, 50.0, 10.0, 10.0, -30.0]])
+    closing = np.array([[8.0, 8.0, -1.0, 8.0, -1.0, -1.0]])
+    t = ship_arrival_time(s, closing, np.full((1, 6), RHO))
     assert t[0, 0] == pytest.approx((50.0 - RHO) / 8.0)
-    assert np.isinf(t[0, 1]) and np.isinf(t[0, 2])  # passed; not closing
-    assert t[0, 3] == 0.0  # alongside: the corridor front is already there
+    assert np.isinf(t[0, 1]) and np.isinf(t[0, 2])  # passed; ahead and not closing
+    # Abeam (-rho < s <= rho): the corridor front is already there, closing or not.
+    np.testing.assert_array_equal(t[0, 3:], [0.0, 0.0, 0.0])
 
 
 def test_escape_time_by_hand():
@@ -54,23 +55,40 @@ def test_escape_velocity_by_hand():
     # A ship sailing north (NED x) at 8 m/s; escapes east and west of its track.
     ship_v = np.array([[8.0, 0.0], [8.0, 0.0]])
     e = np.array([[0.0, 1.0], [0.0, -1.0]])
-    v = escape_velocity(e, np.array([7.0, -3.0]), ship_v, 5.0)
-    # The run ahead (7 m/s along the ship's track) is kept, the run towards the ship is not.
-    np.testing.assert_allclose(v, [[7.0, 5.0], [0.0, -5.0]])
+    v = escape_velocity(e, np.array([True, False]), ship_v, 5.0, np.array([46.0, 46.0]))
+    # Ahead of the ship's centre it keeps pace with the ship; behind, it lets the ship pass.
+    np.testing.assert_allclose(v, [[8.0, 5.0], [0.0, -5.0]])
+    # A hull of 6.5 m/s top speed keeps what pace it can after the run out: sqrt(6.5^2 - 5^2).
+    v = escape_velocity(e, np.array([True, True]), ship_v, 5.0, np.array([6.5, 4.0]))
+    np.testing.assert_allclose(v, [[np.sqrt(6.5 ** 2 - 25.0), 5.0], [0.0, -5.0]])
 
 
-def test_a_usv_just_ahead_of_the_bow_keeps_running_ahead_while_it_escapes():
+def test_a_usv_just_ahead_of_the_bow_keeps_pace_with_the_ship_while_it_escapes():
     # Ship-crossing seeds 91 and 198: a USV 31 m ahead of a ship at 8 m/s, crossing its track at
     # 7.4 m/s along and 4.5 m/s across, would pass 30.3 m from its centre (inside rho = 30.5 m).
     # Square to the track at 5 m/s it lost its run ahead and the ship closed at 8 m/s (13.9 m
-    # from the centre, inside r_o; the runs went 6.1 m inside). Keeping the run ahead: 30.4 m.
+    # from the centre, inside r_o; the runs went 6.1 m inside). Keeping pace, in the ship's
+    # frame it runs straight out and passes 31 m from the centre: its offset along the track.
     p, w = np.array([[31.0, -3.0]]), np.array([[7.4, 4.5]])
     ev = _evade(p, w=w)
     assert ev.active[0] and not ev.standing_on[0]
-    np.testing.assert_allclose(ev.velocity[0], [7.4, 5.0])
+    np.testing.assert_allclose(ev.velocity[0], [8.0, 5.0])
     assert not ev.late[0]
-    assert closest_approach(p, ev.velocity, NORTH_8)[0] == pytest.approx(30.4, abs=0.05)
+    assert closest_approach(p, ev.velocity, NORTH_8)[0] == pytest.approx(31.0)
     assert closest_approach(p, np.array([[0.0, 5.0]]), NORTH_8)[0] < 25.0
+
+
+def test_a_usv_abeam_of_a_ship_leaves_the_corridor_and_does_not_stand_on():
+    # Seed 32: a USV 28 m to the side of a ship's centre, keeping pace with it (the ship does not
+    # close along the track) and drifting in at 0.5 m/s. Its course clears the ship for now, but
+    # standing on held it alongside for 48 s; waiting for the ship to close, it drifted 21.9 m
+    # inside r_o. Abeam, the corridor's front is there (S10): it escapes, out and at pace.
+    ev = _evade([[3.0, -28.0]], w=[[8.0, 0.5]])
+    assert ev.active[0] and not ev.standing_on[0]
+    np.testing.assert_allclose(ev.velocity[0], [8.0, -5.0])
+    # Abeam behind the centre it lets the ship pass; out of the corridor, nothing.
+    np.testing.assert_allclose(_evade([[-10.0, -28.0]], w=[[8.0, 0.5]]).velocity[0], [0.0, -5.0])
+    assert not _evade([[3.0, -45.0]], w=[[8.0, 0.0]]).active[0]
 
 
 def test_corridor_offset_by_hand():
@@ -79,10 +97,11 @@ def test_corridor_offset_by_hand():
     np.testing.assert_array_equal(corridor_offset(y, y_stop), [0.0, 20.0, 12.0])
 
 
-def _evade(p, w=None, ships=np.array([[0.0, 0.0]]), ship_v=NORTH_8, accel=8.0):
+def _evade(p, w=None, ships=np.array([[0.0, 0.0]]), ship_v=NORTH_8, accel=8.0, top_speed=46.0):
     p = np.atleast_2d(np.asarray(p, dtype=float))
     w = np.zeros_like(p) if w is None else np.atleast_2d(np.asarray(w, dtype=float))
-    return ship_evasion(p, w, ships, ship_v, np.full(len(ships), 25.0), np.full(len(p), accel), PARAMS)
+    return ship_evasion(p, w, ships, ship_v, np.full(len(ships), 25.0), np.full(len(p), accel),
+                        np.full(len(p), top_speed), PARAMS)
 
 
 def test_closest_approach_by_hand():
@@ -93,14 +112,17 @@ def test_closest_approach_by_hand():
     assert d[1] == pytest.approx(10.0)  # already opening: now is the closest
 
 
-def test_a_usv_at_rest_on_the_track_runs_out_sideways_at_the_evasion_speed():
+def test_a_usv_at_rest_on_the_track_runs_out_sideways_in_the_ships_frame():
     # 60 m ahead: the corridor front arrives in (60 - 30.5)/8 = 3.7 s, the run out takes 30.5/5 = 6.1 s.
     ev = _evade([[60.0, 0.0]])
     assert ev.active[0] and ev.ship[0] == 0
-    np.testing.assert_allclose(ev.velocity[0], [0.0, PARAMS.safety_evasion_speed_mps])
-    # Its escape passes 31.8 m from the ship's centre (beyond 25.5 m); from 40 m ahead only 21.2 m: late.
+    # Ahead of the ship it keeps pace (8 m/s north) and runs out at v_e (east, S13).
+    np.testing.assert_allclose(ev.velocity[0], [8.0, PARAMS.safety_evasion_speed_mps])
+    # So it passes 60 m from the ship's centre, its offset along the track; from 20 m ahead only
+    # 20 m, inside r_o + margin = 25.5 m: late.
     assert not ev.late[0]
-    assert _evade([[40.0, 0.0]]).late[0]
+    assert closest_approach(np.array([[60.0, 0.0]]), ev.velocity, NORTH_8)[0] == pytest.approx(60.0)
+    assert _evade([[20.0, 0.0]]).late[0]
     # 400 m ahead it has time: the nominal controller keeps it.
     assert not _evade([[400.0, 0.0]]).active[0]
 
@@ -167,14 +189,17 @@ def test_escape_lane_by_hand():
 
 
 def test_a_usv_in_an_escapers_lane_escapes_with_it():
-    # USV 0 at rest 15 m east of a northbound ship's track, 60 m ahead, escapes east (S13). USV
-    # 1, 16 m east of it, is out of the corridor (31 m > rho = 30.5 m): alone it would not
-    # evade, but it stands in USV 0's lane (16 m < R_a = 20 m), so it runs east with it.
-    ev = _evade([[60.0, 15.0], [60.0, 31.0]])
+    # USV 0 at rest 25 m east of a northbound ship's track, 60 m ahead, escapes at (8, 5) m/s
+    # (S13). USV 1, 12 m on along that velocity, is out of the corridor (31.4 m > rho = 30.5 m):
+    # alone it would not evade, but it stands in USV 0's lane (12 m < R_a = 20 m), so it runs
+    # with it.
+    lane = np.array([8.0, 5.0]) / np.hypot(8.0, 5.0)
+    p = np.array([[60.0, 25.0], [60.0, 25.0] + 12.0 * lane])
+    ev = _evade(p)
     assert ev.active.all() and not ev.standing_on.any()
-    np.testing.assert_allclose(ev.velocity, [[0.0, 5.0], [0.0, 5.0]])
+    np.testing.assert_allclose(ev.velocity, [[8.0, 5.0], [8.0, 5.0]])
     assert (ev.ship == 0).all()
-    alone = _evade([[60.0, 31.0]])
+    alone = _evade(p[1:])
     assert not alone.active[0]
 
 
@@ -190,7 +215,8 @@ def test_control_step_steers_an_evading_usv_and_leaves_the_others():
     off, _ = control_step(*args, off_params, initial_filter_state(eta), 0.01, **kw)
     np.testing.assert_array_equal(on.safety_evading, [True, False])
     assert not off.safety_evading.any()
-    assert on.theta[0] == pytest.approx(np.pi / 2)  # east, square to the northbound ship's track
+    # Onto its escape velocity (8, 5) m/s: pace with the northbound ship, out east at v_e.
+    assert on.theta[0] == pytest.approx(np.arctan2(5.0, 8.0))
     assert on.theta[1] == off.theta[1] and on.tau_r[1] == off.tau_r[1]
 
 
