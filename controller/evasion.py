@@ -84,23 +84,25 @@ def evasion_direction(y_stop: np.ndarray, ship_velocities: np.ndarray) -> np.nda
     return side[..., None] * np.stack((-a[:, 1], a[:, 0]), axis=1)[None, :, :]
 
 
-def escape_velocity(direction: np.ndarray, ahead: np.ndarray, ship_velocities: np.ndarray, speed_mps: float,
+def escape_velocity(direction: np.ndarray, keep_pace: np.ndarray, ship_velocities: np.ndarray, speed_mps: float,
                     top_speed_mps: np.ndarray) -> np.ndarray:
-    """(S13) Escape velocity v_e e + a_o min(|w_o|, sqrt(V^2 - v_e^2)) if ahead of the ship's centre (s > 0), else v_e e.
+    """(S13) Escape velocity v_e e, plus a_o min(|w_o|, sqrt(V^2 - v_e^2)) where it keeps pace, shape (k, 2).
 
-    `direction` e (k, 2), `ahead` (k,) and `top_speed_mps` V = T/du (k,) of each escaping USV,
-    `ship_velocities` w_o (k, 2) of the ship it escapes; shape (k, 2). Ahead of the centre the
-    USV keeps pace with the ship as far as its top speed allows after the run out at v_e, so in
-    the ship's frame it runs straight out sideways and the ship does not close on it; behind, it
-    lets the ship pass. Square to the track at v_e alone, a USV just ahead of a ship's bow was
-    run down while it escaped sideways at 5 m/s from a ship at 8 (ship-crossing seeds 91, 198).
-    Keeping its own run ahead instead fed back on itself: the escape's speed-up raised the run
-    it kept, and a USV ran out at 26 m/s (seed 32).
+    `direction` e (k, 2), `keep_pace` (k,) and `top_speed_mps` V = T/du (k,) of each escaping
+    USV, `ship_velocities` w_o (k, 2) of the ship it escapes. A USV ahead of the ship's centre
+    whose run straight out at v_e would still pass within the corridor keeps pace with the
+    ship as far as its top speed allows after the run out: in the ship's frame it then runs
+    straight out sideways and the ship does not close on it. Square to the track at v_e alone,
+    a USV just ahead of a ship's bow was run down while it escaped sideways at 5 m/s from a
+    ship at 8 (ship-crossing seeds 91, 198). Keeping its own run ahead instead fed back on
+    itself: the escape's speed-up raised the run it kept, and a USV ran out at 26 m/s (seed 32).
+    Elsewhere the pace is not kept: it drags the USV along the ship's track, away from its task
+    (sim 2's centre RMS after 20 s 13.2 m with it everywhere, 6.2 m without).
     """
     ship_speed = np.hypot(ship_velocities[:, 0], ship_velocities[:, 1])
     a = ship_velocities / np.maximum(ship_speed, MOVING_MPS)[:, None]
     pace = np.minimum(ship_speed, np.sqrt(np.maximum(0.0, top_speed_mps ** 2 - speed_mps ** 2)))
-    return speed_mps * direction + np.where(ahead, pace, 0.0)[:, None] * a
+    return speed_mps * direction + np.where(keep_pace, pace, 0.0)[:, None] * a
 
 
 def corridor_offset(y: np.ndarray, y_stop: np.ndarray) -> np.ndarray:
@@ -209,11 +211,11 @@ def ship_evasion(p: np.ndarray, w: np.ndarray, obstacles: np.ndarray, obstacle_v
     `top_speed_mps` its top speed T/du.
     Ship o concerns USV i when i's cross-track run (S14) reaches into the corridor and the ship
     arrives (S10) before i could be out of it with the lead (S11). If, both keeping their
-    velocities, they would pass within rho_o (S15), or i is abeam of the ship (-rho_o < s <=
-    rho_o), i escapes the first such ship towards the side where its run ends (S12, S13); else
-    i stands on: it holds its course and speed, which clear the ship's bow, and is not braked
-    for that ship. A USV in an escaper's lane escapes
-    with it (S17).
+    velocities, they would pass within rho_o (S15), i escapes the first such ship towards the
+    side where its run ends (S12, S13); else, ahead of the ship's bow (s > rho_o), i stands on:
+    it holds its course and speed, which clear the bow, and is not braked for that ship.
+    Abeam of the ship on a course that clears it, i does not evade: the braking barrier keeps
+    its constraint with the ship. A USV in an escaper's lane escapes with it (S17).
     """
     n = p.shape[0]
     moving = np.hypot(obstacle_velocities[:, 0], obstacle_velocities[:, 1]) >= MOVING_MPS
@@ -237,22 +239,22 @@ def ship_evasion(p: np.ndarray, w: np.ndarray, obstacles: np.ndarray, obstacle_v
     on_course = closest_approach(rel.reshape(-1, 2), np.repeat(w, len(index), axis=0),
                                  np.tile(ship_v, (n, 1))).reshape(n, -1) < rho
     near = (y_near < rho) & (t_arr <= escape_time(y_near, rho, v_e, lead))
-    # Abeam, a course that clears the ship now is no promise: holding it alongside a ship kept a
-    # USV there for 48 s (seed 32) and the swarm with it. It leaves the corridor instead.
-    abeam = (s > -rho) & (s <= rho)
-    threat = near & (on_course | abeam)
+    threat = near & on_course
     # Across the ship's bow on a course that clears it: braking (S6) would stop it in the way.
-    stand_on = near & ~threat
-    if not near.any():
+    # Not abeam: standing on there held a USV alongside a ship for 48 s, and the swarm with it
+    # (seed 32); the braking barrier keeps that one clear.
+    stand_on = near & ~on_course & (s > rho)
+    if not (threat | stand_on).any():
         return none
     rows = np.arange(n)
     escapes = threat.any(axis=1)
     first = np.where(escapes, np.argmin(np.where(threat, t_arr, np.inf), axis=1),
                      np.argmin(np.where(stand_on, t_arr, np.inf), axis=1))
-    active = near.any(axis=1)
-    velocity = np.where(escapes[:, None],
-                        escape_velocity(evasion_direction(y_stop, ship_v)[rows, first], s[rows, first] > 0.0,
-                                        ship_v[first], v_e, top_speed_mps),
+    active = escapes | stand_on.any(axis=1)
+    direction = evasion_direction(y_stop, ship_v)[rows, first]
+    keep_pace = (s[rows, first] > 0.0) & (closest_approach(rel[rows, first], v_e * direction, ship_v[first])
+                                           < rho[0, first])
+    velocity = np.where(escapes[:, None], escape_velocity(direction, keep_pace, ship_v[first], v_e, top_speed_mps),
                         np.where(active[:, None], w, 0.0))
     leader = escape_lane_leader(p, escapes, active, velocity, params.usv_avoid_radius_m,
                                 params.usv_safe_radius_m + params.safety_margin_m)

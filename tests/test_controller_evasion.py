@@ -78,16 +78,20 @@ def test_a_usv_just_ahead_of_the_bow_keeps_pace_with_the_ship_while_it_escapes()
     assert closest_approach(p, np.array([[0.0, 5.0]]), NORTH_8)[0] < 25.0
 
 
-def test_a_usv_abeam_of_a_ship_leaves_the_corridor_and_does_not_stand_on():
+def test_abeam_of_a_ship_a_usv_drifting_in_escapes_and_one_running_clear_is_left_to_the_barrier():
     # Seed 32: a USV 28 m to the side of a ship's centre, keeping pace with it (the ship does not
-    # close along the track) and drifting in at 0.5 m/s. Its course clears the ship for now, but
-    # standing on held it alongside for 48 s; waiting for the ship to close, it drifted 21.9 m
-    # inside r_o. Abeam, the corridor's front is there (S10): it escapes, out and at pace.
+    # close along the track) and drifting in at 0.5 m/s. Waiting for the ship to close, it
+    # drifted 21.9 m inside r_o. Abeam, the corridor's front is there (S10): it escapes, at pace.
     ev = _evade([[3.0, -28.0]], w=[[8.0, 0.5]])
     assert ev.active[0] and not ev.standing_on[0]
     np.testing.assert_allclose(ev.velocity[0], [8.0, -5.0])
-    # Abeam behind the centre it lets the ship pass; out of the corridor, nothing.
+    # Abeam behind the centre it lets the ship pass.
     np.testing.assert_allclose(_evade([[-10.0, -28.0]], w=[[8.0, 0.5]]).velocity[0], [0.0, -5.0])
+    # Abeam on a course that clears the ship (37.5 m from its centre, keeping pace or drawing
+    # off) it does not stand on (that held one alongside a ship for 48 s, and the swarm with
+    # it): the braking barrier keeps it clear.
+    assert not _evade([[25.0, -28.0]], w=[[8.0, 0.0]]).active[0]
+    assert not _evade([[25.0, -28.0]], w=[[8.0, -0.5]]).active[0]
     assert not _evade([[3.0, -45.0]], w=[[8.0, 0.0]]).active[0]
 
 
@@ -112,16 +116,18 @@ def test_closest_approach_by_hand():
     assert d[1] == pytest.approx(10.0)  # already opening: now is the closest
 
 
-def test_a_usv_at_rest_on_the_track_runs_out_sideways_in_the_ships_frame():
+def test_a_usv_at_rest_on_the_track_runs_out_sideways_at_the_evasion_speed():
     # 60 m ahead: the corridor front arrives in (60 - 30.5)/8 = 3.7 s, the run out takes 30.5/5 = 6.1 s.
     ev = _evade([[60.0, 0.0]])
     assert ev.active[0] and ev.ship[0] == 0
-    # Ahead of the ship it keeps pace (8 m/s north) and runs out at v_e (east, S13).
-    np.testing.assert_allclose(ev.velocity[0], [8.0, PARAMS.safety_evasion_speed_mps])
-    # So it passes 60 m from the ship's centre, its offset along the track; from 20 m ahead only
-    # 20 m, inside r_o + margin = 25.5 m: late.
+    np.testing.assert_allclose(ev.velocity[0], [0.0, PARAMS.safety_evasion_speed_mps])
+    # Its escape passes 31.8 m from the ship's centre, beyond rho: it need not keep pace (S13).
     assert not ev.late[0]
-    assert closest_approach(np.array([[60.0, 0.0]]), ev.velocity, NORTH_8)[0] == pytest.approx(60.0)
+    assert closest_approach(np.array([[60.0, 0.0]]), ev.velocity, NORTH_8)[0] == pytest.approx(31.8, abs=0.05)
+    # From 40 m ahead straight out would pass 21.2 m from it: it keeps pace (8 m/s north) and so
+    # passes 40 m from it; from 20 m ahead that is inside r_o + margin = 25.5 m: late.
+    np.testing.assert_allclose(_evade([[40.0, 0.0]]).velocity[0], [8.0, PARAMS.safety_evasion_speed_mps])
+    assert not _evade([[40.0, 0.0]]).late[0]
     assert _evade([[20.0, 0.0]]).late[0]
     # 400 m ahead it has time: the nominal controller keeps it.
     assert not _evade([[400.0, 0.0]]).active[0]
@@ -189,17 +195,14 @@ def test_escape_lane_by_hand():
 
 
 def test_a_usv_in_an_escapers_lane_escapes_with_it():
-    # USV 0 at rest 25 m east of a northbound ship's track, 60 m ahead, escapes at (8, 5) m/s
-    # (S13). USV 1, 12 m on along that velocity, is out of the corridor (31.4 m > rho = 30.5 m):
-    # alone it would not evade, but it stands in USV 0's lane (12 m < R_a = 20 m), so it runs
-    # with it.
-    lane = np.array([8.0, 5.0]) / np.hypot(8.0, 5.0)
-    p = np.array([[60.0, 25.0], [60.0, 25.0] + 12.0 * lane])
-    ev = _evade(p)
+    # USV 0 at rest 15 m east of a northbound ship's track, 60 m ahead, escapes east (S13). USV
+    # 1, 16 m east of it, is out of the corridor (31 m > rho = 30.5 m): alone it would not
+    # evade, but it stands in USV 0's lane (16 m < R_a = 20 m), so it runs east with it.
+    ev = _evade([[60.0, 15.0], [60.0, 31.0]])
     assert ev.active.all() and not ev.standing_on.any()
-    np.testing.assert_allclose(ev.velocity, [[8.0, 5.0], [8.0, 5.0]])
+    np.testing.assert_allclose(ev.velocity, [[0.0, 5.0], [0.0, 5.0]])
     assert (ev.ship == 0).all()
-    alone = _evade(p[1:])
+    alone = _evade([[60.0, 31.0]])
     assert not alone.active[0]
 
 
@@ -215,8 +218,7 @@ def test_control_step_steers_an_evading_usv_and_leaves_the_others():
     off, _ = control_step(*args, off_params, initial_filter_state(eta), 0.01, **kw)
     np.testing.assert_array_equal(on.safety_evading, [True, False])
     assert not off.safety_evading.any()
-    # Onto its escape velocity (8, 5) m/s: pace with the northbound ship, out east at v_e.
-    assert on.theta[0] == pytest.approx(np.arctan2(5.0, 8.0))
+    assert on.theta[0] == pytest.approx(np.pi / 2)  # east, square to the northbound ship's track
     assert on.theta[1] == off.theta[1] and on.tau_r[1] == off.tau_r[1]
 
 
