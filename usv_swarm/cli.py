@@ -7,13 +7,8 @@ import sys
 import warnings
 from pathlib import Path
 
-#: Exit codes: bad input (scenario, arguments, results folder, a run refused before it
-#: starts), a failure while running (a plant, a node, writing the results), and a realtime
-#: run that went to its end but not cleanly (skipped, zero-thrust or held-TAU steps:
-#: metrics.json "degraded").
-EXIT_BAD_INPUT = 2
-EXIT_RUN_FAILED = 3
-EXIT_DEGRADED = 4
+from usv_swarm.exit_codes import EXIT_BAD_INPUT, EXIT_DEGRADED, EXIT_RUN_FAILED
+
 _python_format_warning = warnings.formatwarning
 
 

@@ -16,10 +16,9 @@ from pathlib import Path
 
 from usv_swarm.console.live import LiveRun
 from usv_swarm.console.server import ConsoleServer
+from usv_swarm.exit_codes import EXIT_BAD_INPUT, EXIT_RUN_FAILED
 from usv_swarm.validation import port_number
 
-EXIT_BAD_INPUT = 2
-EXIT_RUN_FAILED = 3
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8765
 

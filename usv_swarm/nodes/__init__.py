@@ -18,9 +18,8 @@ import signal
 import sys
 import threading
 
-#: Exit codes (as `usv_swarm.cli`): bad input or set-up, and a run that failed or was cut short.
-EXIT_BAD_INPUT = 2
-EXIT_RUN_FAILED = 3
+from usv_swarm.exit_codes import EXIT_BAD_INPUT, EXIT_RUN_FAILED
+
 _PR_SET_PDEATHSIG = 1
 
 

@@ -26,7 +26,7 @@ import numpy as np
 import zenoh
 
 from controller import SigmaNormalisation, swarm_task_state, task_error, warm_up
-from usv_swarm.nodes import EXIT_RUN_FAILED
+from usv_swarm.exit_codes import EXIT_RUN_FAILED
 from usv_swarm.nodes.assembly import ReadySteps, StepAssembler
 from usv_swarm.nodes.checks import DATA_KINDS
 from usv_swarm.nodes.clocks import Clock, Stats
