@@ -3,7 +3,7 @@
     python bench/issue11_summary.py DEFAULT_STUDY [--safety-off STUDY] [--printed STUDY]
 
 DEFAULT_STUDY is the `--out` folder of `bench/studies/issue11_default.toml` (or a copy of
-`bench/studies/issue11_default_runs`); the others those of the two 40-seed samples. Each run's
+`bench/studies/issue11_default_runs`); the others those of the two 20-seed samples. Each run's
 metrics.json is read (docs/scenarios.md for the keys). Printed as Markdown for docs/study.md and
 docs/paper-reproduction.md:
 - over the default study: runs inside r_r and r_o, escapes flagged late, each run inside r_o
@@ -103,8 +103,8 @@ def side_by_side(laws: dict[str, tuple[Path, dict]]) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("default", type=Path, help="the default study's folder")
-    parser.add_argument("--safety-off", type=Path, help="the 40-seed sample with the safety layer off")
-    parser.add_argument("--printed", type=Path, help="the 40-seed sample under the paper-printed preset")
+    parser.add_argument("--safety-off", type=Path, help="the 20-seed sample with the safety layer off")
+    parser.add_argument("--printed", type=Path, help="the 20-seed sample under the paper-printed preset")
     args = parser.parse_args()
     runs = load_runs(args.default)
     print(default_summary(args.default, runs))
