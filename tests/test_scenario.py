@@ -46,6 +46,17 @@ def test_shipped_scenarios_load(path):
     assert len(s.usvs) >= 2 and s.run.n_steps > 0
 
 
+@pytest.mark.parametrize("table, bad_id", [("usv", -1), ("usv", 2**32), ("obstacle", -3), ("obstacle", 2**32)])
+def test_an_id_the_wire_cannot_carry_is_refused_naming_it(tmp_path, table, bad_id):
+    # Both ids travel as uint32 (docs/protocol.md): one out of range is refused before the run.
+    text = MINIMAL.replace(f"[[{table}]]\nid = 1", f"[[{table}]]\nid = {bad_id}")
+    assert str(bad_id) in text
+    with pytest.raises(ScenarioError) as err:
+        load_scenario(write(tmp_path, text))
+    message = str(err.value)
+    assert f"{table}[0].id" in message and str(bad_id) in message and "2^32-1" in message
+
+
 def test_minimal_scenario_defaults_and_track_interpolation(tmp_path):
     s = load_scenario(write(tmp_path, MINIMAL))
     assert s.run.n_steps == 200

@@ -168,6 +168,8 @@ def parse_scenario(raw: dict, source: str, base_dir: Path) -> Scenario:
         path = f"obstacle[{i}]"
         o_raw = rd.table(o_raw, path, _OBSTACLE_KEYS, required={"id"})
         oid = rd.integer(o_raw, "id", path)
+        if "id" in o_raw and not 0 <= oid < 2**32:
+            rd.problem(f"{path}.id", oid, "must be in 0 .. 2^32-1 (the OBSTACLES message's uint32)")
         if oid in seen_obstacles:
             rd.problem(f"{path}.id", oid, "duplicate obstacle id")
         seen_obstacles.add(oid)
