@@ -5,13 +5,14 @@ closes whatever the USV's thrust (docs/safety.md, assumption 4). Evasion is a ba
 manoeuvre with a switch-in test from the hull's reach. Each ship is predicted on a straight
 track at its current velocity. A USV in a ship's corridor ahead of it, whose time to run
 out sideways is not comfortably shorter than the ship's time to arrive, either escapes (runs
-out square to the track at the evasion speed, keeping pace with the ship while ahead of its
-centre), or, when its own course already clears the ship's bow, stands on (holds that course
-and speed). Either way its preliminary input (Eq. 24) is replaced by a force along that
-velocity and the angle of Eq. 25 by the bow's or (backing out) the stern's onto it (S16);
-the heading filter and yaw law (Eqs. 26-31) steer to it as to any other, and the braking
-barrier (S1-S8) still caps its surge against the other USVs and the static obstacles. The USVs in an escaping USV's lane run
-with it (S17): otherwise the barrier held it behind them. (Through the virtual velocity
+out square to the track at the evasion speed, keeping pace with the ship where running
+straight out would not clear its corridor), or, when its own course already clears the
+ship's bow, stands on (holds that course and speed). Either way its preliminary input (Eq.
+24) is replaced by a force along that velocity and the angle of Eq. 25 by the bow's or
+(backing out) the stern's onto it (S16); the heading filter and yaw law (Eqs. 26-31) steer
+to it as to any other, and the braking barrier (S1-S8) still caps its surge against the
+other USVs and the static obstacles. The USVs in an escaping USV's lane run with it (S17):
+otherwise the barrier held it behind them. (Through the virtual velocity
 instead, the sway terms of Eq. 24 swung the force angle of a hull under way by up to 3 rad,
 and it backed out of the corridor at 2 m/s.)
 
@@ -31,8 +32,8 @@ from .allocation import wrap_angle
 from .params import ControllerParams
 
 __all__ = ["Evasion", "corridor_offset", "cross_track_stop", "closest_approach", "escape_time",
-           "escape_input", "escape_lane_leader", "escape_velocity", "evasion_direction", "ship_arrival_time", "ship_evasion",
-           "ship_track_frame"]
+           "escape_input", "escape_lane_leader", "escape_velocity", "evasion_direction", "ship_arrival_time",
+           "ship_evasion", "ship_track_frame"]
 
 #: Below this speed an obstacle is static: the braking barrier alone keeps clear of it [m/s].
 MOVING_MPS = 0.1

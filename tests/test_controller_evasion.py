@@ -5,7 +5,8 @@ import pytest
 
 from controller import ControllerParams
 from controller.evasion import (ESCAPE_SETTLE_S, REACTION_S, closest_approach, corridor_offset, cross_track_stop,
-                                escape_input, escape_lane_leader, escape_time, escape_velocity, evasion_direction, ship_arrival_time, ship_evasion, ship_track_frame)
+                                escape_input, escape_lane_leader, escape_time, escape_velocity, evasion_direction,
+                                ship_arrival_time, ship_evasion, ship_track_frame)
 
 PARAMS = ControllerParams()
 # r_o = 25 m: rho = 25 + 0.5 (margin) + 5 (buffer).
