@@ -148,7 +148,9 @@ def test_ctrl_c_leaves_no_process_behind(tmp_path):
     # The recorder writes metrics.json when the run has started (after 'go').
     assert wait_for(lambda: (out / "metrics.json").is_file(), 60), "the run did not start"
     parent.send_signal(2)
-    parent.communicate(timeout=30)
+    # Generous: on a loaded machine (a clean clone's CI, 2026-12-23) the shutdown took over 30 s;
+    # what the test holds is that it ends and leaves nothing, not how fast.
+    parent.communicate(timeout=180)
     assert parent.returncode != 0
     # Every node's command line names the scenario file.
     leftovers = [p for p in Path("/proc").iterdir() if p.name.isdigit() and _cmdline_mentions(p, str(scenario_path))]
