@@ -15,22 +15,28 @@ docs/paper-reproduction.md:
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
+import sys
+import tomllib
 from pathlib import Path
 
-RMS_KEY = "tracking_error_rms_after_20s_m"
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from usv_swarm.study import RMS_KEY, finished_metrics  # noqa: E402
+
 RMS_LIMIT_M = 25.0
 OUT_OF_REACH = {"faster_target"}
 
 
 def load_runs(folder: Path) -> dict[tuple[str, int], dict]:
-    """(family, seed) -> metrics of every complete run under `folder`."""
+    """(family, seed) -> metrics of every finished run under `folder`, with its r_r as "usv_safe_radius_m"."""
     runs = {}
-    for path in sorted(folder.glob("*/seed*/metrics.json")):
-        doc = json.loads(path.read_text(encoding="utf-8"))
-        if doc.get("complete"):
-            runs[(path.parent.parent.name, int(path.parent.name.removeprefix("seed")))] = doc
+    for run in sorted(path.parent for path in folder.glob("*/seed*/metrics.json")):
+        metrics = finished_metrics(run)
+        if metrics is not None:
+            scenario = tomllib.loads((run / "scenario.toml").read_text(encoding="utf-8"))
+            metrics["usv_safe_radius_m"] = scenario["controller"]["usv_safe_radius_m"]
+            runs[(run.parent.name, int(run.name.removeprefix("seed")))] = metrics
     return runs
 
 
@@ -38,15 +44,7 @@ def _families(runs: dict) -> list[str]:
     return sorted({family for family, _ in runs})
 
 
-def _r_r(folder: Path, family: str, seed: int) -> float:
-    text = (folder / family / f"seed{seed}" / "scenario.toml").read_text(encoding="utf-8")
-    for line in text.splitlines():
-        if line.startswith("usv_safe_radius_m"):
-            return float(line.split("=")[1])
-    raise ValueError(f"{folder / family / f'seed{seed}' / 'scenario.toml'}: no usv_safe_radius_m")
-
-
-def default_summary(folder: Path, runs: dict) -> str:
+def default_summary(runs: dict) -> str:
     lines = []
     inside_r_r = [key for key, m in runs.items() if m["separation_violations"]]
     inside_r_o = [key for key, m in runs.items() if m["clearance_violations"]]
@@ -58,7 +56,7 @@ def default_summary(folder: Path, runs: dict) -> str:
         lines.append(f"- `{family}` seed {seed}: {m['min_obstacle_clearance_m']:.2f} m beyond r_o "
                      f"({m['clearance_violations']} USV-steps inside), late escape steps "
                      f"{m.get('safety_evasions_late', 0)}.")
-    worst_sep = min(m["min_separation_m"] / _r_r(folder, f, s) for (f, s), m in runs.items())
+    worst_sep = min(m["min_separation_m"] / m["usv_safe_radius_m"] for m in runs.values())
     clear = [m["min_obstacle_clearance_m"] for m in runs.values() if m["min_obstacle_clearance_m"] is not None]
     lines.append(f"Least separation over r_r {worst_sep:.3f}; least clearance beyond r_o {min(clear):.2f} m.")
     reach = [m[RMS_KEY] for (family, _), m in runs.items() if family not in OUT_OF_REACH]
@@ -74,25 +72,25 @@ def default_summary(folder: Path, runs: dict) -> str:
     return "\n".join(lines)
 
 
-def side_by_side(laws: dict[str, tuple[Path, dict]]) -> str:
+def side_by_side(laws: dict[str, dict]) -> str:
     """One row per family and law over the seeds every law has run."""
-    shared = set.intersection(*(set(runs) for _, runs in laws.values()))
+    shared = set.intersection(*(set(runs) for runs in laws.values()))
     lines = [f"Seeds run under every law: {len(shared)}.", "",
              "| family | law | runs | runs below r_r | runs inside r_o | worst separation / r_r "
              "| worst clearance beyond r_o [m] | centre RMS after 20 s [m]: median |",
              "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for family in sorted({f for f, _ in shared}):
-        for law, (folder, runs) in laws.items():
+        for law, runs in laws.items():
             keys = sorted(k for k in shared if k[0] == family)
             ms = [runs[k] for k in keys]
-            sep = min(m["min_separation_m"] / _r_r(folder, *k) for k, m in zip(keys, ms))
+            sep = min(m["min_separation_m"] / m["usv_safe_radius_m"] for m in ms)
             clear = [m["min_obstacle_clearance_m"] for m in ms if m["min_obstacle_clearance_m"] is not None]
             lines.append(
                 f"| {family} | {law} | {len(ms)} | {sum(bool(m['separation_violations']) for m in ms)} "
                 f"| {sum(bool(m['clearance_violations']) for m in ms)} | {sep:.2f} "
                 f"| {min(clear):.2f} | {statistics.median(m[RMS_KEY] for m in ms):.1f} |")
     pooled = []
-    for law, (_, runs) in laws.items():
+    for law, runs in laws.items():
         reach = [runs[k][RMS_KEY] for k in shared if k[0] not in OUT_OF_REACH]
         pooled.append(f"{law} {statistics.median(reach):.1f} m")
     lines += ["", "Median centre RMS after 20 s over these seeds of the families within reach: "
@@ -107,11 +105,11 @@ def main() -> None:
     parser.add_argument("--printed", type=Path, help="the 20-seed sample under the paper-printed preset")
     args = parser.parse_args()
     runs = load_runs(args.default)
-    print(default_summary(args.default, runs))
-    laws = {"default": (args.default, runs)}
+    print(default_summary(runs))
+    laws = {"default": runs}
     for law, folder in (("safety layer off", args.safety_off), ("printed", args.printed)):
         if folder is not None:
-            laws[law] = (folder, load_runs(folder))
+            laws[law] = load_runs(folder)
     if len(laws) > 1:
         print()
         print(side_by_side(laws))

@@ -55,7 +55,7 @@ def ship_track_frame(p: np.ndarray, ships: np.ndarray, ship_velocities: np.ndarr
 
 
 def ship_arrival_time(s: np.ndarray, closing_mps: np.ndarray, rho: np.ndarray) -> np.ndarray:
-    """(S10) t_arr = max(0, s - rho) / closing speed: when the ship's corridor front reaches the USV [s].
+    """(S10) t_arr = (s - rho) / closing speed ahead of the ship: when its corridor front reaches the USV [s].
 
     0 for a USV abeam of the ship (-rho < s <= rho), whatever the speeds: the front is there, and
     a USV keeping pace alongside a ship while it drifts into its side is in its way (ship-crossing
