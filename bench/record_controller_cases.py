@@ -68,8 +68,9 @@ def params_json(params: ControllerParams) -> str:
 
 
 #: Fields added to ControllerParams after a group was recorded, at the value of the law it was
-#: recorded under (the circulation C1 came after the static group).
-RECORDED_BEFORE = {"obstacle_circulation": 0.0}
+#: recorded under (the circulation C1 came after the static group, the centre rows of J_s^+
+#: after every group).
+RECORDED_BEFORE = {"obstacle_circulation": 0.0, "centre_feedback": "transpose"}
 
 
 def params_from_json(text: str) -> ControllerParams:

@@ -41,6 +41,7 @@ from .allocation import (
 )
 from .gains import YawGains, hull_time_ratios, yaw_gains
 from .params import (
+    CentreFeedback,
     ControllerParams,
     ControllerParamsError,
     GainRule,
@@ -100,6 +101,7 @@ from .teleop import (
 
 __all__ = [
     "AuxiliaryField",
+    "CentreFeedback",
     "ControlOutput",
     "ControllerParams",
     "ControllerParamsError",

@@ -30,7 +30,7 @@ import scipy.linalg
 
 from ._jit import jit, numpy_arctan2
 from .params import SigmaNormalisation
-from .teleop import apply_task_jacobian_transpose
+from .teleop import apply_task_jacobian_transpose, task_pull
 
 __all__ = [
     "allocated_body_force",
@@ -74,31 +74,49 @@ def earth_velocity(psi: np.ndarray, nu: np.ndarray) -> np.ndarray:
 
 
 @jit
-def virtual_control(p, e_h, phi, k4, normalisation=SigmaNormalisation.PRINTED):
+def virtual_control(p, e_h, phi, k4, normalisation=SigmaNormalisation.PRINTED, centre_pinv=False):
     """Virtual velocity eta_dot^a = -k4 (J_s^T e_h - phi), shape (n, 3) (Eq. 19).
 
     The feed-forward variant adds ``apply_task_jacobian_pinv(p, X_h_dot)``; the psi
     column is zero because neither J_s nor phi depends on headings. ``normalisation`` is
-    that of sigma in e_h (see :func:`controller.teleop.sigma_divisor`).
+    that of sigma in e_h (see :func:`controller.teleop.sigma_divisor`); with ``centre_pinv``
+    the centre rows of J_s^T are those of J_s^+ (:func:`controller.teleop.task_pull`).
     """
-    out = apply_task_jacobian_transpose(p, e_h, normalisation)
+    out = task_pull(p, e_h, centre_pinv, normalisation)
     out[:, :2] -= phi
     out *= -k4
     return out
 
 
 @jit
-def task_speed_limit_correction(p, e_h, phi_dispersion, k4, limit_mps, normalisation=SigmaNormalisation.PRINTED):
+def _capped_change(task, limit_mps):
+    """What scaling each row of `task` down to norm limit_mps adds to it."""
+    speed = np.hypot(task[:, 0], task[:, 1])
+    scale = np.minimum(1.0, limit_mps / np.maximum(speed, _TINY))
+    return task * (scale - 1.0)[:, None]
+
+
+@jit
+def task_speed_limit_correction(p, e_h, phi_dispersion, k4, limit_mps, normalisation=SigmaNormalisation.PRINTED,
+                                centre_pinv=False):
     """Change to eta_dot^a, shape (n, 2), capping each task velocity at limit_mps (Eq. 19 addition).
 
     The task velocity of USV i is -k4 (J_s^T e_h - k3 phi_d)_i; where its norm exceeds the
     limit it is scaled down to it, keeping its direction. Each USV's pull is scaled by a
-    factor in (0, 1], so the obstacle and inner-USV barriers keep their full strength.
+    factor in (0, 1], so the obstacle and inner-USV barriers keep their full strength. With
+    ``centre_pinv`` the centre pull -k4 e_c and the spread pull (the rest) are capped each on
+    its own: the spread row is in m^2, and a 1 % error in R^2 of a 45 m swarm asks tens of m/s.
     """
-    task = -k4 * (apply_task_jacobian_transpose(p, e_h, normalisation)[:, :2] - phi_dispersion)
-    speed = np.hypot(task[:, 0], task[:, 1])
-    scale = np.minimum(1.0, limit_mps / np.maximum(speed, _TINY))
-    return task * (scale - 1.0)[:, None]
+    if not centre_pinv:
+        return _capped_change(-k4 * (apply_task_jacobian_transpose(p, e_h, normalisation)[:, :2] - phi_dispersion),
+                              limit_mps)
+    centre = np.empty((p.shape[0], 2))
+    centre[:, 0] = -k4 * e_h[0]
+    centre[:, 1] = -k4 * e_h[1]
+    spread_error = e_h.copy()
+    spread_error[0], spread_error[1] = 0.0, 0.0
+    spread = -k4 * (apply_task_jacobian_transpose(p, spread_error, normalisation)[:, :2] - phi_dispersion)
+    return _capped_change(centre, limit_mps) + _capped_change(spread, limit_mps)
 
 
 @jit

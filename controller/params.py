@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 __all__ = [
+    "CentreFeedback",
     "ControllerParams",
     "ControllerParamsError",
     "HullModel",
@@ -48,6 +49,18 @@ class VirtualControl(enum.StrEnum):
     """Eq. 19 as printed: -k4 (J_s^T e_h - phi); trails a moving target by about n v / k4."""
     FEEDFORWARD = "feedforward"
     """Eq. 19 plus J_s^+ dX_h/dt, which cancels the -e_h^T dX_h/dt term of Eq. 18."""
+
+
+class CentreFeedback(enum.StrEnum):
+    """Which rows of Eq. 19 pull the swarm's centre towards the operator's (the spread row is J_s^T's in both)."""
+
+    TRANSPOSE = "transpose"
+    """-k4 J_s^T e_h as printed: each USV is pulled by e_c / n, so the centre error decays at
+    k4 / n and a swarm of n trails a moving target by about n v / k4 (12 s of lag at n = 6)."""
+    PSEUDO_INVERSE = "pseudo_inverse"
+    """The centre rows of J_s^+ (as the feed-forward's): each USV is pulled by the whole e_c, so
+    it decays at k4 whatever n; under a task speed limit the centre pull and the spread pull
+    are capped each on its own (the stiff spread row would otherwise take the whole cap)."""
 
 
 class YawSwitching(enum.StrEnum):
@@ -113,6 +126,7 @@ PRESETS: Mapping[str, Mapping[str, Any]] = MappingProxyType({
         "task_speed_limit_mps": None,
         "safety_filter": SafetyFilter.OFF,
         "obstacle_circulation": 0.0,
+        "centre_feedback": CentreFeedback.TRANSPOSE,
     }),
 })
 
@@ -206,6 +220,7 @@ _OPTION_FIELDS = {
     "yaw_switching": YawSwitching,
     "inside_safe_radius": InsideSafeRadius,
     "sigma_normalisation": SigmaNormalisation,
+    "centre_feedback": CentreFeedback,
     "safety_filter": SafetyFilter,
     "gains": GainRule,
 }
@@ -260,6 +275,9 @@ class ControllerParams:
         drives USVs into each other faster than the barriers can stop them.
     sigma_normalisation : SigmaNormalisation or its string value
         1/n^2 (the print) or 1/n in the spread task variable sigma and its row of J_s.
+    centre_feedback : CentreFeedback or its string value
+        The centre rows of Eq. 19's task pull: J_s^T's (the print, decaying at k4 / n) or
+        J_s^+'s (decaying at k4 for any n), a project addition (docs/paper-reproduction.md).
     safety_filter : SafetyFilter or its string value
         The safety layer (docs/safety.md); "off" gives the controller without it, exactly.
     safety_alpha : float
@@ -309,6 +327,7 @@ class ControllerParams:
     clamp_margin_m: float = 0.5
     task_speed_limit_mps: float | None = 5.0
     sigma_normalisation: SigmaNormalisation = SigmaNormalisation.PRINTED
+    centre_feedback: CentreFeedback = CentreFeedback.PSEUDO_INVERSE
     safety_filter: SafetyFilter = SafetyFilter.BRAKING_BARRIER
     safety_alpha: float = 1.0
     safety_margin_m: float = 0.5

@@ -43,8 +43,8 @@ from .allocation import (
 )
 from .evasion import MOVING_MPS, escape_input, ship_evasion
 from .gains import yaw_gains
-from .params import (ControllerParams, GainRule, HullModel, SafetyFilter, SigmaNormalisation, VirtualControl,
-                     YawSwitching)
+from .params import (CentreFeedback, ControllerParams, GainRule, HullModel, SafetyFilter, SigmaNormalisation,
+                     VirtualControl, YawSwitching)
 from .potentials import auxiliary_field, obstacle_circulation_field
 from .safety import safety_layer
 from .teleop import (_MEAN_SQUARE_VALUE, _PRINTED_VALUE, apply_task_jacobian_pinv, sigma_divisor, swarm_task_state,
@@ -224,7 +224,8 @@ def control_law(eta, nu, X_h, X_h_dot, obstacles, obstacle_velocities, r_o, R_o,
                 evaded, psi_a, psi_a_dot,
                 m11, m22, m33, du, dv, dr, tau_u_max, tau_r_max, lam, k6, layer_width, zeta, omega, transition,
                 k1, k2, k3, k4, k5, usv_safe_m, usv_avoid_m, clamp_margin_m, mean_square, speed_limit,
-                speed_limit_mps, feedforward, boundary_layer, safety, safety_alpha, safety_margin_m, circulation):
+                speed_limit_mps, feedforward, boundary_layer, safety, safety_alpha, safety_margin_m, circulation,
+                centre_pinv):
     """Eqs. 3-31 and the safety layer for one step, from control_step's arguments, the hull's arrays, the
     yaw gains (arrays of shape (n,) or (1,)), the filter's `filter_transition`, and ControllerParams' values
     with its options as flags. Rows where `escaping` take `escape_tau` and `escape_theta` for tau' and
@@ -243,12 +244,13 @@ def control_law(eta, nu, X_h, X_h_dot, obstacles, obstacle_velocities, r_o, R_o,
     phi, phi_dispersion, min_usv, min_obstacle, inside_usv, inside_obstacle = auxiliary_field(
         p, obstacles, r_o, R_o, k1, k2, k3, usv_safe_m, usv_avoid_m, clamp_margin_m)
 
-    eta_dot_a = virtual_control(p, e_h, phi, k4, normalisation)
+    eta_dot_a = virtual_control(p, e_h, phi, k4, normalisation, centre_pinv)
     if circulation > 0.0 and obstacles.shape[0]:
         _add_circulation(eta_dot_a, p, obstacles, obstacle_velocities, r_o, R_o, clamp_margin_m, X_h, k1 * k4,
                          circulation)
     if speed_limit:
-        eta_dot_a[:, :2] += task_speed_limit_correction(p, e_h, phi_dispersion, k4, speed_limit_mps, normalisation)
+        eta_dot_a[:, :2] += task_speed_limit_correction(p, e_h, phi_dispersion, k4, speed_limit_mps, normalisation,
+                                                             centre_pinv)
     if feedforward:
         eta_dot_a += apply_task_jacobian_pinv(p, X_h_dot, normalisation)
     xi = velocity_error(psi, nu, eta_dot_a)
@@ -296,7 +298,8 @@ def _law_parameters(params: ControllerParams) -> tuple:
             params.sigma_normalisation is SigmaNormalisation.MEAN_SQUARE,
             limit is not None, 0.0 if limit is None else limit, params.virtual_control is VirtualControl.FEEDFORWARD,
             params.yaw_switching is YawSwitching.BOUNDARY_LAYER, params.safety_filter is SafetyFilter.BRAKING_BARRIER,
-            params.safety_alpha, params.safety_margin_m, params.obstacle_circulation)
+            params.safety_alpha, params.safety_margin_m, params.obstacle_circulation,
+            params.centre_feedback is CentreFeedback.PSEUDO_INVERSE)
 
 
 def _hull_arguments(hull: HullModel, params: ControllerParams, dt: float) -> tuple:

@@ -33,6 +33,7 @@ __all__ = [
     "task_error",
     "task_jacobian",
     "task_jacobian_pinv",
+    "task_pull",
 ]
 
 
@@ -152,6 +153,24 @@ def apply_task_jacobian_transpose(p: np.ndarray, w: np.ndarray,
     out = np.zeros((n, 3))
     out[:, 0] = w[0] / n + scale * dev[:, 0]
     out[:, 1] = w[1] / n + scale * dev[:, 1]
+    return out
+
+
+@jit
+def task_pull(p: np.ndarray, e_h: np.ndarray, centre_pinv: bool = False,
+              normalisation: SigmaNormalisation = _PRINTED) -> np.ndarray:
+    """Task pull of Eq. 19, J_s^T e_h, or with `centre_pinv` its centre rows J_s^+'s (e_c for each USV), shape (n, 3).
+
+    The print's centre rows pull each USV by e_c / n, so that the centre error decays at k4 / n;
+    those of J_s^+ = J_s^T diag(n, n, .) pull each by e_c, so that it decays at k4 for any n.
+    The spread row is J_s^T's either way (ControllerParams.centre_feedback).
+    """
+    out = apply_task_jacobian_transpose(p, e_h, normalisation)
+    if centre_pinv:
+        dev = _deviations(p)
+        scale = 2.0 * e_h[2] / sigma_divisor(p.shape[0], normalisation)
+        out[:, 0] = e_h[0] + scale * dev[:, 0]
+        out[:, 1] = e_h[1] + scale * dev[:, 1]
     return out
 
 

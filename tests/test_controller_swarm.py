@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from controller import (
+    CentreFeedback,
     ControllerParams,
     FilterState,
     HullModel,
@@ -48,20 +49,23 @@ def make_case(n=7, m=2, seed=0):
     return eta, nu, command, obstacles, r_o, R_o, hull, state
 
 
+@pytest.mark.parametrize("centre", list(CentreFeedback))
 @pytest.mark.parametrize("limit", [None, 5.0])
 @pytest.mark.parametrize("virtual", list(VirtualControl))
-def test_control_step_composes_the_layer_functions(virtual, limit):
+def test_control_step_composes_the_layer_functions(virtual, limit, centre):
     eta, nu, command, obstacles, r_o, R_o, hull, state = make_case()
-    params = ControllerParams(virtual_control=virtual, task_speed_limit_mps=limit, obstacle_circulation=1.0)
+    params = ControllerParams(virtual_control=virtual, task_speed_limit_mps=limit, obstacle_circulation=1.0,
+                              centre_feedback=centre)
+    pinv = centre is CentreFeedback.PSEUDO_INVERSE
     out, nxt = control_step(eta, nu, command, obstacles, r_o, R_o, hull, params, state, DT)
 
     p, psi = eta[:, :2], eta[:, 2]
     X_s = swarm_task_state(p)
     e_h = X_s - command.X_h
     aux = combined_auxiliary_field(p, obstacles, r_o, R_o, params)
-    eta_dot_a = virtual_control(p, e_h, aux.phi, params.k4)
+    eta_dot_a = virtual_control(p, e_h, aux.phi, params.k4, centre_pinv=pinv)
     if limit is not None:
-        eta_dot_a[:, :2] += task_speed_limit_correction(p, e_h, aux.phi_dispersion, params.k4, limit)
+        eta_dot_a[:, :2] += task_speed_limit_correction(p, e_h, aux.phi_dispersion, params.k4, limit, centre_pinv=pinv)
     # The circulation round the (static) obstacles, C1, joins phi.
     eta_dot_a[:, :2] += params.k4 * params.k1 * obstacle_circulation_field(
         p, obstacles, r_o, R_o, params.barrier_clamp_margin_m, command.X_h[:2], np.ones(len(obstacles), dtype=bool),

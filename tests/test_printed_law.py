@@ -51,10 +51,11 @@ def test_preset_selects_every_part_of_the_printed_law(tmp_path):
     assert c.task_speed_limit_mps is None
     assert c.safety_filter == "off"
     assert c.obstacle_circulation == 0.0
+    assert c.centre_feedback == "transpose"
     # Only the law changes: the gains and distances stay the paper's.
     assert dataclasses.replace(c, virtual_control="feedforward", yaw_switching="boundary_layer",
                                inside_safe_radius="clamp", task_speed_limit_mps=5.0,
-                               safety_filter="braking_barrier") == ControllerParams()
+                               safety_filter="braking_barrier", centre_feedback="pseudo_inverse") == ControllerParams()
 
 
 def test_keys_beside_the_preset_override_it(tmp_path):
