@@ -211,6 +211,29 @@ def test_task_speed_limit_caps_the_task_pull_and_keeps_the_barriers():
     np.testing.assert_allclose(full + (limited - task) - limited, barrier, atol=1e-9)
 
 
+def test_task_speed_limit_caps_the_pinv_centre_pull_and_the_spread_pull_each_on_its_own():
+    """With the centre rows of J_s^+ the centre pull -k4 e_c and the spread pull are scaled to
+    the limit apart (same directions); the barrier part of eta_dot^a is untouched."""
+    eta, nu, command, obstacles, r_o, R_o, hull, state = make_case(n=9, seed=4)
+    p = eta[:, :2] * 3.0
+    params = ControllerParams()
+    aux = combined_auxiliary_field(p, obstacles, r_o, R_o, params)
+    e_h = swarm_task_state(p) - command.X_h
+    centre = np.tile(-params.k4 * e_h[:2], (len(p), 1))
+    spread = -params.k4 * (apply_task_jacobian_transpose(p, np.array([0.0, 0.0, e_h[2]]))[:, :2] - aux.phi_dispersion)
+    assert np.linalg.norm(centre[0]) > 5.0 and np.linalg.norm(spread, axis=1).max() > 5.0
+
+    def capped(v):
+        speed = np.linalg.norm(v, axis=1)
+        return v * np.minimum(1.0, 5.0 / speed)[:, None]
+
+    correction = task_speed_limit_correction(p, e_h, aux.phi_dispersion, params.k4, 5.0, centre_pinv=True)
+    np.testing.assert_allclose(centre + spread + correction, capped(centre) + capped(spread), rtol=1e-12, atol=1e-12)
+    full = virtual_control(p, e_h, aux.phi, params.k4, centre_pinv=True)[:, :2]
+    np.testing.assert_allclose(full - (centre + spread), params.k4 * (aux.phi - aux.phi_dispersion), rtol=1e-12,
+                               atol=1e-9)
+
+
 def test_task_speed_limit_leaves_slow_pulls_alone():
     eta, nu, command, obstacles, r_o, R_o, hull, state = make_case(seed=5)
     p = eta[:, :2]

@@ -12,6 +12,7 @@ from controller import (
     task_jacobian,
     task_jacobian_pinv,
 )
+from controller.teleop import task_pull
 
 
 @pytest.fixture(params=[2, 6, 17])
@@ -88,3 +89,26 @@ def test_collapsed_swarm_has_no_pinv():
         task_jacobian_pinv(p)
     with pytest.raises(SwarmCollapsedError, match="sigma = 0"):
         apply_task_jacobian_pinv(p, np.array([1.0, 0.0, 0.0]))
+
+
+@pytest.mark.parametrize("normalisation", ["printed", "mean_square"])
+def test_task_pull_takes_the_centre_rows_of_the_pinv_and_the_spread_row_of_the_transpose(positions, normalisation):
+    e_h = np.array([12.0, -7.0, 35.0])
+    J = task_jacobian(positions, normalisation=normalisation)
+    J_pinv = task_jacobian_pinv(positions, normalisation=normalisation)
+    expected = J_pinv[:, :2] @ e_h[:2] + J.T[:, 2] * e_h[2]
+    np.testing.assert_allclose(task_pull(positions, e_h, True, normalisation).ravel(), expected, rtol=1e-12,
+                               atol=1e-12)
+    np.testing.assert_array_equal(task_pull(positions, e_h, False, normalisation),
+                                  apply_task_jacobian_transpose(positions, e_h, normalisation=normalisation))
+
+
+def test_pinv_centre_pull_moves_the_centre_at_k4_whatever_n(positions):
+    # Tracked exactly, eta_dot = -k4 pull gives the centre rate J_s eta_dot: -k4 e_c with the
+    # centre rows of J_s^+, -k4 e_c / n with those of J_s^T (the spread row adds nothing to it).
+    k4, n, e_h = 0.5, positions.shape[0], np.array([12.0, -7.0, 35.0])
+    centre_rows = task_jacobian(positions)[:2]
+    np.testing.assert_allclose(centre_rows @ (-k4 * task_pull(positions, e_h, True)).ravel(), -k4 * e_h[:2],
+                               rtol=1e-12)
+    np.testing.assert_allclose(centre_rows @ (-k4 * task_pull(positions, e_h, False)).ravel(), -k4 * e_h[:2] / n,
+                               rtol=1e-12)
