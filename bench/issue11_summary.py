@@ -60,9 +60,11 @@ def default_summary(runs: dict) -> str:
     clear = [m["min_obstacle_clearance_m"] for m in runs.values() if m["min_obstacle_clearance_m"] is not None]
     lines.append(f"Least separation over r_r {worst_sep:.3f}; least clearance beyond r_o {min(clear):.2f} m.")
     reach = [m[RMS_KEY] for (family, _), m in runs.items() if family not in OUT_OF_REACH]
+    every = [m[RMS_KEY] for m in runs.values()]
     lines.append(f"Median centre RMS after 20 s over the {len(reach)} runs of the families within reach: "
                  f"{statistics.median(reach):.1f} m (at most {RMS_LIMIT_M:g} m asked); runs at or below "
-                 f"{RMS_LIMIT_M:g} m: {sum(r <= RMS_LIMIT_M for r in reach) / len(reach):.0%}.")
+                 f"{RMS_LIMIT_M:g} m: {sum(r <= RMS_LIMIT_M for r in reach) / len(reach):.0%}. Over all "
+                 f"{len(every)} runs, `faster_target` too: {statistics.median(every):.1f} m.")
     cells = []
     for family in _families(runs):
         rms = [m[RMS_KEY] for (f, _), m in runs.items() if f == family]

@@ -29,8 +29,10 @@ PRINTED = PRESETS["paper-printed"]
 #: The default's additions, each by the one key that turns it off.
 ADDITIONS = {"feed-forward": "virtual_control", "boundary layer": "yaw_switching",
              "clamped barrier": "inside_safe_radius", "task speed limit": "task_speed_limit_mps",
-             "safety layer": "safety_filter"}
-assert set(ADDITIONS.values()) == set(PRINTED), "every key of the printed-law preset is one addition"
+             "safety layer": "safety_filter", "centre rows of J_s^+": "centre_feedback"}
+#: In the preset but not an addition: the circulation C1 is off in the default too.
+NOT_ADDED = {"obstacle_circulation"}
+assert set(ADDITIONS.values()) == set(PRINTED) - NOT_ADDED, "every other key of the printed-law preset is one addition"
 VARIANTS = {"printed law": dict(PRINTED), "default": {},
             **{f"default without {name}": {key: PRINTED[key]} for name, key in ADDITIONS.items()}}
 
