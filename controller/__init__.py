@@ -9,7 +9,9 @@ Layers and modules:
   filter, sliding-mode yaw moment and saturation (Eqs. 17-31);
 - :mod:`controller.safety`: the safety layer, a braking-distance barrier on the surge
   force between the task layer and the allocation (S1-S8, docs/safety.md);
+- :mod:`controller.law`: the compiled law, every layer in one call, and its arguments;
 - :mod:`controller.swarm`: the controller's state and :func:`control_step`;
+- :mod:`controller.evasion`: ship evasion, the safety layer's steering (S9-S16);
 - :mod:`controller.gains`: the yaw-law gains of a hull other than the paper's (G1-G4);
 - :mod:`controller.params`: hull model and validated parameters with the defaults;
 - :mod:`controller.neighbours`: the pair searches (every pair for a small swarm, a grid beyond).
@@ -87,7 +89,8 @@ from .safety import (
     safety_layer,
     surge_correction,
 )
-from .swarm import ControlOutput, FilterState, TaskCommand, control_law, control_step, initial_filter_state, warm_up
+from .law import control_law
+from .swarm import ControlOutput, FilterState, TaskCommand, control_step, initial_filter_state, warm_up
 from .teleop import (
     SwarmCollapsedError,
     apply_task_jacobian_pinv,
@@ -97,6 +100,7 @@ from .teleop import (
     task_error,
     task_jacobian,
     task_jacobian_pinv,
+    task_pull,
 )
 
 __all__ = [
@@ -167,6 +171,7 @@ __all__ = [
     "task_error",
     "task_jacobian",
     "task_jacobian_pinv",
+    "task_pull",
     "usv_field",
     "usv_pairs_within",
     "usv_potential",

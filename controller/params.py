@@ -118,7 +118,7 @@ class GainRule(enum.StrEnum):
 #: selects one with ``[controller] preset = NAME``. Fields not named keep their defaults.
 PRESETS: Mapping[str, Mapping[str, Any]] = MappingProxyType({
     # The law exactly as printed (with the Eq. 30 derivation fix, which any working
-    # implementation needs): none of the project's five additions.
+    # implementation needs): none of the project's six additions.
     "paper-printed": MappingProxyType({
         "virtual_control": VirtualControl.PRINTED,
         "yaw_switching": YawSwitching.SIGN,
@@ -269,7 +269,8 @@ class ControllerParams:
         below R - r of both barriers.
     task_speed_limit_mps : float or None
         Cap on each USV's task velocity -k4 (J_s^T e_h - k3 phi_d), the part of Eq. 19
-        that pulls towards the operator's task [m/s]; the barrier terms are never capped,
+        that pulls towards the operator's task [m/s] (under CentreFeedback.PSEUDO_INVERSE on its
+        centre pull and on its spread pull, each on its own); the barrier terms are never capped,
         so avoidance keeps its priority. None is the printed law (no cap). A project
         addition: far from the task the printed pull grows with the cube of the spread and
         drives USVs into each other faster than the barriers can stop them.

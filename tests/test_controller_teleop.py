@@ -11,8 +11,8 @@ from controller import (
     task_error,
     task_jacobian,
     task_jacobian_pinv,
+    task_pull,
 )
-from controller.teleop import task_pull
 
 
 @pytest.fixture(params=[2, 6, 17])
