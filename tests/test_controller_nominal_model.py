@@ -112,9 +112,13 @@ def test_sliding_variable_decays_at_the_switching_rate(mode, width):
 
 
 def lyapunov_v1(p, X_h, obstacles, params):
-    """V1 = |e_h|^2 / 2 + Phi (Eq. 17), with the Phi whose gradient is the printed field."""
+    """V1 = |e_h|^2 / 2 + Phi (Eq. 17), with the Phi whose gradient is the printed field.
+
+    With the centre rows of J_s^+ (CentreFeedback.PSEUDO_INVERSE) the pull is the gradient of
+    (n |e_c|^2 + e_sigma^2) / 2 + Phi instead: the centre term weighs n times as much."""
     e_h = swarm_task_state(p) - X_h
-    return 0.5 * e_h @ e_h + combined_potential(p, *obstacles, params)
+    centre_weight = len(p) if params.centre_feedback == "pseudo_inverse" else 1.0
+    return 0.5 * (centre_weight * e_h[:2] @ e_h[:2] + e_h[2] ** 2) + combined_potential(p, *obstacles, params)
 
 
 def kinematic_rhs(X_h, obstacles, params, n):
@@ -226,8 +230,9 @@ def pentagon_and_centre(radius, seed, jitter):
     return p + np.random.default_rng(seed).normal(0, jitter, (6, 2))
 
 
+@pytest.mark.parametrize("centre", ["transpose", "pseudo_inverse"])
 @pytest.mark.parametrize("switching", list(YawSwitching))
-def test_full_loop_settles_with_the_dispersion_offset(switching):
+def test_full_loop_settles_with_the_dispersion_offset(switching, centre):
     """Full loop on the nominal hull, fixed target, no obstacles, 6 USVs from rest.
 
     V1 is the Lyapunov function of the kinematic loop only: with the hulls it obeys
@@ -237,17 +242,27 @@ def test_full_loop_settles_with_the_dispersion_offset(switching):
     over, and to have dropped overall; e_h must settle at (0, 0, k3 n^3/2), which holds
     when no pair rests within R_r.
     """
-    params = ControllerParams(yaw_switching=switching)
+    params = ControllerParams(yaw_switching=switching, centre_feedback=centre)
     rng = np.random.default_rng(4)
     eta0 = np.column_stack((pentagon_and_centre(32.0, 4, 2.0), rng.uniform(-np.pi, np.pi, 6)))
     X_h = np.array([5.0, -4.0, 80.0])
     V, e_h, min_sep, x = run_nominal_loop(eta0, X_h, 80.0, params)
 
-    assert np.diff(V[3000:]).max() <= 1e-9 * np.abs(V).max()
+    if centre == "transpose":
+        assert np.diff(V[3000:]).max() <= 1e-9 * np.abs(V).max()
+    else:
+        # J_s^+'s centre loop (rate k4 = 0.5/s) is faster than the hulls' surge (du/m11 = 0.18/s):
+        # it overshoots (1.1 m after 5.9 m at 10 s) and V1 rises a little while the hulls lag, so
+        # the check is that the swing dies out.
+        swing = np.hypot(*e_h[:, :2].T)
+        assert swing[4000:].max() < 0.05 * swing[500:2000].max()
     assert V[-1] < V[0] - 1000.0
     assert min_sep.min() > params.usv_safe_radius_m
     assert min_sep[-1] == np.inf, "no pair within R_r at rest, so the closed-form offset applies"
-    # The kinematic centre decays with time constant n/k4 = 12 s from 7.6 m: 10 mm at 80 s.
+    # The kinematic centre decays with time constant n/k4 = 12 s from 7.6 m (J_s^T's rows; 2 s with
+    # J_s^+'s): 10 mm at 80 s.
     np.testing.assert_allclose(e_h[-1, :2], 0.0, rtol=0, atol=0.02)
     np.testing.assert_allclose(e_h[-1, 2], params.k3 * 6**3 / 2, rtol=0, atol=1e-3)
-    np.testing.assert_allclose(x[:, 3:], 0.0, atol=0.05)
+    # At rest: u and v. With J_s^+'s rows the hulls spin in place (|r| up to 2.1 rad/s), the near-rest
+    # spin of docs/paper-reproduction.md's known limits (tau' tiny, theta set by the damping terms).
+    np.testing.assert_allclose(x[:, 3:] if centre == "transpose" else x[:, 3:5], 0.0, atol=0.05)

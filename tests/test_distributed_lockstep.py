@@ -138,7 +138,11 @@ def test_run_that_cannot_start_raises_with_the_reason(tmp_path, monkeypatch):
 def test_ctrl_c_leaves_no_process_behind(tmp_path):
     scenario_path = write_scenario(tmp_path, 30.0)
     out = tmp_path / "out"
-    code = ("import argparse, sys\n"
+    # A shell without job control starts background commands (CI's, nohup's) with SIGINT ignored,
+    # and Python keeps an ignored SIGINT ignored: the run then went on to its end and exited 0, 30 s
+    # later, which is what two CI runs saw. A terminal's Ctrl-C finds the default handler.
+    code = ("import argparse, signal, sys\n"
+            "signal.signal(signal.SIGINT, signal.default_int_handler)\n"
             "from usv_swarm.scenario import load_scenario\n"
             "from usv_swarm.distributed import run_distributed\n"
             f"run_distributed(load_scenario({str(scenario_path)!r}), {str(out)!r}, 'realtime', "
@@ -148,9 +152,7 @@ def test_ctrl_c_leaves_no_process_behind(tmp_path):
     # The recorder writes metrics.json when the run has started (after 'go').
     assert wait_for(lambda: (out / "metrics.json").is_file(), 60), "the run did not start"
     parent.send_signal(2)
-    # Generous: on a loaded machine (a clean clone's CI, 2026-12-23) the shutdown took over 30 s;
-    # what the test holds is that it ends and leaves nothing, not how fast.
-    parent.communicate(timeout=180)
+    parent.communicate(timeout=60)
     assert parent.returncode != 0
     # Every node's command line names the scenario file.
     leftovers = [p for p in Path("/proc").iterdir() if p.name.isdigit() and _cmdline_mentions(p, str(scenario_path))]

@@ -1,7 +1,8 @@
 """The safety layer in closed loop on the hull FMU: the stress cases of issue 11 (scenarios/stress_*.toml).
 
 With the layer on (the default) no run may go below r_r between USVs or inside r_o of an
-obstacle; with it off (and no circulation, C1) the controller is the one before the layer.
+obstacle; with it off, no circulation (C1) and the centre rows of J_s^T the controller is the one
+before the layer, as issue 11 found it.
 """
 
 import dataclasses
@@ -16,10 +17,12 @@ from usv_swarm.scenario import load_scenario
 JITTER = ["stress_sim1_jitter_seed1", "stress_sim1_jitter_seed2", "stress_sim1_jitter_seed3"]
 
 
-def with_safety(scenario, mode, duration_s=None, **controller):
+def as_found(scenario, duration_s=None):
+    """The controller as issue 11 found it: the layer off, no circulation, the centre rows of J_s^T."""
     run = scenario.run if duration_s is None else dataclasses.replace(scenario.run, duration_s=duration_s)
-    return dataclasses.replace(scenario, run=run,
-                               controller=dataclasses.replace(scenario.controller, safety_filter=mode, **controller))
+    controller = dataclasses.replace(scenario.controller, safety_filter="off", obstacle_circulation=0.0,
+                                     centre_feedback="transpose")
+    return dataclasses.replace(scenario, run=run, controller=controller)
 
 
 def assert_safe(scenario, m):
@@ -39,7 +42,7 @@ def test_jittered_starts_keep_r_r_and_r_o_with_the_layer_on(name, usv3dof_fmu):
 def test_faster_target_in_sim2_no_longer_collides(usv3dof_fmu):
     """Issue 11 measured 1.69 m (273 steps below r_r) and 19.2 m from a ship's centre with the layer off."""
     scenario = load_scenario(SCENARIOS / "stress_sim2_fast_target.toml")
-    off = run_inprocess(with_safety(scenario, "off"), None, progress=False)
+    off = run_inprocess(as_found(scenario), None, progress=False)
     assert off["separation_violations"] == 273 and off["min_separation_m"] == pytest.approx(1.69, abs=0.01)
     assert off["clearance_violations"] > 0
     on = run_inprocess(scenario, None, progress=False)
@@ -52,7 +55,7 @@ def test_faster_target_in_sim2_no_longer_collides(usv3dof_fmu):
 def test_ships_at_other_angles_and_timings_are_escaped(seed, usv3dof_fmu):
     """The ship_crossings runs whose ships ran USVs down with braking alone (136-267 steps inside r_o)."""
     scenario = load_scenario(SCENARIOS / f"stress_sim2_ship_crossing_seed{seed}.toml")
-    off = run_inprocess(with_safety(scenario, "off"), None, progress=False)
+    off = run_inprocess(as_found(scenario), None, progress=False)
     assert off["clearance_violations"] > 0
     on = run_inprocess(scenario, None, progress=False)
     assert_safe(scenario, on)
@@ -80,8 +83,7 @@ SCENES = ("paper_sim1_static_obstacles", "paper_sim2_moving_obstacles")
 
 @pytest.mark.parametrize("name", SCENES)
 def test_off_reproduces_the_results_before_the_layer(name, tmp_path, usv3dof_fmu):
-    scenario = with_safety(load_scenario(SCENARIOS / f"{name}.toml"), "off", duration_s=20.0,
-                           obstacle_circulation=0.0)
+    scenario = as_found(load_scenario(SCENARIOS / f"{name}.toml"), duration_s=20.0)
     m = run_inprocess(scenario, tmp_path, progress=False)
     assert m["safety_interventions"] == 0 and m["safety_unavoidable_first"] is None
     with np.load(BEFORE_THE_LAYER) as ref:
