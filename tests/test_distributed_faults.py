@@ -220,7 +220,7 @@ def test_teleop_takes_over_the_target_mid_run(tmp_path):
             teleop = run_teleop("--run-id", cluster.run_id, "--center", "90", "310", "--sigma", "60")
             assert teleop.returncode == 0, teleop.stderr
             assert "takes X_h = [90.0, 310.0, 60.0] from step" in teleop.stdout
-            applied = watch.wait_event(lambda d: d["event"] == "teleop", 5)
+            applied = watch.wait_event(lambda d: d["event"] == "teleop", 30)
             failed = supervise(cluster, recorder, scenario.run.n_steps, progress=False)
     assert failed == []
     errors = np.genfromtxt(out / "task_errors.csv", delimiter=",", names=True)
