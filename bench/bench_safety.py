@@ -1,4 +1,4 @@
-"""The safety layer on the stress cases of issue 11: before (safety_filter = "off") and after (default).
+"""The stress cases of issue 11 under the controller as the issue found it ("off") and as it ships ("default").
 
     python3 bench/bench_safety.py                  # 30 jittered sim 1 runs + the fixed stress files
     python3 bench/bench_safety.py --jitter-runs 5  # fewer
@@ -91,8 +91,12 @@ def write_scenarios(seeds=(1, 2, 3)):
         print("wrote", SCENARIOS / name)
 
 
-def with_safety(scenario, mode: str):
-    return dataclasses.replace(scenario, controller=dataclasses.replace(scenario.controller, safety_filter=mode))
+#: "off": the controller as issue 11 found it (no layer, the centre rows of J_s^T); "default": as it ships.
+MODES = {"off": {"safety_filter": "off", "centre_feedback": "transpose"}, "default": {}}
+
+
+def with_mode(scenario, mode: str):
+    return dataclasses.replace(scenario, controller=dataclasses.replace(scenario.controller, **MODES[mode]))
 
 
 def summary(name: str, mode: str, runs: list[dict], r_r: float):
@@ -124,11 +128,11 @@ def main(argv=None):
     r_r = sim1.controller.usv_safe_radius_m
     fixed = ["paper_sim1_static_obstacles", "paper_sim2_moving_obstacles", "stress_sim2_fast_target",
              "stress_sim1_obstacle_on_path"] + [f"stress_sim2_ship_crossing_seed{seed}" for seed in SHIP_SEEDS]
-    for mode in ("off", "braking_barrier"):
+    for mode in MODES:
         for name in fixed:
-            m = run_inprocess(with_safety(load_scenario(SCENARIOS / f"{name}.toml"), mode), None, progress=False)
+            m = run_inprocess(with_mode(load_scenario(SCENARIOS / f"{name}.toml"), mode), None, progress=False)
             summary(name, mode, [m], r_r)
-        runs = [run_inprocess(with_safety(jittered(seed), mode), None, progress=False)
+        runs = [run_inprocess(with_mode(jittered(seed), mode), None, progress=False)
                 for seed in range(1, args.jitter_runs + 1)]
         summary(f"sim1 jittered, seeds 1-{args.jitter_runs}", mode, runs, r_r)
     return 0
