@@ -8,7 +8,8 @@ metrics.json is read (docs/scenarios.md for the keys). Printed as Markdown for d
 docs/paper-reproduction.md:
 - over the default study: runs inside r_r and r_o, escapes flagged late, each run inside r_o
   named, and the median centre RMS after 20 s pooled over the families whose target is within
-  the hulls' reach (all but `faster_target`, whose target outruns the swarm's 5 m/s catch-up);
+  the hulls' reach (all but `faster_target`, whose 17-18.5 m/s target the swarm loses while it
+  gives way to the ships, and wins back at the task speed limit's pace), and over all runs;
 - the seeds the samples share with the default, law by law and family by family.
 """
 
