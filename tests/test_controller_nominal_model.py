@@ -111,13 +111,13 @@ def test_sliding_variable_decays_at_the_switching_rate(mode, width):
     np.testing.assert_allclose((S_plus - S_minus) / (2 * h), -params.k6 * sw, rtol=0, atol=1e-6)
 
 
-def lyapunov_v1(p, X_h, obstacles, params):
+def lyapunov_v1(p, X_h, obstacles, params, centre_weight=1.0):
     """V1 = |e_h|^2 / 2 + Phi (Eq. 17), with the Phi whose gradient is the printed field.
 
-    With the centre rows of J_s^+ (CentreFeedback.PSEUDO_INVERSE) the pull is the gradient of
-    (n |e_c|^2 + e_sigma^2) / 2 + Phi instead: the centre term weighs n times as much."""
+    The kinematic loops here take the print's J_s^T. With the centre rows of J_s^+
+    (CentreFeedback.PSEUDO_INVERSE) the pull is the gradient of (n |e_c|^2 + e_sigma^2) / 2 + Phi
+    instead: `centre_weight` n."""
     e_h = swarm_task_state(p) - X_h
-    centre_weight = len(p) if params.centre_feedback == "pseudo_inverse" else 1.0
     return 0.5 * (centre_weight * e_h[:2] @ e_h[:2] + e_h[2] ** 2) + combined_potential(p, *obstacles, params)
 
 
@@ -209,9 +209,10 @@ def run_nominal_loop(eta0, X_h, duration_s, params, dt=0.01):
     state = initial_filter_state(eta0)
     command = TaskCommand(X_h=X_h)
     V, e_h, min_sep = [], [], []
+    centre_weight = n if params.centre_feedback == "pseudo_inverse" else 1.0
     for _ in range(int(round(duration_s / dt))):
         out, state = control_step(x[:, :3], x[:, 3:], command, *NO_OBSTACLES, hull, params, state, dt)
-        V.append(lyapunov_v1(x[:, :2], X_h, NO_OBSTACLES, params))
+        V.append(lyapunov_v1(x[:, :2], X_h, NO_OBSTACLES, params, centre_weight))
         e_h.append(out.e_h)
         min_sep.append(out.min_usv_distance_m)
         tau = np.column_stack((out.tau_u, np.zeros(n), out.tau_r))
