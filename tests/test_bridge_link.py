@@ -365,8 +365,15 @@ def shut_down(vehicle, open_link, **config):
 
 
 def commands(vehicle):
-    return [(r.msg.command, r.msg.param1 if r.msg.command == mavlink2.MAV_CMD_COMPONENT_ARM_DISARM else r.msg.param2)
-            for r in vehicle.messages("COMMAND_LONG")]
+    """The COMMAND_LONGs the vehicle got, a retry (its confirmation counter up) counted once: on a loaded
+    machine an ACK can come after the retry timer, and the link then sends the command again."""
+    sent = []
+    for r in vehicle.messages("COMMAND_LONG"):
+        command = (r.msg.command, r.msg.param1 if r.msg.command == mavlink2.MAV_CMD_COMPONENT_ARM_DISARM
+                   else r.msg.param2)
+        if not (sent and sent[-1] == command and r.msg.confirmation > 0):
+            sent.append(command)
+    return sent
 
 
 HOLD = (mavlink2.MAV_CMD_DO_SET_MODE, RoverMode.HOLD)
