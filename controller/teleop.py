@@ -165,12 +165,13 @@ def task_pull(p: np.ndarray, e_h: np.ndarray, centre_pinv: bool = False,
     those of J_s^+ = J_s^T diag(n, n, .) pull each by e_c, so that it decays at k4 for any n.
     The spread row is J_s^T's either way (ControllerParams.centre_feedback).
     """
-    out = apply_task_jacobian_transpose(p, e_h, normalisation)
-    if centre_pinv:
-        dev = _deviations(p)
-        scale = 2.0 * e_h[2] / sigma_divisor(p.shape[0], normalisation)
-        out[:, 0] = e_h[0] + scale * dev[:, 0]
-        out[:, 1] = e_h[1] + scale * dev[:, 1]
+    if not centre_pinv:
+        return apply_task_jacobian_transpose(p, e_h, normalisation)
+    dev = _deviations(p)
+    scale = 2.0 * e_h[2] / sigma_divisor(p.shape[0], normalisation)
+    out = np.zeros((p.shape[0], 3))
+    out[:, 0] = e_h[0] + scale * dev[:, 0]
+    out[:, 1] = e_h[1] + scale * dev[:, 1]
     return out
 
 
