@@ -13,6 +13,7 @@ import queue
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -253,3 +254,36 @@ def test_silent_controller_in_lockstep_times_out_naming_it(tmp_path):
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["complete"] is False
     assert "from controller 'controller' within 1 s (connected but silent)" in metrics["incomplete_reason"]
+
+
+def test_lockstep_members_wait_for_a_recorder_that_trails_but_keeps_writing(tmp_path):
+    """The operator finishes up to 1200 steps before the recorder (a lockstep run of 1000 USVs:
+    40 s). Members wait while the recorder's progress comes, not a fixed --input-timeout from
+    their own end: the run completes although the recorder's tail outlasts timeout and grace."""
+    scenario = load_scenario(write_scenario(tmp_path, 20.0))
+    out = tmp_path / "out"
+    input_timeout_s, pause_s = 5.0, 3.5
+    with Cluster(scenario.source, "lockstep", out / "logs",
+                 options=["--input-timeout", str(input_timeout_s)]) as cluster:
+        recorder = start_run(cluster, scenario, out, progress=False)
+        with Observer(cluster, scenario.run.swarm) as watch:
+            def pause_the_recorder():
+                watch.wait_event(lambda d: d["event"] == "finished" and d["node"] == "operator", 60)
+                paused.append(time.monotonic())
+                for _ in range(2):  # each pause within the timeout; the two together beyond it and the grace
+                    recorder.proc.send_signal(signal.SIGSTOP)
+                    time.sleep(pause_s)
+                    recorder.proc.send_signal(signal.SIGCONT)
+                    time.sleep(0.5)
+
+            paused = []
+            pauser = threading.Thread(target=pause_the_recorder)
+            pauser.start()
+            failed = supervise(cluster, recorder, scenario.run.n_steps, progress=False, grace_s=1.0)
+            tail_s = time.monotonic() - paused[0]
+            pauser.join()
+    assert tail_s > input_timeout_s + 1.0
+    assert not failed, [(n.name, n.proc.returncode) for n in failed]
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["complete"], metrics.get("incomplete_reason")
+    assert metrics["steps"] == scenario.run.n_steps + 1

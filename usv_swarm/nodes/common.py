@@ -273,7 +273,12 @@ class Node(Inbox):
         return Item("event", source, key=key, data=doc, role=role)
 
     def wait_for_finish_of(self, names, timeout_s: float):
-        """Wait (without raising) until each of `names` said ``finished`` or vanished."""
+        """Wait (without raising) until each of `names` said ``finished`` or vanished, or none of them
+        was heard from for `timeout_s`.
+
+        A lockstep recorder may trail the others by its whole window (1000 steps: 40 s at 1000
+        USVs); while its ``progress`` events come, the wait goes on, as any input's timeout does.
+        """
         self.watching = False
         deadline = time.monotonic() + timeout_s
         while any(n in self.present and n not in self.finished for n in names):
@@ -281,9 +286,11 @@ class Node(Inbox):
             if remaining <= 0:
                 return
             try:
-                self.next(remaining)
+                item = self.next(remaining)
             except RunEnded:
                 continue
+            if item is not None and item.source in names:
+                deadline = time.monotonic() + timeout_s
 
     def close(self):
         for decl in reversed(self._decl):
