@@ -9,6 +9,12 @@ The grid: square cells of at least the search radius over the points searched, f
 counting sort, each point looking only at its own cell and the eight around it (linear in n for a
 swarm of bounded density). A distance is "within" when
 dx^2 + dy^2 <= radius^2, on either path.
+
+Pairs whose radius is each point's own reach summed (`usv_pairs_within_reach`, the safety layer's
+cutoff S8) take another grid: cells of the typical reach, each pair found by the point of the two
+with the longer reach, which looks at the cells its own reach's circle touches. A few fast USVs
+then search far, the rest near (one widest radius for all: every pair of a gathered 1000-USV
+swarm within 190 m examined, 3 ms a step).
 """
 
 from __future__ import annotations
@@ -20,7 +26,7 @@ import numpy as np
 from ._jit import jit
 
 __all__ = ["ALL_USV_PAIRS_UP_TO", "DENSE_OBSTACLE_PAIRS_UP_TO", "NeighbourSearch", "obstacle_pairs_within",
-           "usv_pairs_within"]
+           "usv_pairs_within", "usv_pairs_within_reach"]
 
 # Where the grid starts to pay, by `python bench/bench_controller.py --pairs` (2026-12-15): USV pairs
 # within 20 m, 64 USVs 11.0 us dense / 11.9 grid, 100 USVs 14.5 / 13.3; USV-obstacle pairs within
@@ -113,6 +119,95 @@ def _cross_pairs_grid(p, q, radius_q, self_pairs):
         pairs = np.empty((4 * pairs.shape[0], 2), dtype=np.intp)
         count = _scan_cells(p, q, radius_q, self_pairs, table, pairs)
     return pairs[:count].copy()
+
+
+@jit
+def _reach_cells(p, cell_m):
+    """The grid of `_cell_table` with cells of exactly cell_m (no growth): its table."""
+    n = p.shape[0]
+    x0, y0 = p[:, 0].min(), p[:, 1].min()
+    columns = int(np.floor((p[:, 0].max() - x0) / cell_m)) + 1
+    rows = int(np.floor((p[:, 1].max() - y0) / cell_m)) + 1
+    cell = np.floor((p[:, 0] - x0) / cell_m).astype(np.int64) * rows + np.floor((p[:, 1] - y0) / cell_m).astype(np.int64)
+    start = np.zeros(columns * rows + 1, dtype=np.int64)
+    for k in range(n):
+        start[cell[k] + 1] += 1
+    start = np.cumsum(start)
+    fill = start[:-1].copy()
+    order = np.empty(n, dtype=np.int64)
+    for k in range(n):
+        order[fill[cell[k]]] = k
+        fill[cell[k]] += 1
+    return x0, y0, columns, rows, start, order
+
+
+@jit
+def _scan_reach(p, offset_m, reach_m, factor, cell_m, table, first, second):
+    """Fill first/second with the pairs of `usv_pairs_within_reach`, unordered; their count, or -1 if too short."""
+    x0, y0, columns, rows, start, order = table
+    count = 0
+    for a in range(p.shape[0]):
+        # a finds (a, b) when b's reach is shorter, or as long and b later: then the pair's radius is
+        # at most factor (offset + 2 reach_a), which a's scan covers (1e-9 over it for the rounding).
+        scan = factor * (offset_m + 2.0 * reach_m[a]) * (1.0 + 1e-9)
+        xa, ya = p[a, 0], p[a, 1]
+        for column in range(max(int(np.floor((xa - scan - x0) / cell_m)), 0),
+                            min(int(np.floor((xa + scan - x0) / cell_m)), columns - 1) + 1):
+            # Only the rows of this column that the scan's circle reaches.
+            gap = max(0.0, x0 + column * cell_m - xa, xa - x0 - (column + 1) * cell_m)
+            if gap > scan:
+                continue
+            half = np.sqrt(scan * scan - gap * gap)
+            low = max(int(np.floor((ya - half - y0) / cell_m)), 0)
+            high = min(int(np.floor((ya + half - y0) / cell_m)), rows - 1)
+            if low > high:
+                continue
+            for s in range(start[column * rows + low], start[column * rows + high + 1]):
+                b = order[s]
+                if reach_m[b] > reach_m[a] or (reach_m[b] == reach_m[a] and b <= a):
+                    continue
+                i, j = min(a, b), max(a, b)
+                ddx, ddy = p[i, 0] - p[j, 0], p[i, 1] - p[j, 1]
+                radius = factor * (offset_m + reach_m[i] + reach_m[j])
+                if ddx * ddx + ddy * ddy <= radius * radius:
+                    if count == first.shape[0]:
+                        return -1
+                    first[count], second[count] = i, j
+                    count += 1
+    return count
+
+
+@jit
+def usv_pairs_within_reach(p: np.ndarray, offset_m: float, reach_m: np.ndarray, factor: float) -> np.ndarray:
+    """USV pairs (i < j) with |p_i - p_j| <= factor (offset_m + reach_m[i] + reach_m[j]), shape (k, 2),
+    lexicographic: the pairs `usv_pairs_within` at the widest such radius gives, then kept by their own."""
+    n = p.shape[0]
+    if n < 2:
+        return np.empty((0, 2), dtype=np.intp)
+    span = max(p[:, 0].max() - p[:, 0].min(), p[:, 1].max() - p[:, 1].min())
+    # Cells of a third of the median pair's radius (its scan then looks at about 5 r^2 of cells for a
+    # circle of 3.1 r^2), but no more cells than 16 per point.
+    cell_m = max(factor * (offset_m + 2.0 * np.median(reach_m)) / 3.0, span / np.sqrt(16.0 * n), 1e-9)
+    table = _reach_cells(p, cell_m)
+    first, second = np.empty(8 * n + 16, dtype=np.intp), np.empty(8 * n + 16, dtype=np.intp)
+    count = _scan_reach(p, offset_m, reach_m, factor, cell_m, table, first, second)
+    while count < 0:
+        first, second = np.empty(4 * first.shape[0], dtype=np.intp), np.empty(4 * first.shape[0], dtype=np.intp)
+        count = _scan_reach(p, offset_m, reach_m, factor, cell_m, table, first, second)
+    # Counting sort by the first index, then each point's few partners by the second.
+    start = np.zeros(n + 1, dtype=np.int64)
+    for k in range(count):
+        start[first[k] + 1] += 1
+    start = np.cumsum(start)
+    fill = start[:-1].copy()
+    pairs = np.empty((count, 2), dtype=np.intp)
+    for k in range(count):
+        pairs[fill[first[k]], 0] = first[k]
+        pairs[fill[first[k]], 1] = second[k]
+        fill[first[k]] += 1
+    for a in range(n):
+        _sort_tail(pairs, start[a], start[a + 1])
+    return pairs
 
 
 @jit

@@ -36,7 +36,7 @@ import dataclasses
 import numpy as np
 
 from ._jit import jit, numpy_log1p
-from .neighbours import usv_pairs_within
+from .neighbours import usv_pairs_within, usv_pairs_within_reach
 from .params import ControllerParams, HullModel
 
 __all__ = [
@@ -79,29 +79,27 @@ def braking_distance_slope(u, m11, du, tau_u_max):
 
 
 @jit
-def heading_components(cos_psi, sin_psi, n):
+def heading_components(cos_psi, sin_psi, n_x, n_y):
     """(c, s) = (e_psi . n, e_perp . n), e_psi = (cos, sin) psi, e_perp = (-sin, cos) psi: n in the body frame."""
-    return cos_psi * n[:, 0] + sin_psi * n[:, 1], -sin_psi * n[:, 0] + cos_psi * n[:, 1]
+    return cos_psi * n_x + sin_psi * n_y, -sin_psi * n_x + cos_psi * n_y
 
 
 @jit
-def braking_reach(c, s, nu, D, m22, dv):
+def braking_reach(c, s, u, v, D, m22, dv):
     """(S3) b(n) = D(|u|) max(0, sgn(u) c) + (m22/dv) max(0, v s): advance along n while braking,
     with (c, s) the `heading_components` of n."""
-    u, v = nu[:, 0], nu[:, 1]
     return D * np.maximum(0.0, np.sign(u) * c) + m22 / dv * np.maximum(0.0, v * s)
 
 
 @jit
-def braking_reach_rate(c, s, c_n_dot, s_n_dot, nu, D, Dp, m11, m22, du, dv):
+def braking_reach_rate(c, s, c_n_dot, s_n_dot, u, v, r, D, Dp, m11, m22, du, dv):
     """(S5) db/dt of (S3) along Eq. 1 as drift + gain tau_u; returns (drift [m/s], gain [m/s/N]).
 
     (c, s) and (c_n_dot, s_n_dot) are the `heading_components` of n and of its rate n'.
     """
-    u, v, r = nu[:, 0], nu[:, 1], nu[:, 2]
     c_dot, s_dot = r * s + c_n_dot, -r * c + s_n_dot
-    surge = (u * c > 0.0).astype(np.float64)
-    sway = (v * s > 0.0).astype(np.float64)
+    surge = 1.0 * (u * c > 0.0)
+    sway = 1.0 * (v * s > 0.0)
     u_dot_drift = (m22 * v * r - du * u) / m11
     v_dot = (-m11 * u * r - dv * v) / m22
     drift = surge * (Dp * c * u_dot_drift + D * np.sign(u) * c_dot) + sway * m22 / dv * (v_dot * s + v * s_dot)
@@ -116,9 +114,9 @@ def safety_barrier(d, r_m, reach_i, reach_j):
 
 
 @jit
-def barrier_rate(n, w_rel, rate_i, rate_j):
+def barrier_rate(n_x, n_y, w_rel_x, w_rel_y, rate_i, rate_j):
     """(S6) dh/dt = n.w_rel - db_i/dt - db_j/dt = drift + A_i tau_i + A_j tau_j; returns (drift, A_i, A_j)."""
-    d_dot = n[:, 0] * w_rel[:, 0] + n[:, 1] * w_rel[:, 1]
+    d_dot = n_x * w_rel_x + n_y * w_rel_y
     return d_dot - rate_i[0] - rate_j[0], -rate_i[1], -rate_j[1]
 
 
@@ -158,28 +156,14 @@ def pair_cutoff_m(eta: np.ndarray, nu: np.ndarray, hull: HullModel, params: Cont
 
 
 @jit
-def _pairs_within_reach(p, pairs, rho, near_m):
-    """The rows (i, j) of `pairs` with |p_i - p_j| <= 1.01 (near_m + rho_i + rho_j), in their order."""
-    keep = np.empty(pairs.shape[0], dtype=np.bool_)
-    for k in range(pairs.shape[0]):
-        i, j = pairs[k, 0], pairs[k, 1]
-        dx, dy = p[i, 0] - p[j, 0], p[i, 1] - p[j, 1]
-        reach = 1.01 * (near_m + rho[i] + rho[j])
-        keep[k] = dx * dx + dy * dy <= reach * reach
-    return pairs[keep]
-
-
-@jit
 def candidate_usv_pairs(eta, nu, D, Dp, m11, m22, du, dv, T, near_m, alpha):
     """The USV pairs (i, j), i < j, the layer must consider: all for a small swarm, else those within (S8)."""
     if eta.shape[0] <= ALL_PAIRS_UP_TO:
         pairs = usv_pairs_within(eta[:, :2], np.inf)
     else:
-        # 1 % beyond the bound: the bound is exact arithmetic, the distances are floats. The grid
-        # search takes the widest reach; each pair then keeps its own.
-        rho = pair_reach_m(nu, D, Dp, m11, m22, du, dv, T, near_m, alpha)
-        pairs = _pairs_within_reach(eta[:, :2], usv_pairs_within(eta[:, :2], 1.01 * (near_m + 2.0 * rho.max())),
-                                    rho, near_m)
+        # 1 % beyond the bound: the bound is exact arithmetic, the distances are floats.
+        pairs = usv_pairs_within_reach(eta[:, :2], near_m, pair_reach_m(nu, D, Dp, m11, m22, du, dv, T, near_m, alpha),
+                                       1.01)
     return pairs[:, 0].copy(), pairs[:, 1].copy()
 
 
@@ -206,47 +190,61 @@ def _constraints(eta, nu, obstacles, obstacle_velocities, r_o, D, Dp, m11, m22, 
                  evaded):
     """Rows i, j (-1 for an obstacle), obstacle index (-1 for a USV pair), (S4) h and (S6) drift, A_i, A_j
     of the USV pairs (iu, ju) and then of every USV-obstacle pair, USV by USV, but USV i with the
-    obstacle evaded[i] it is evading (S9-S17; -1 for none)."""
+    obstacle evaded[i] it is evading (S9-S17; -1 for none).
+
+    One pass over the constraints, each equation on scalars: over arrays of every constraint (30,000 for
+    a gathered 1000-USV swarm) the gathers and temporaries cost 5 ms a step, four fifths of it.
+    """
     n_usv, m, k_pair = eta.shape[0], obstacles.shape[0], iu.shape[0]
     cos, sin = np.cos(eta[:, 2]), np.sin(eta[:, 2])
     w = _velocity_earth(cos, sin, nu)
-    io = np.arange(n_usv * m) // m
-    jo = np.arange(n_usv * m) % m
     # Braking in a ship's path cannot keep clear of it; the escape square to its track does.
-    keep = jo != evaded[io]
-    io, jo = io[keep], jo[keep]
-    i = np.concatenate((iu, io))
-    j = np.concatenate((ju, np.full(io.shape[0], -1, dtype=np.intp)))
-    q = np.concatenate((eta[ju, :2], obstacles[jo]))
-    w_q = np.concatenate((w[ju], obstacle_velocities[jo]))
-    r_m = np.concatenate((np.full(k_pair, usv_r_m), r_o[jo])) + margin_m
-
-    rel = q - eta[i, :2]
-    d = np.hypot(rel[:, 0], rel[:, 1])
-    d_safe = np.maximum(d, 1e-9)
-    n = rel / d_safe[:, None]
-    w_rel = w_q - w[i]
-    n_dot = (w_rel - n * (n[:, 0] * w_rel[:, 0] + n[:, 1] * w_rel[:, 1])[:, None]) / d_safe[:, None]
-
-    # USV i looks along n, USV j along -n.
-    cos_i, sin_i, nu_i, m22_i, dv_i, D_i = cos[i], sin[i], nu[i], m22[i], dv[i], D[i]
-    c, s = heading_components(cos_i, sin_i, n)
-    reach_i = braking_reach(c, s, nu_i, D_i, m22_i, dv_i)
-    rate_i = braking_reach_rate(c, s, *heading_components(cos_i, sin_i, n_dot), nu_i, D_i, Dp[i], m11[i], m22_i,
-                                du[i], dv_i)
-    reach_j = np.zeros(i.shape[0])
-    rate_j = (np.zeros(i.shape[0]), np.zeros(i.shape[0]))
-    if k_pair:
-        cos_j, sin_j, nu_j, m22_j, dv_j, D_j = cos[ju], sin[ju], nu[ju], m22[ju], dv[ju], D[ju]
-        c, s = heading_components(cos_j, sin_j, -n[:k_pair])
-        reach_j[:k_pair] = braking_reach(c, s, nu_j, D_j, m22_j, dv_j)
-        dj, gj = braking_reach_rate(c, s, *heading_components(cos_j, sin_j, -n_dot[:k_pair]), nu_j, D_j, Dp[ju],
-                                    m11[ju], m22_j, du[ju], dv_j)
-        rate_j[0][:k_pair] = dj
-        rate_j[1][:k_pair] = gj
-    h = safety_barrier(d, r_m, reach_i, reach_j)
-    drift, A_i, A_j = barrier_rate(n, w_rel, rate_i, rate_j)
-    return i, j, np.concatenate((np.full(k_pair, -1, dtype=np.intp), jo)), h, drift, A_i, A_j
+    k = k_pair
+    for a in range(n_usv):
+        for b in range(m):
+            if b != evaded[a]:
+                k += 1
+    i, j, obstacle = np.empty(k, dtype=np.intp), np.empty(k, dtype=np.intp), np.empty(k, dtype=np.intp)
+    i[:k_pair] = iu
+    j[:k_pair] = ju
+    obstacle[:k_pair] = -1
+    c = k_pair
+    for a in range(n_usv):
+        for b in range(m):
+            if b != evaded[a]:
+                i[c], j[c], obstacle[c] = a, -1, b
+                c += 1
+    h, drift, A_i, A_j = np.empty(k), np.empty(k), np.empty(k), np.empty(k)
+    for c in range(k):
+        a, b, ob = i[c], j[c], obstacle[c]
+        if b >= 0:
+            q_x, q_y, w_q_x, w_q_y, r_m = eta[b, 0], eta[b, 1], w[b, 0], w[b, 1], usv_r_m + margin_m
+        else:
+            q_x, q_y = obstacles[ob, 0], obstacles[ob, 1]
+            w_q_x, w_q_y, r_m = obstacle_velocities[ob, 0], obstacle_velocities[ob, 1], r_o[ob] + margin_m
+        rel_x, rel_y = q_x - eta[a, 0], q_y - eta[a, 1]
+        d = np.hypot(rel_x, rel_y)
+        d_safe = np.maximum(d, 1e-9)
+        n_x, n_y = rel_x / d_safe, rel_y / d_safe
+        w_rel_x, w_rel_y = w_q_x - w[a, 0], w_q_y - w[a, 1]
+        along = n_x * w_rel_x + n_y * w_rel_y
+        n_dot_x, n_dot_y = (w_rel_x - n_x * along) / d_safe, (w_rel_y - n_y * along) / d_safe
+        # USV i looks along n, USV j along -n.
+        c_i, s_i = heading_components(cos[a], sin[a], n_x, n_y)
+        c_dot_i, s_dot_i = heading_components(cos[a], sin[a], n_dot_x, n_dot_y)
+        reach_i = braking_reach(c_i, s_i, nu[a, 0], nu[a, 1], D[a], m22[a], dv[a])
+        rate_i = braking_reach_rate(c_i, s_i, c_dot_i, s_dot_i, nu[a, 0], nu[a, 1], nu[a, 2], D[a], Dp[a], m11[a],
+                                    m22[a], du[a], dv[a])
+        reach_j, rate_j = 0.0, (0.0, 0.0)
+        if b >= 0:
+            c_j, s_j = heading_components(cos[b], sin[b], -n_x, -n_y)
+            c_dot_j, s_dot_j = heading_components(cos[b], sin[b], -n_dot_x, -n_dot_y)
+            reach_j = braking_reach(c_j, s_j, nu[b, 0], nu[b, 1], D[b], m22[b], dv[b])
+            rate_j = braking_reach_rate(c_j, s_j, c_dot_j, s_dot_j, nu[b, 0], nu[b, 1], nu[b, 2], D[b], Dp[b],
+                                        m11[b], m22[b], du[b], dv[b])
+        h[c] = safety_barrier(d, r_m, reach_i, reach_j)
+        drift[c], A_i[c], A_j[c] = barrier_rate(n_x, n_y, w_rel_x, w_rel_y, rate_i, rate_j)
+    return i, j, obstacle, h, drift, A_i, A_j
 
 
 def _evaded(evaded: np.ndarray | None, n: int) -> np.ndarray:

@@ -22,7 +22,8 @@ def reach(psi, nu, n):
     """(S3) along n of USVs of the paper's hull heading psi, with their braking distance (S1)."""
     one = np.ones(len(psi))
     D = braking_distance(nu[:, 0], M11 * one, DU * one, T)
-    return braking_reach(*heading_components(np.cos(psi), np.sin(psi), n), nu, D, M22 * one, DV * one)
+    return braking_reach(*heading_components(np.cos(psi), np.sin(psi), n[:, 0], n[:, 1]), nu[:, 0], nu[:, 1], D,
+                         M22 * one, DV * one)
 
 
 def test_braking_distance_is_the_integral_of_the_surge_braking():
@@ -114,8 +115,9 @@ def test_reach_rate_gain_is_the_slope_over_m11():
     one = np.ones(1)
     D, Dp = braking_distance(nu[:, 0], M11, DU, T), braking_distance_slope(nu[:, 0], M11, DU, T)
     cos, sin = np.ones(1), np.zeros(1)
-    drift, gain = braking_reach_rate(*heading_components(cos, sin, n), *heading_components(cos, sin, n_dot), nu, D,
-                                     Dp, M11 * one, M22 * one, DU * one, DV * one)
+    drift, gain = braking_reach_rate(*heading_components(cos, sin, n[:, 0], n[:, 1]),
+                                     *heading_components(cos, sin, n_dot[:, 0], n_dot[:, 1]), nu[:, 0], nu[:, 1],
+                                     nu[:, 2], D, Dp, M11 * one, M22 * one, DU * one, DV * one)
     Dp = Dp[0]
     assert gain[0] == pytest.approx(Dp / M11)
     assert drift[0] == pytest.approx(Dp * (-DU * 8.0) / M11)
@@ -125,7 +127,8 @@ def test_safety_barrier_and_barrier_rate_by_hand():
     assert safety_barrier(np.array([30.0]), np.array([10.5]), np.array([6.0]), np.array([4.0]))[0] == 9.5
     n = np.array([[1.0, 0.0]])
     w_rel = np.array([[-3.0, 2.0]])
-    drift, A_i, A_j = barrier_rate(n, w_rel, (np.array([0.5]), np.array([1e-6])), (np.array([0.25]), np.array([0.0])))
+    drift, A_i, A_j = barrier_rate(n[:, 0], n[:, 1], w_rel[:, 0], w_rel[:, 1], (np.array([0.5]), np.array([1e-6])),
+                                   (np.array([0.25]), np.array([0.0])))
     assert (drift[0], A_i[0], A_j[0]) == (-3.75, -1e-6, -0.0)
 
 
