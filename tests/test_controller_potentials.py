@@ -229,6 +229,27 @@ def test_usv_pair_tree_matches_brute_force(n):
     assert set(map(tuple, pairs.tolist())) == brute_force_usv_pairs(p, 20.0)
 
 
+@pytest.mark.parametrize(("n", "fast", "seed"), [(2, 1, 0), (40, 0, 1), (300, 3, 2), (600, 30, 3), (500, 500, 4)])
+def test_usv_pairs_within_their_own_reach_match_brute_force(n, fast, seed):
+    """Pairs with d <= f (offset + reach_i + reach_j), each reach its own: a few USVs reach far (the fast
+    ones of the safety layer's cutoff S8), some reaches tie; the same pairs in the same order as every
+    pair tested, in a swarm gathered or spread out."""
+    from controller.neighbours import usv_pairs_within_reach
+
+    rng = np.random.default_rng(seed)
+    p = rng.uniform(0, np.sqrt(n * 150.0), (n, 2))
+    reach = rng.choice([5.0, 20.0, rng.uniform(2.0, 60.0)], n)
+    reach[rng.choice(n, fast, replace=False)] = rng.uniform(100.0, 400.0, fast)
+    offset, factor = 10.5, 1.01
+    i, j = np.triu_indices(n, k=1)
+    radius = factor * (offset + reach[i] + reach[j])
+    within = ((p[i] - p[j]) ** 2).sum(axis=1) <= radius * radius
+    expected = np.column_stack([i[within], j[within]])
+    pairs = usv_pairs_within_reach(p, offset, reach, factor)
+    assert len(expected) > 0
+    np.testing.assert_array_equal(pairs, expected)
+
+
 @pytest.mark.parametrize(("n", "m"), [(6, 3), (100, 20), (300, 90)])
 def test_obstacle_dense_and_tree_searches_agree(n, m):
     rng = np.random.default_rng(n + m)
