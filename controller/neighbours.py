@@ -26,7 +26,7 @@ import numpy as np
 from ._jit import jit
 
 __all__ = ["ALL_USV_PAIRS_UP_TO", "DENSE_OBSTACLE_PAIRS_UP_TO", "NeighbourSearch", "obstacle_pairs_within",
-           "usv_pairs_within", "usv_pairs_within_reach"]
+           "least_separation_m", "usv_pairs_within", "usv_pairs_within_reach"]
 
 # Where the grid starts to pay, by `python bench/bench_controller.py --pairs` (2026-12-15): USV pairs
 # within 20 m, 64 USVs 11.0 us dense / 11.9 grid, 100 USVs 14.5 / 13.3; USV-obstacle pairs within
@@ -261,3 +261,32 @@ def obstacle_pairs_within(
         return _obstacle_pairs_dense(p, obstacles, radius_m)
     pairs = _cross_pairs_grid(p, obstacles, radius_m, False)
     return pairs[:, 0].copy(), pairs[:, 1].copy()
+
+
+@jit
+def least_separation_m(positions: np.ndarray, guess_m: float) -> np.ndarray:
+    """The least distance between two of the n >= 2 points at each step [m], positions (B, n, 2).
+
+    sqrt(dx^2 + dy^2) of the closest pair, from the grid's pairs within a radius that starts at
+    `guess_m` and then at the step before's result (swarms move little in a step), doubled until it
+    holds a pair: linear in n where a KD-tree per step costs n log n in Python's hands (1 ms at 1000).
+    A step with a non-finite position gives NaN.
+    """
+    out = np.empty(positions.shape[0])
+    radius_m = guess_m
+    for k in range(positions.shape[0]):
+        p = np.ascontiguousarray(positions[k])
+        if not np.all(np.isfinite(p)):  # NaN, as every pair at once gives it (and the grid needs finite cells)
+            out[k] = np.nan
+            continue
+        pairs = usv_pairs_within(p, radius_m)
+        while pairs.shape[0] == 0:
+            radius_m *= 2.0
+            pairs = usv_pairs_within(p, radius_m)
+        least = np.inf
+        for c in range(pairs.shape[0]):
+            dx, dy = p[pairs[c, 0], 0] - p[pairs[c, 1], 0], p[pairs[c, 0], 1] - p[pairs[c, 1], 1]
+            least = min(least, dx * dx + dy * dy)
+        out[k] = np.sqrt(least)
+        radius_m = out[k] * 1.25 + 1e-9
+    return out

@@ -228,3 +228,20 @@ def test_finish_records_its_entries_when_the_last_block_was_just_written(tmp_pat
         doc = writer.finish(mode="lockstep", nodes={"recorder/recorder": {"cpu_s": 1.0}})
     assert doc["mode"] == "lockstep" and doc["nodes"] and doc["steps"] == capacity
     assert '"mode": "lockstep"' in (tmp_path / "metrics.json").read_text()
+
+
+@pytest.mark.parametrize("n", [ALL_PAIRS_MAX_USVS + 1, 500])
+def test_each_steps_separation_is_the_kd_trees(n):
+    """Per step, bit for bit a KD-tree's nearest pair: a swarm that gathers, spreads tenfold in one step
+    (the search radius must grow) and shrinks again, and a step with a NaN position (NaN, as all pairs give)."""
+    rng = np.random.default_rng(n)
+    base = rng.uniform(0.0, np.sqrt(n) * 20.0, (n, 2))
+    scales = np.array([1.0, 0.9, 0.8, 8.0, 0.5, 0.5, 3.0])
+    positions = base[None] * scales[:, None, None] + rng.normal(0.0, 0.3, (len(scales), n, 2))
+    positions[5, 7] = np.nan
+    got = nearest_separation_m(positions)
+    for k, p in enumerate(positions):
+        if k == 5:
+            assert np.isnan(got[k])
+            continue
+        assert got[k] == cKDTree(p).query(p, k=2)[0][:, 1].min(), k

@@ -11,23 +11,28 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial import cKDTree
+
+from controller.neighbours import least_separation_m
 
 #: Centre-tracking statistics are also given after this time, once the swarm has gathered.
 SETTLED_AFTER_S = 20.0
 #: Up to this many USVs the separations of a block come from every pair at once (a few array
-#: operations for all its steps); beyond, a KD-tree per step, whose n log n beats the n^2 pairs.
+#: operations for all its steps); beyond, from the controller's compiled grid search, step by step.
 ALL_PAIRS_MAX_USVS = 64
 
 
-def nearest_separation_m(positions: np.ndarray) -> np.ndarray:
+def nearest_separation_m(positions: np.ndarray, guess_m: float | None = None) -> np.ndarray:
     """The least distance between two USVs at each step [m], from positions (B, n, 2) with n >= 2.
 
     Both ways compute a distance as sqrt(dx^2 + dy^2), summed in that order: bit for bit the same.
+    `guess_m`, the grid's first search radius (the step before's separation, say), changes only the cost.
     """
     n = positions.shape[1]
     if n > ALL_PAIRS_MAX_USVS:
-        return np.array([cKDTree(p).query(p, k=2)[0][:, 1].min() for p in positions])
+        if guess_m is None or not math.isfinite(guess_m) or guess_m <= 0.0:
+            finite = positions[0][np.isfinite(positions[0]).all(axis=1)]
+            guess_m = float(np.ptp(finite, axis=0).max()) / math.sqrt(n) if len(finite) > 1 else 1.0
+        return least_separation_m(np.ascontiguousarray(positions, dtype=float), max(guess_m * 1.25, 1e-6))
     d = positions[:, :, None, :] - positions[:, None, :, :]
     square_m2 = d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1]
     square_m2[:, np.arange(n), np.arange(n)] = np.inf
@@ -72,6 +77,8 @@ class RunMetrics:
     safety_evasion_steps: int = 0
     safety_evasions_late: int = 0
     extra: dict = field(default_factory=dict)
+    #: The last step's separation: where the next block's grid search starts (cost only, not figures).
+    _separation_guess_m: float = math.nan
 
     def add_block(self, t_s: np.ndarray, positions: np.ndarray, obstacle_positions: np.ndarray,
                   obstacle_safe_radius_m: np.ndarray, e_h: np.ndarray, target: np.ndarray,
@@ -85,7 +92,8 @@ class RunMetrics:
         self._add_safety(t_s, positions, obstacle_positions, obstacle_safe_radius_m, safety, usv_ids,
                          obstacle_ids)
         if n >= 2:
-            separation = nearest_separation_m(positions)
+            separation = nearest_separation_m(positions, self._separation_guess_m)
+            self._separation_guess_m = float(separation[-1])
             self.min_separation_m = _least(self.min_separation_m, separation)
             self.separation_violations += int(np.count_nonzero(separation < self.usv_safe_radius_m))
         if obstacle_positions.shape[1]:
