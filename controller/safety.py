@@ -279,53 +279,54 @@ def safety_constraints(eta: np.ndarray, nu: np.ndarray, obstacles: np.ndarray, o
 
 
 @jit
-def _residual(i, j, drift, A_i, A_j, h, tau, alpha):
-    tau_j = np.where(j >= 0, tau[np.maximum(j, 0)], 0.0)
-    return drift + A_i * tau[i] + A_j * tau_j + alpha * h
+def _residual(k, i, j, drift, A_i, A_j, h, tau, alpha):
+    """(S6) dh/dt + alpha h of constraint k under the surge forces tau; >= 0 where it holds."""
+    tau_j = tau[j[k]] if j[k] >= 0 else 0.0
+    return drift[k] + A_i[k] * tau[i[k]] + A_j[k] * tau_j + alpha * h[k]
 
 
 @jit
 def surge_correction(residual, A_i, A_j):
     """(S7) Least change (delta_i, delta_j) of the surge forces with A_i delta_i + A_j delta_j = -residual where residual < 0."""
     denom = A_i * A_i + A_j * A_j
-    need = (residual < 0.0) & (denom > 0.0)
-    scale = np.where(need, -residual / np.where(denom > 0.0, denom, 1.0), 0.0)
+    scale = -residual / denom if residual < 0.0 and denom > 0.0 else 0.0
     return scale * A_i, scale * A_j
 
 
 @jit
 def _filter(u, tau_u_nominal, T, alpha, i, j, h, drift, A_i, A_j):
-    """(S7) on the constraints of `_constraints`: the fields of SafetyResult, in order."""
-    n_usv = u.shape[0]
+    """(S7) on the constraints of `_constraints`: the fields of SafetyResult, in order. A pass over the
+    constraints per stage, each needing the whole swarm's forces of the stage before."""
+    n_usv, k_all = u.shape[0], i.shape[0]
     tau0 = np.clip(tau_u_nominal, -T, T)
     # Every gain of USV i has the sign -sgn(u_i) (S5): a correction of i always points that way.
     brake_dir = -np.sign(u)
-    d_i, d_j = surge_correction(_residual(i, j, drift, A_i, A_j, h, tau0, alpha), A_i, A_j)
     mag = np.zeros(n_usv)
-    for k in range(i.shape[0]):
-        mag[i[k]] = np.maximum(mag[i[k]], np.abs(d_i[k]))
+    for k in range(k_all):
+        d_i, d_j = surge_correction(_residual(k, i, j, drift, A_i, A_j, h, tau0, alpha), A_i[k], A_j[k])
+        mag[i[k]] = np.maximum(mag[i[k]], np.abs(d_i))
         if j[k] >= 0:
-            mag[j[k]] = np.maximum(mag[j[k]], np.abs(d_j[k]))
+            mag[j[k]] = np.maximum(mag[j[k]], np.abs(d_j))
     tau1 = np.clip(tau0 + brake_dir * mag, -T, T)
 
-    failed = _residual(i, j, drift, A_i, A_j, h, tau1, alpha) < -_TOL
     brake = np.zeros(n_usv, dtype=np.bool_)
-    for k in range(i.shape[0]):
-        if failed[k] and A_i[k] != 0.0:
-            brake[i[k]] = True
-        if failed[k] and j[k] >= 0 and A_j[k] != 0.0:
-            brake[j[k]] = True
+    for k in range(k_all):
+        if _residual(k, i, j, drift, A_i, A_j, h, tau1, alpha) < -_TOL:
+            if A_i[k] != 0.0:
+                brake[i[k]] = True
+            if j[k] >= 0 and A_j[k] != 0.0:
+                brake[j[k]] = True
     tau2 = np.where(brake, brake_dir * T, tau1)
 
-    still = _residual(i, j, drift, A_i, A_j, h, tau2, alpha) < -_TOL
     unavoidable_usv = np.zeros(n_usv, dtype=np.bool_)
     unavoidable_obstacle = np.zeros(n_usv, dtype=np.bool_)
-    for k in range(i.shape[0]):
-        if still[k] and j[k] >= 0:
-            unavoidable_usv[i[k]] = True
-            unavoidable_usv[j[k]] = True
-        elif still[k]:
-            unavoidable_obstacle[i[k]] = True
+    for k in range(k_all):
+        if _residual(k, i, j, drift, A_i, A_j, h, tau2, alpha) < -_TOL:
+            if j[k] >= 0:
+                unavoidable_usv[i[k]] = True
+                unavoidable_usv[j[k]] = True
+            else:
+                unavoidable_obstacle[i[k]] = True
     return tau2, tau2 != tau0, brake, unavoidable_usv, unavoidable_obstacle, h.min() if h.size else np.inf
 
 

@@ -136,7 +136,7 @@ def test_surge_correction_is_the_least_change_that_meets_the_condition():
     residual = np.array([-2.0, 1.0, -1.0])
     A_i = np.array([-1e-6, -1e-6, -2e-6])
     A_j = np.array([-3e-6, -1e-6, 0.0])
-    d_i, d_j = surge_correction(residual, A_i, A_j)
+    d_i, d_j = np.array([surge_correction(*constraint) for constraint in zip(residual, A_i, A_j)]).T
     assert np.allclose(A_i * d_i + A_j * d_j + residual, [0.0, 1.0, 0.0])
     # Minimum norm: proportional to the gains (Lagrange), so i takes 1/10 of the deficit's force share ^2.
     assert d_i[0] / d_j[0] == pytest.approx(1.0 / 3.0)
