@@ -21,7 +21,9 @@ Where a step's time goes (microseconds per step, means):
 Memory: the resident set of every process, sampled every 0.25 s; the table gives each
 node's growth from 10 % into the stepping to its end (flat = the run's length costs nothing).
 
-The realtime run: n = 200, paced by the clock, with its skipped ticks and step jitter.
+The realtime run: n = 200, paced by the clock, with its skipped ticks and step jitter: by the
+senders' own stamps (the plants' STATE, the controller's TAU: when each step happened) and where
+the recorder, at nice 10, saw each step whole (its own wake-ups included).
 """
 
 from __future__ import annotations
@@ -197,7 +199,8 @@ def realtime(scenario: Path, out: Path, plant_nodes: int) -> dict:
     r, rss = _run(_DISTRIBUTED, str(scenario), str(out), "realtime", str(plant_nodes))
     m = r["metrics"]
     nodes = m["nodes"]
-    return {"steps": m["steps"], "jitter": m["step_period_jitter"], "steps_skipped": m["steps_skipped"],
+    return {"steps": m["steps"], "jitter": m["step_period_jitter"], "state_jitter": m["state_period_jitter"],
+            "tau_jitter": m["tau_period_jitter"], "steps_skipped": m["steps_skipped"],
             "zero_thrust_steps": m["zero_thrust_steps"],
             "ticks_skipped": {k: v.get("ticks_skipped", 0) for k, v in nodes.items() if "ticks_skipped" in v},
             "tick_late_p99_us": {k: v["tick_lateness"]["p99_us"] for k, v in nodes.items() if "tick_lateness" in v},
@@ -287,10 +290,11 @@ def main() -> int:
         for layer in (True, False) if args.realtime else ():
             scenario = scale_scenario(args.realtime, args.realtime_duration, tmp, layer)
             rt = realtime(scenario, tmp / f"realtime{scenario.stem}", 2)
-            j = rt["jitter"]
+            j, js, jt = rt["jitter"], rt["state_jitter"], rt["tau_jitter"]
             print(f"\nrealtime, {args.realtime} USVs on 2 plant nodes, safety layer {'on' if layer else 'off'}, "
-                  f"{rt['steps']} steps: step jitter p99 "
-                  f"{j['p99_us']:.0f} us (max {j['max_us']:.0f}), steps skipped {rt['steps_skipped']}, ticks skipped "
+                  f"{rt['steps']} steps: step jitter p99 (max) by the senders' stamps: STATE {js['p99_us']:.0f} us "
+                  f"({js['max_us']:.0f}), TAU {jt['p99_us']:.0f} ({jt['max_us']:.0f}); at the recorder "
+                  f"{j['p99_us']:.0f} us ({j['max_us']:.0f}), steps skipped {rt['steps_skipped']}, ticks skipped "
                   f"{rt['ticks_skipped']}, zero-thrust steps {rt['zero_thrust_steps']}, tick lateness p99 "
                   f"{rt['tick_late_p99_us']}, controller compute p99 {rt['compute_p99_us']:.0f} us, degraded "
                   f"{rt['degraded']}; RSS {_rss_text(rt['rss'])}")

@@ -149,7 +149,7 @@ def run_hil(session: zenoh.Session, keys: Keys, name: str, scenario: Scenario, b
     hull_key = keys.hull(name)
     node._decl.append(session.declare_queryable(hull_key, lambda q: q.reply(hull_key, reply)))
     tau_input = node.ring(keys.tau, MsgType.TAU)
-    state_pub = node.publisher(keys.state(name), MsgType.STATE)
+    state_pub = node.publisher(keys.state(name), MsgType.STATE, len(usv_ids))
     node.declare_alive()
     try:
         await_start(node, lambda plan: {("tau", "tau")})

@@ -92,6 +92,9 @@ def test_realtime_run_keeps_invariants_and_records_jitter(tmp_path):
     # A loaded machine may make a plant miss a few TAUs; the run must still be clean overall.
     assert metrics["zero_thrust_steps"] <= 0.05 * scenario.run.n_steps
     assert metrics["step_period_jitter"]["n"] > 0 and metrics["step_period_jitter"]["max_us"] >= 0
+    # By the senders' stamps, one interval per pair of recorded steps (each step's TAU or a held one).
+    assert metrics["state_period_jitter"]["n"] == metrics["steps"] - 1
+    assert 0 < metrics["tau_period_jitter"]["n"] <= metrics["steps"] - 1
     for name in ("plant/plant-1", "plant/plant-3", "controller/controller", "operator/operator"):
         assert metrics["nodes"][name]["tick_lateness"]["n"] > 0, name
     # Paced by the clock: the loop takes the scenario's duration, not less.

@@ -121,6 +121,30 @@ def test_lenient_assembly_holds_tau_and_skips_steps_without_states():
     assert (asm.steps_skipped, asm.steps_with_held_tau) == (1, 1)
 
 
+def test_steps_carry_their_senders_stamps_for_the_realtime_jitter():
+    """A step's stamp is its last plant's STATE (the step is out once every plant published it) and
+    its own TAU's; a held TAU has none. The jitter meter reads them as the recorder's arrivals."""
+    from usv_swarm.nodes.recorder import JitterMeter
+
+    asm = StepAssembler([1, 2], {"a": [1], "b": [2]}, n_steps=3, strict=False, grace=1)
+    t0, dt_ns = 10**18, 10**7
+    late = {(2, "b"): 3 * 10**6}  # plant b's STATE 2 went out 3 ms late
+    for k in range(4):
+        _add_pieces(asm, k)
+        for plant, usv in (("a", 1), ("b", 2)):
+            sent = t0 + k * dt_ns + late.get((k, plant), 0) + (1000 if plant == "b" else 0)
+            asm.add("state", plant, np.array([k]), _state([usv], k)[None], np.array([sent]))
+        if k != 1:
+            asm.add("tau", "tau", np.array([k]), _tau([1, 2], k)[None], np.array([t0 + k * dt_ns + 5 * 10**6]))
+    block, = asm.ready()
+    assert block.state_sent_ns == [t0 + 1000, t0 + dt_ns + 1000, t0 + 2 * dt_ns + 3 * 10**6 + 1000, t0 + 3 * dt_ns + 1000]
+    assert block.tau_sent_ns == [t0 + 5 * 10**6, None, t0 + 2 * dt_ns + 5 * 10**6, t0 + 3 * dt_ns + 5 * 10**6]
+    meter = JitterMeter(0.01)
+    for k, ns in zip(block.steps.tolist(), block.state_sent_ns):
+        meter.add(k, ns * 1e-9)
+    assert meter.stats.n == 3 and abs(meter.stats.as_dict()["max_us"] - 3000.0) < 1.0
+
+
 def test_blocks_split_where_the_obstacle_set_changes():
     asm = StepAssembler([1], {"a": [1]}, n_steps=3, strict=True, grace=1)
     for k in range(4):
@@ -199,7 +223,7 @@ def test_decode_many_takes_exactly_what_decode_takes(kind, msg_type, dtype, coun
     want = [(item.msg.step, item.msg.records.tobytes()) for item in
             (one_by_one._decode(kind, "usv/s/r/x", p) for p in payloads) if item is not None]
     at_once = _offline_node(5)
-    got = [(int(s), r.tobytes()) for steps, records in at_once.decode_many(kind, "usv/s/r/x", payloads)
+    got = [(int(s), r.tobytes()) for steps, records, _ in at_once.decode_many(kind, "usv/s/r/x", payloads)
            for s, r in zip(steps, records)]
     assert sorted(got) == sorted(want) and 100 < len(want) < 390
     assert at_once.drops == one_by_one.drops and at_once.heard == one_by_one.heard

@@ -33,6 +33,10 @@ class ReadySteps:
     obstacles: np.ndarray
     #: When each step's states were all in (time.monotonic), or None for a step written without them.
     arrival: list
+    #: The senders' own stamps (wall_ns) of each step: the last plant's STATE, and the step's own TAU
+    #: (None where it was held): when the step happened, whenever the recorder got to it.
+    state_sent_ns: list
+    tau_sent_ns: list
 
 
 class StepAssembler:
@@ -58,6 +62,8 @@ class StepAssembler:
         #: Records by step: STATE also by plant node.
         self.states: dict[int, dict[str, np.ndarray]] = {}
         self.state_arrival: dict[int, float] = {}
+        self.state_sent_ns: dict[int, int] = {}
+        self.tau_sent_ns: dict[int, int] = {}
         self.tau: dict[int, np.ndarray] = {}
         self.command: dict[int, np.ndarray] = {}
         self.obstacles: dict[int, np.ndarray] = {}
@@ -67,8 +73,10 @@ class StepAssembler:
         self.steps_with_held_tau = 0
         self.steps_skipped = 0
 
-    def add(self, kind: str, source: str, steps: np.ndarray, records: np.ndarray) -> list[tuple[int, str]]:
-        """Store messages of one key, steps (N,) and records (N, n); return (index, why) of those refused.
+    def add(self, kind: str, source: str, steps: np.ndarray, records: np.ndarray,
+            wall_ns: np.ndarray | None = None) -> list[tuple[int, str]]:
+        """Store messages of one key, steps (N,), records (N, n) and the senders' stamps (N,); return
+        (index, why) of those refused.
 
         A message for a step after `latest_step()` (the furthest any producer can be ahead) is
         refused, so the messages held stay bounded whatever their headers say.
@@ -84,12 +92,17 @@ class StepAssembler:
             for i in np.flatnonzero(unfit):
                 refused.setdefault(int(i), why)
         now = time.monotonic()
+        sent = [None] * len(steps) if wall_ns is None else wall_ns.tolist()
         for i, k in enumerate(steps.tolist()):
             if i in refused:
                 continue
+            if kind == "tau" and sent[i] is not None:
+                self.tau_sent_ns[k] = sent[i]
             if kind != "state":
                 getattr(self, kind)[k] = records[i]
                 continue
+            if sent[i] is not None:
+                self.state_sent_ns[k] = max(sent[i], self.state_sent_ns.get(k, sent[i]))
             got = self.states.setdefault(k, {})
             got[source] = records[i]
             if len(got) == len(self.ids):
@@ -133,6 +146,7 @@ class StepAssembler:
             tau = self.tau.pop(k, None)
             states = self.states.pop(k, None)
             arrival = self.state_arrival.pop(k, None)
+            state_sent, tau_sent = self.state_sent_ns.pop(k, None), self.tau_sent_ns.pop(k, None)
             self.next_step += 1
             if tau is not None:
                 self.held_tau = tau
@@ -140,7 +154,8 @@ class StepAssembler:
                 self.steps_skipped += 1
                 continue
             self.steps_with_held_tau += tau is None
-            written.append((k, states, self.held_tau, self.held["command"], self.held["obstacles"], arrival))
+            written.append((k, states, self.held_tau, self.held["command"], self.held["obstacles"], arrival,
+                            state_sent if have_states else None, tau_sent))
         obstacle_sets = [w[4]["obstacle"].tobytes() for w in written]
         starts = [i for i in range(len(written)) if i == 0 or obstacle_sets[i] != obstacle_sets[i - 1]]
         return [self._block(written[a:b]) for a, b in zip(starts, starts[1:] + [len(written)])]
@@ -151,7 +166,8 @@ class StepAssembler:
             states[:, rows] = float_view(MsgType.STATE, _stack([s[1][plant] for s in steps]))
         return ReadySteps(steps=np.array([s[0] for s in steps]), states=states,
                           tau=_stack([s[2] for s in steps]), command=_stack([s[3] for s in steps])[:, 0],
-                          obstacles=_stack([s[4] for s in steps]), arrival=[s[5] for s in steps])
+                          obstacles=_stack([s[4] for s in steps]), arrival=[s[5] for s in steps],
+                          state_sent_ns=[s[6] for s in steps], tau_sent_ns=[s[7] for s in steps])
 
     def missing(self) -> list[str]:
         k = self.next_step

@@ -158,20 +158,22 @@ class Node(Inbox):
 
         self._decl.append(self.session.declare_subscriber(key, on_sample))
 
-    def publisher(self, key: str, msg_type: MsgType) -> zenoh.Publisher:
-        """A data publisher, probed during the handshake.
+    def publisher(self, key: str, msg_type: MsgType, records: int) -> zenoh.Publisher:
+        """A data publisher of messages of `records` records, probed during the handshake.
 
         Lockstep data must never be dropped (block); realtime data is the latest or nothing (drop).
         """
         pub = self.session.declare_publisher(key, congestion_control=self._congestion)
         self._decl.append(pub)
-        self._probed.append((pub, msg_type))
+        self._probed.append((pub, msg_type, records))
         return pub
 
     def send_probes(self):
-        for pub, msg_type in self._probed:
-            pub.put(encode(msg_type, np.zeros(0, dtype=RECORD_DTYPES[msg_type]), epoch_ns=self.plan.epoch_ns,
-                           step=PROBE_STEP, t_s=0.0, wall_ns=time.time_ns()))
+        # Full-size probes: a publisher's first message of a size costs Zenoh about 10 ms (200 USVs,
+        # 2026-12-23), which made a realtime run's first STATE and TAU miss their ticks.
+        for pub, msg_type, records in self._probed:
+            pub.put(encode(msg_type, np.zeros(records, dtype=RECORD_DTYPES[msg_type]),
+                           epoch_ns=self.plan.epoch_ns, step=PROBE_STEP, t_s=0.0, wall_ns=time.time_ns()))
 
     def ring(self, key: str, msg_type: MsgType) -> "Latest":
         return Latest(self, key, msg_type)

@@ -100,7 +100,7 @@ class OperatorInputs:
         for queued in self._queues:
             for item in queued.take():
                 came = True
-                for steps, records in self._node.decode_many(item.kind, item.key, item.payloads):
+                for steps, records, _ in self._node.decode_many(item.kind, item.key, item.payloads):
                     self.add(item.kind, item.key, steps, records, k)
         return came
 
@@ -142,7 +142,7 @@ def tau_flags(out) -> np.ndarray:
 class _TauPublisher:
     def __init__(self, node: Node, usv_ids: np.ndarray):
         self._node = node
-        self._pub = node.publisher(node.keys.tau, MsgType.TAU)
+        self._pub = node.publisher(node.keys.tau, MsgType.TAU, len(usv_ids))
         self._records = np.zeros(len(usv_ids), dtype=TAU_DTYPE)
         self._records["usv"] = usv_ids
 

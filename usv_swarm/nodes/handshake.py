@@ -2,7 +2,7 @@
 
 The controller waits until an operator, a recorder and plant nodes hosting every USV of
 the scenario are present, then publishes ``start`` with the run's epoch and its members.
-From then until ``go`` every member sends probes (empty messages of step `PROBE_STEP`) on
+From then until ``go`` every member sends probes (messages of step `PROBE_STEP`, zeros of the real size) on
 each of its data keys. A member answers ``ready`` once it sees every member's token and
 has heard a probe on each of its inputs from each sender, and the controller publishes
 ``go`` once every member is ready and its own inputs are heard. A visible token alone is

@@ -145,8 +145,10 @@ class Inbox:
             exc, self._deferred = self._deferred, None
             raise exc
 
-    def decode_many(self, kind: str, key: str, payloads: list[bytes]) -> list[tuple[np.ndarray, np.ndarray]]:
-        """The usable ones of messages of one key, at once: (steps (N,), records (N, n)) per message size.
+    def decode_many(self, kind: str, key: str,
+                    payloads: list[bytes]) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """The usable ones of messages of one key, at once: (steps (N,), records (N, n), the senders'
+        wall_ns (N,)) per message size.
 
         Takes exactly what `_decode` takes, in a few array operations per size; the others go
         through `_decode` one by one, which drops them with the reason (or counts a probe).
@@ -156,13 +158,15 @@ class Inbox:
             sizes.setdefault(len(payload), []).append(payload)
         return [self._decode_one_size(kind, key, same) for same in sizes.values()]
 
-    def _decode_one_size(self, kind: str, key: str, payloads: list[bytes]) -> tuple[np.ndarray, np.ndarray]:
+    def _decode_one_size(self, kind: str, key: str,
+                         payloads: list[bytes]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         msg_type = DATA_KINDS[kind]
         batch = decode_many(payloads, msg_type) if self.plan is not None else None
         if batch is None:
             for payload in payloads:
                 self._decode(kind, key, payload)
-            return np.zeros(0, dtype=np.int64), np.zeros((0, 0), dtype=RECORD_DTYPES[msg_type])
+            return (np.zeros(0, dtype=np.int64), np.zeros((0, 0), dtype=RECORD_DTYPES[msg_type]),
+                    np.zeros(0, dtype=np.int64))
         headers, records = batch
         ok = ((headers["magic"] == MAGIC) & (headers["version"] == PROTOCOL_VERSION)
               & (headers["type"] == msg_type) & (headers["count"] == records.shape[1])
@@ -170,7 +174,7 @@ class Inbox:
               & plausible(msg_type, records))
         for i in np.flatnonzero(~ok):
             self._decode(kind, key, payloads[i])
-        return headers["step"][ok], records[ok]
+        return headers["step"][ok], records[ok], headers["wall_ns"][ok]
 
     def drain(self) -> tuple[list[Item], RunAborted | None]:
         """Items already in the inbox, without waiting and without raising for lost peers or aborts.

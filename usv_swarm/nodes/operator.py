@@ -83,8 +83,8 @@ class _Publisher:
         self._node = node
         self._scenario = scenario
         self._teleop = teleop
-        self._cmd_pub = node.publisher(node.keys.command, MsgType.COMMAND)
-        self._obs_pub = node.publisher(node.keys.obstacles, MsgType.OBSTACLES)
+        self._cmd_pub = node.publisher(node.keys.command, MsgType.COMMAND, 1)
+        self._obs_pub = node.publisher(node.keys.obstacles, MsgType.OBSTACLES, len(scenario.obstacles))
         self._command = np.zeros(1, dtype=COMMAND_DTYPE)
         self._obstacles = np.zeros(len(scenario.obstacles), dtype=OBSTACLE_DTYPE)
         self._obstacles["obstacle"] = [ob.id for ob in scenario.obstacles]

@@ -31,7 +31,7 @@ from usv_swarm.wire import STATE_DTYPE, MsgType, StateFlag, TauFlag, encode
 class _StatePublisher:
     def __init__(self, node: Node, plant: Plant):
         self._node = node
-        self._pub = node.publisher(node.keys.state(node.name), MsgType.STATE)
+        self._pub = node.publisher(node.keys.state(node.name), MsgType.STATE, len(plant.vehicle_ids))
         self._records = np.zeros(len(plant.vehicle_ids), dtype=STATE_DTYPE)
         self._records["usv"] = plant.vehicle_ids
         self._states = float_view(MsgType.STATE, self._records)

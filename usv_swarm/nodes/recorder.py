@@ -73,6 +73,24 @@ class JitterMeter:
         self._last = (k, arrival)
 
 
+class _Jitters:
+    """A realtime run's step jitter three ways: where the recorder saw each step whole (its own wake-ups
+    included: it runs at nice 10), and by the senders' stamps, the last plant's STATE and the TAU."""
+
+    def __init__(self, dt_s: float):
+        self.arrival, self.state_sent, self.tau_sent = JitterMeter(dt_s), JitterMeter(dt_s), JitterMeter(dt_s)
+
+    def add(self, block: ReadySteps):
+        for k, arrival, state_ns, tau_ns in zip(block.steps.tolist(), block.arrival, block.state_sent_ns,
+                                                block.tau_sent_ns):
+            if arrival is not None:
+                self.arrival.add(k, arrival)
+            if state_ns is not None:
+                self.state_sent.add(k, state_ns * 1e-9)
+            if tau_ns is not None:
+                self.tau_sent.add(k, tau_ns * 1e-9)
+
+
 def _record(writer: ResultsWriter, usv_ids, dt: float, block: ReadySteps, spread: SigmaNormalisation):
     """Hand `block` to the writer as the in-process run records the same steps."""
     command, obstacles, tau = block.command, block.obstacles, block.tau
@@ -99,11 +117,11 @@ def _store(node: Node, assembler: StepAssembler, items: list[Item], write) -> li
         if item.kind not in DATA_KINDS:
             continue
         if item.payloads is None:  # decoded already: the handshake's backlog, a final drain
-            chunks = [(np.array([item.msg.step]), item.msg.records[None])]
+            chunks = [(np.array([item.msg.step]), item.msg.records[None], np.array([item.msg.wall_ns]))]
         else:
             chunks = node.decode_many(item.kind, item.key, item.payloads)
-        for steps, records in chunks:
-            for _, why in assembler.add(item.kind, item.source, steps, records):
+        for steps, records, wall_ns in chunks:
+            for _, why in assembler.add(item.kind, item.source, steps, records, wall_ns):
                 node.drop(item.key, why)
             if not assembler.strict:
                 write()
@@ -200,8 +218,8 @@ def _run(node: Node, assembler: StepAssembler, writer: ResultsWriter, progress_l
     plan = node.plan
     others = [n for n in plan.members if n != node.name]
     producers = plan.names("plant") + [plan.controller]
-    # Only realtime reports it; lockstep's step spacing is the run's speed, not a clock's.
-    jitter = None if assembler.strict else JitterMeter(plan.step_s)
+    # Only realtime reports them; lockstep's step spacing is the run's speed, not a clock's.
+    jitter = None if assembler.strict else _Jitters(plan.step_s)
 
     def write():
         _write_ready(node, assembler, writer, jitter, progress_lines)
@@ -245,7 +263,9 @@ def _run(node: Node, assembler: StepAssembler, writer: ResultsWriter, progress_l
         plants = [nodes[f"plant/{n}"] for n in plan.names("plant") if f"plant/{n}" in nodes]
         # Step k of a realtime run is due at t0_wall_ns + k step_s: trajectory.csv's t on the wall
         # clock, to line the record up with logs made elsewhere (a boat's own telemetry).
-        extra.update(t0_wall_ns=plan.t0_wall_ns, step_period_jitter=jitter.stats.as_dict(),
+        extra.update(t0_wall_ns=plan.t0_wall_ns, step_period_jitter=jitter.arrival.stats.as_dict(),
+                     state_period_jitter=jitter.state_sent.stats.as_dict(),
+                     tau_period_jitter=jitter.tau_sent.stats.as_dict(),
                      steps_skipped=assembler.steps_skipped,
                      steps_with_held_tau=assembler.steps_with_held_tau,
                      zero_thrust_steps=sum(s.get("zero_thrust_steps", 0) for s in nodes.values()),
@@ -274,13 +294,12 @@ def degradation(metrics: dict) -> dict:
     return {k: metrics[k] for k in DEGRADATIONS if metrics.get(k)}
 
 
-def _write_ready(node: Node, assembler: StepAssembler, writer: ResultsWriter, jitter: JitterMeter | None,
+def _write_ready(node: Node, assembler: StepAssembler, writer: ResultsWriter, jitter: _Jitters | None,
                  progress_lines: bool):
     for block in assembler.ready():
         _record(writer, assembler.usv_ids, node.plan.step_s, block, node.scenario.controller.sigma_normalisation)
-        for k, arrival in zip(block.steps.tolist(), block.arrival) if jitter is not None else ():
-            if arrival is not None:
-                jitter.add(k, arrival)
+        if jitter is not None:
+            jitter.add(block)
         written = block.steps + 1
         for step in written[written % PROGRESS_EVERY == 0].tolist():
             node.event("progress", step=step)
