@@ -97,6 +97,9 @@ def test_realtime_run_keeps_invariants_and_records_jitter(tmp_path):
     assert 0 < metrics["tau_period_jitter"]["n"] <= metrics["steps"] - 1
     for name in ("plant/plant-1", "plant/plant-3", "controller/controller", "operator/operator"):
         assert metrics["nodes"][name]["tick_lateness"]["n"] > 0, name
+        scheduling = metrics["nodes"][name]["scheduling"]
+        assert scheduling == "SCHED_FIFO 10" or scheduling.startswith("normal (SCHED_FIFO 10 refused"), name
+    assert metrics["nodes"]["recorder/recorder"]["scheduling"] == "normal"  # nothing waits for it
     # Paced by the clock: the loop takes the scenario's duration, not less.
     # Paced by the wall clock, never ahead of it; a loaded host can only make it end late.
     assert scenario.run.duration_s - 0.1 <= metrics["loop_wall_time_s"] <= scenario.run.duration_s + 3.0

@@ -2,10 +2,15 @@
 
 import json
 import logging
+import os
+import shutil
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 
+from conftest import PROJECT_ROOT
 from usv_swarm.distributed import split_usvs
 from usv_swarm.nodes.checks import implausible_records
 from usv_swarm.nodes.clocks import Stats
@@ -227,3 +232,31 @@ def test_decode_many_takes_exactly_what_decode_takes(kind, msg_type, dtype, coun
            for s, r in zip(steps, records)]
     assert sorted(got) == sorted(want) and 100 < len(want) < 390
     assert at_once.drops == one_by_one.drops and at_once.heard == one_by_one.heard
+
+
+def _scheduling_in_a_process(priority: int, unprivileged: bool) -> list[str]:
+    """use_fifo_scheduling in a fresh process; `unprivileged`: in a user namespace, without CAP_SYS_NICE."""
+    code = ("import os\n"
+            "from usv_swarm.nodes import clocks\n"
+            f"print(clocks.use_fifo_scheduling({priority}))\n"
+            "print(clocks.scheduling)\n"
+            "print(os.sched_getscheduler(0) == os.SCHED_FIFO)\n")
+    prefix = ["unshare", "--user", "--map-root-user"] if unprivileged else []
+    done = subprocess.run([*prefix, sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                          cwd=PROJECT_ROOT, env={**os.environ, "PYTHONPATH": str(PROJECT_ROOT)})
+    assert done.returncode == 0, done.stderr
+    return done.stdout.splitlines()
+
+
+@pytest.mark.skipif(not hasattr(os, "SCHED_FIFO"), reason="SCHED_FIFO is Linux's")
+def test_realtime_scheduling_is_taken_where_allowed_and_refused_with_the_reason():
+    """SCHED_FIFO where the process may (root or CAP_SYS_NICE); otherwise the normal scheduler, the
+    reason in the warning and in the node's stats, and no failure. Priority 0 leaves the process alone."""
+    if os.geteuid() == 0:
+        assert _scheduling_in_a_process(10, unprivileged=False) == ["None", "SCHED_FIFO 10", "True"]
+    if os.geteuid() == 0 and shutil.which("unshare") is None:
+        pytest.skip("no unshare(1) to take CAP_SYS_NICE away")
+    warning, recorded, fifo = _scheduling_in_a_process(10, unprivileged=os.geteuid() == 0)
+    assert "refused SCHED_FIFO 10" in warning and "--realtime-priority 0" in warning
+    assert recorded.startswith("normal (SCHED_FIFO 10 refused") and fifo == "False"
+    assert _scheduling_in_a_process(0, unprivileged=False) == ["None", "normal", "False"]

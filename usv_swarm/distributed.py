@@ -299,7 +299,7 @@ def run_distributed(scenario: Scenario, out_dir: str | Path, mode: str, args=Non
 
     `args` is the `run` command's namespace; optional attributes:
     ``zenoh_config``, ``plant_nodes`` (default 1), ``stale_periods``, ``start_timeout``,
-    ``input_timeout``, ``quiet``, ``parquet``, ``mcap`` (default auto), ``foxglove_ws``. A run that fails
+    ``input_timeout``, ``realtime_priority``, ``quiet``, ``parquet``, ``mcap`` (default auto), ``foxglove_ws``. A run that fails
     part way returns its metrics marked incomplete; one that records nothing raises `DistributedRunError`.
     """
     out_dir = Path(out_dir)
@@ -307,7 +307,7 @@ def run_distributed(scenario: Scenario, out_dir: str | Path, mode: str, args=Non
     # Compiled here, once, so that no node compiles within its start timeout.
     controller.warm_up()
     options = []
-    for attr in ("stale_periods", "start_timeout", "input_timeout"):
+    for attr in ("stale_periods", "start_timeout", "input_timeout", "realtime_priority"):
         if getattr(args, attr, None) is not None:
             options += [f"--{attr.replace('_', '-')}", str(getattr(args, attr))]
     cluster = Cluster(scenario.source, mode, out_dir / "logs", swarm=scenario.run.swarm,

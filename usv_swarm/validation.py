@@ -50,6 +50,17 @@ def positive_count(text: str) -> int:
     return value
 
 
+def fifo_priority(text: str) -> int:
+    """An argparse type: a SCHED_FIFO priority 1-99, or 0 for the normal scheduler."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number 0-99, got {text!r}") from None
+    if not 0 <= value <= 99:
+        raise argparse.ArgumentTypeError(f"must be 0 (normal scheduling) or a priority 1-99, got {text!r}")
+    return value
+
+
 def check_teleop_command(x_m: float, y_m: float, sigma_m2: float) -> tuple[float, float, float]:
     """X_h = (x, y, sigma_d) of a teleop command, or `ValueError` naming every field out of range."""
     problems = []

@@ -28,7 +28,7 @@ def add_timing_arguments(parser: argparse.ArgumentParser) -> None:
 
     Each must be finite and > 0 (a whole number >= 1 for --stale-periods): argparse refuses others.
     """
-    from usv_swarm.validation import positive_count, positive_seconds
+    from usv_swarm.validation import fifo_priority, positive_count, positive_seconds
 
     parser.add_argument("--start-timeout", type=positive_seconds, default=10.0, metavar="S",
                         help="how long to wait for the other nodes at the start [s]")
@@ -36,6 +36,10 @@ def add_timing_arguments(parser: argparse.ArgumentParser) -> None:
                         help="a connected member silent this long ends the run [s]")
     parser.add_argument("--stale-periods", type=positive_count, default=5, metavar="N",
                         help="realtime: TAU more than N steps old means zero thrust")
+    parser.add_argument("--realtime-priority", type=fifo_priority, default=10, metavar="P",
+                        help="realtime: the plant, controller and operator nodes run under SCHED_FIFO at "
+                             "priority P (default 10; 0: the normal scheduler); where the OS refuses "
+                             "(no CAP_SYS_NICE, rtprio limit), normally, with a warning")
 
 
 def add_parquet_argument(parser: argparse.ArgumentParser) -> None:
@@ -150,6 +154,7 @@ def _raise_terminated(signum, _frame):
 
 def _cmd_node(args) -> int:
     from plants import PlantError
+    from usv_swarm.nodes.clocks import REALTIME_PATH_ROLES, use_fifo_scheduling
     from usv_swarm.nodes.common import node_runtime
     from usv_swarm.nodes.errors import RunEnded, StartRefused
     from usv_swarm.localrun import LocalRunError
@@ -164,6 +169,11 @@ def _cmd_node(args) -> int:
     log = logging.getLogger(f"usv_swarm.node.{name}")
     logging.basicConfig(level=logging.INFO, stream=sys.stderr,
                         format=f"%(asctime)s {args.role} '{name}' %(levelname)s: %(message)s")
+    if args.mode == "realtime" and args.role in REALTIME_PATH_ROLES:
+        # Before Zenoh starts its threads, which then inherit the policy.
+        refused = use_fifo_scheduling(args.realtime_priority)
+        if refused:
+            log.warning("%s", refused)
     signal.signal(signal.SIGTERM, _raise_terminated)
     signal.signal(signal.SIGINT, _raise_terminated)
     plant = None

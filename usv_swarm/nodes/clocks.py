@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 import time
 
 import numpy as np
@@ -10,6 +11,33 @@ import numpy as np
 #: Realtime: how far ahead of its own clock a node accepts a message [s]; covers the clock
 #: offsets of hosts kept in step by NTP. Later steps are dropped and counted.
 REALTIME_AHEAD_S = 0.5
+#: Realtime: the nodes whose ticks a step waits for, run under SCHED_FIFO (`use_fifo_scheduling`).
+#: The recorder stays at nice 10: nothing waits for it.
+REALTIME_PATH_ROLES = ("plant", "controller", "operator")
+#: How this process is scheduled, for its node's stats (metrics.json: nodes.*.scheduling).
+scheduling = "normal"
+
+
+def use_fifo_scheduling(priority: int) -> str | None:
+    """Run this process under SCHED_FIFO at `priority` (0: leave it); None, or why the OS refused.
+
+    A 200-USV realtime run on 2 loaded cores (2026-12-23): p99 step jitter by the plants' stamps
+    2.1-2.7 ms under the normal scheduler, 0.5-0.6 ms under SCHED_FIFO 10, and the controller's tick
+    lateness p99 1.5-2.8 ms against 0.1 ms. Linux keeps 5 % of each second for other tasks
+    (sched_rt_runtime_us), so a node stuck in a loop cannot lock a core.
+    """
+    global scheduling
+    if priority == 0:
+        return None
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError) as exc:  # EPERM without CAP_SYS_NICE; no SCHED_FIFO off Linux
+        scheduling = f"normal (SCHED_FIFO {priority} refused: {exc})"
+        return (f"realtime priority: the OS refused SCHED_FIFO {priority} ({exc}); this node runs under the "
+                "normal scheduler and its ticks may be late on a busy host (grant CAP_SYS_NICE or an rtprio "
+                "limit, or pass --realtime-priority 0 to say so)")
+    scheduling = f"SCHED_FIFO {priority}"
+    return None
 
 
 class Stats:

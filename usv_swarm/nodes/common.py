@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import zenoh
 
+from usv_swarm.nodes import clocks
 from usv_swarm.nodes.errors import PeerLost, RunAborted, RunEnded
 from usv_swarm.nodes.inbox import Inbox, Item, Latest
 from usv_swarm.scenario import Scenario, scenario_to_dict
@@ -200,7 +201,7 @@ class Node(Inbox):
         """What every node reports about itself: messages dropped, peak memory, CPU time so far."""
         usage = resource.getrusage(resource.RUSAGE_SELF)
         return {"dropped": sum(self.drops.values()), "peak_rss_mb": round(usage.ru_maxrss / 1024, 1),
-                "cpu_s": round(usage.ru_utime + usage.ru_stime, 2)}
+                "cpu_s": round(usage.ru_utime + usage.ru_stime, 2), "scheduling": clocks.scheduling}
 
     def announce_finished(self, stats: dict):
         """Tell the others this node's part is done (its disappearance is then no failure)."""
