@@ -156,14 +156,41 @@ def pair_cutoff_m(eta: np.ndarray, nu: np.ndarray, hull: HullModel, params: Cont
 
 
 @jit
+def _may_fail_at_their_distance(p, nu, D, Dp, m11, m22, du, dv, T, near_m, alpha, pairs):
+    """(S8) The rows (i, j) of `pairs` whose residual (S6) may be negative at their own distance d.
+
+    The cutoff R_ij bounds |n'| by 2 W / r for every pair; at distance d it is at most
+    (|w_i| + |w_j|) / d. Each USV's rate bound B_i is B0_i + bmax_i |n'| (S5: |c'|, |s'| <= |r_i| + |n'|),
+    so a pair cannot fail when alpha (d - r - bmax_i - bmax_j) > |w_i| + |w_j| + B0_i + B0_j
+    + (bmax_i + bmax_j)(|w_i| + |w_j|) / max(d, r): tested at d / 1.01, as R_ij is at 1.01 R_ij.
+    """
+    u, v, r = nu[:, 0], nu[:, 1], nu[:, 2]
+    speed = np.hypot(u, v)
+    sway_run = m22 / dv
+    b_max = D + sway_run * np.abs(v)
+    rate_still = (Dp * (np.abs(m22 * v * r) + du * np.abs(u) + T) / m11
+                  + sway_run * np.abs((m11 * u * r + dv * v) / m22) + b_max * np.abs(r))
+    keep = np.empty(pairs.shape[0], dtype=np.bool_)
+    for k in range(pairs.shape[0]):
+        i, j = pairs[k, 0], pairs[k, 1]
+        d = np.hypot(p[i, 0] - p[j, 0], p[i, 1] - p[j, 1]) / 1.01
+        closing = speed[i] + speed[j]
+        turning = (b_max[i] + b_max[j]) * closing / max(d, near_m)
+        keep[k] = alpha * (d - near_m - b_max[i] - b_max[j]) <= closing + rate_still[i] + rate_still[j] + turning
+    return pairs[keep]
+
+
+@jit
 def candidate_usv_pairs(eta, nu, D, Dp, m11, m22, du, dv, T, near_m, alpha):
-    """The USV pairs (i, j), i < j, the layer must consider: all for a small swarm, else those within (S8)."""
+    """The USV pairs (i, j), i < j, the layer must consider: all for a small swarm, else those that may
+    fail (S8): the grid's pairs within each one's R_ij, then each tested at its own distance."""
     if eta.shape[0] <= ALL_PAIRS_UP_TO:
         pairs = usv_pairs_within(eta[:, :2], np.inf)
     else:
         # 1 % beyond the bound: the bound is exact arithmetic, the distances are floats.
-        pairs = usv_pairs_within_reach(eta[:, :2], near_m, pair_reach_m(nu, D, Dp, m11, m22, du, dv, T, near_m, alpha),
-                                       1.01)
+        within = usv_pairs_within_reach(eta[:, :2], near_m, pair_reach_m(nu, D, Dp, m11, m22, du, dv, T, near_m,
+                                                                         alpha), 1.01)
+        pairs = _may_fail_at_their_distance(eta[:, :2], nu, D, Dp, m11, m22, du, dv, T, near_m, alpha, within)
     return pairs[:, 0].copy(), pairs[:, 1].copy()
 
 

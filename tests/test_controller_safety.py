@@ -233,4 +233,12 @@ def test_no_pair_beyond_its_own_cutoff_can_fail():
     assert np.all(least[beyond] > 0.0)
     # The bound is not idle: within it some pairs can fail, and the fast USV reaches farther.
     assert np.any(least[~beyond] < 0.0)
+    # The layer's pairs (each also tested at its own distance): every pair left out cannot fail either,
+    # and they are fewer than those within the cutoff.
+    from controller import candidate_pairs
+    taken = np.zeros((n, n), dtype=bool)
+    taken[candidate_pairs(eta, nu, hull(n), params)] = True
+    left_out = ~taken[every]
+    assert np.all(least[left_out] > 0.0)
+    assert taken[every].sum() < (~beyond).sum()
     assert cutoff[every[0] == 0].min() > 2.0 * np.median(cutoff[every[0] != 0])
