@@ -122,29 +122,9 @@ def _cross_pairs_grid(p, q, radius_q, self_pairs):
 
 
 @jit
-def _reach_cells(p, cell_m):
-    """The grid of `_cell_table` with cells of exactly cell_m (no growth): its table."""
-    n = p.shape[0]
-    x0, y0 = p[:, 0].min(), p[:, 1].min()
-    columns = int(np.floor((p[:, 0].max() - x0) / cell_m)) + 1
-    rows = int(np.floor((p[:, 1].max() - y0) / cell_m)) + 1
-    cell = np.floor((p[:, 0] - x0) / cell_m).astype(np.int64) * rows + np.floor((p[:, 1] - y0) / cell_m).astype(np.int64)
-    start = np.zeros(columns * rows + 1, dtype=np.int64)
-    for k in range(n):
-        start[cell[k] + 1] += 1
-    start = np.cumsum(start)
-    fill = start[:-1].copy()
-    order = np.empty(n, dtype=np.int64)
-    for k in range(n):
-        order[fill[cell[k]]] = k
-        fill[cell[k]] += 1
-    return x0, y0, columns, rows, start, order
-
-
-@jit
-def _scan_reach(p, offset_m, reach_m, factor, cell_m, table, first, second):
+def _scan_reach(p, offset_m, reach_m, factor, table, first, second):
     """Fill first/second with the pairs of `usv_pairs_within_reach`, unordered; their count, or -1 if too short."""
-    x0, y0, columns, rows, start, order = table
+    x0, y0, cell_m, columns, rows, start, order = table
     count = 0
     for a in range(p.shape[0]):
         # a finds (a, b) when b's reach is shorter, or as long and b later: then the pair's radius is
@@ -188,12 +168,12 @@ def usv_pairs_within_reach(p: np.ndarray, offset_m: float, reach_m: np.ndarray, 
     # Cells of a third of the median pair's radius (its scan then looks at about 5 r^2 of cells for a
     # circle of 3.1 r^2), but no more cells than 16 per point.
     cell_m = max(factor * (offset_m + 2.0 * np.median(reach_m)) / 3.0, span / np.sqrt(16.0 * n), 1e-9)
-    table = _reach_cells(p, cell_m)
+    table = _cell_table(p, cell_m)
     first, second = np.empty(8 * n + 16, dtype=np.intp), np.empty(8 * n + 16, dtype=np.intp)
-    count = _scan_reach(p, offset_m, reach_m, factor, cell_m, table, first, second)
+    count = _scan_reach(p, offset_m, reach_m, factor, table, first, second)
     while count < 0:
         first, second = np.empty(4 * first.shape[0], dtype=np.intp), np.empty(4 * first.shape[0], dtype=np.intp)
-        count = _scan_reach(p, offset_m, reach_m, factor, cell_m, table, first, second)
+        count = _scan_reach(p, offset_m, reach_m, factor, table, first, second)
     # Counting sort by the first index, then each point's few partners by the second.
     start = np.zeros(n + 1, dtype=np.int64)
     for k in range(count):

@@ -5,6 +5,7 @@ per step for the metrics, a repr per value for the CSV text. Random data, random
 boundaries, with obstacles and without, coincident USVs, values of every magnitude.
 """
 
+import json
 import math
 
 import numpy as np
@@ -12,7 +13,8 @@ import pytest
 from scipy.spatial import cKDTree
 
 from usv_swarm import results_block
-from usv_swarm.results import MetricsOnly, ResultsWriter
+from usv_swarm.results import ResultsWriter
+from usv_swarm.results_steps import MetricsOnly
 from usv_swarm.run_metrics import ALL_PAIRS_MAX_USVS, SETTLED_AFTER_S, nearest_separation_m
 
 
@@ -245,3 +247,49 @@ def test_each_steps_separation_is_the_kd_trees(n):
             assert np.isnan(got[k])
             continue
         assert got[k] == cKDTree(p).query(p, k=2)[0][:, 1].min(), k
+
+
+@pytest.mark.parametrize("parquet", [False, True])
+def test_the_background_writer_writes_the_same_bytes(tmp_path, parquet):
+    """The in-process run's writer thread: every file byte for byte the writer's own, metrics.json too
+    (but its wall time), with the obstacle set changing mid-run (a block handed on early)."""
+    rng = np.random.default_rng(5)
+    steps = random_steps(rng, 7, 3, 700) + random_steps(rng, 7, 2, 300)
+    for s in steps[700:]:
+        s["t"] += 700 * 0.13
+    folders = {}
+    for background in (False, True):
+        out = tmp_path / f"background_{background}"
+        feed_rng = np.random.default_rng(9)
+        with ResultsWriter(out, {"run": {"name": "x"}}, 4.0, parquet=parquet, background=background) as writer:
+            feed(writer, steps[:700], list(range(1, 8)), [1, 2, 3], feed_rng)
+            feed(writer, steps[700:], list(range(1, 8)), [1, 2], feed_rng)
+            writer.finish(mode="test")
+        folders[background] = out
+    names = sorted(p.name for p in folders[False].iterdir())
+    assert names == sorted(p.name for p in folders[True].iterdir()) and ("trajectory.parquet" in names) == parquet
+    for name in names:
+        a, b = (folders[bg] / name for bg in (False, True))
+        if name == "metrics.json":
+            ma, mb = (json.loads(p.read_text()) for p in (a, b))
+            assert {k: v for k, v in ma.items() if k != "wall_time_s"} == {k: v for k, v in mb.items()
+                                                                          if k != "wall_time_s"}
+        else:
+            assert a.read_bytes() == b.read_bytes(), name
+
+
+def test_background_work_keeps_order_and_stops_at_the_first_failure():
+    from usv_swarm.results_background import BackgroundWork
+
+    done = []
+    work = BackgroundWork("test")
+
+    def fail():
+        raise OSError("disk full")
+
+    for k in range(20):
+        work.put(done.append, k)
+    work.put(fail)
+    work.put(done.append, "after")
+    work.finish()
+    assert done == list(range(20)) and isinstance(work.failure, OSError)

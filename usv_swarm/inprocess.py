@@ -13,7 +13,8 @@ from plants import CompositePlant, FmuPlant, Plant
 from plants.fmu_exporters import embedded_python
 from plants.process import ProcessPlant
 from usv_swarm.loop import SwarmController
-from usv_swarm.results import MetricsOnly, ResultsWriter
+from usv_swarm.results import ResultsWriter
+from usv_swarm.results_steps import MetricsOnly
 from usv_swarm.results_mcap import foxglove_output
 from usv_swarm.results_parquet import wants_parquet
 from usv_swarm.scenario import HullSpec, Scenario, scenario_to_dict
@@ -86,7 +87,8 @@ def run_inprocess(scenario: Scenario, out_dir: str | Path | None, *, progress: b
         recorder = (MetricsOnly(r_r) if out_dir is None
                     else ResultsWriter(out_dir, scenario_to_dict(scenario), r_r, parquet=wants_parquet(parquet, rows),
                                        foxglove=foxglove_output(mcap, foxglove_ws, rows,
-                                                                scenario.controller.sigma_normalisation)))
+                                                                scenario.controller.sigma_normalisation),
+                                       background=True))
         with recorder as writer:
             bar = tqdm(total=n_steps, unit="step", disable=not progress, desc=scenario.run.name,
                        mininterval=0.5)

@@ -25,7 +25,8 @@ Files (SI units, NED, rad):
   over the following step;
 - ``obstacles.csv``: ``t, obstacle, x, y, radius_safe_m, radius_avoid_m``;
 - ``task_errors.csv``: ``t, e1, e2, e3`` (Eq. 6) plus the target ``target_x, target_y``;
-- ``metrics.json`` (`usv_swarm.run_metrics`), ``scenario.toml``; ``plots/`` is drawn from these files;
+- ``metrics.json`` (`usv_swarm.run_metrics`; `MetricsOnly`, `usv_swarm.results_steps`, computes it
+  without files), ``scenario.toml``; ``plots/`` is drawn from these files;
 - with ``parquet``, ``trajectory.parquet``, ``obstacles.parquet``, ``task_errors.parquet``:
   the same rows, columnar (`usv_swarm.results_parquet`);
 - with ``foxglove``, ``run.mcap`` for Foxglove and/or a live Foxglove WebSocket server, fed the
@@ -40,13 +41,13 @@ import os
 import time
 from pathlib import Path
 
-import numpy as np
 import tomli_w
 
+from usv_swarm.results_background import BackgroundWork
 from usv_swarm.results_block import CSV_COLUMNS, StepBlock, csv_text
 from usv_swarm.results_mcap import MCAP_TMP_NAME, FoxgloveLog, FoxgloveOutput, LiveServerError
 from usv_swarm.results_parquet import ParquetTables, parquet_name
-from usv_swarm.run_metrics import RunMetrics
+from usv_swarm.results_steps import BlockRecorder
 
 #: Room kept free in the results folder during a run, so that a full disk still leaves
 #: space for the final metrics.json (which, with the nodes' statistics, stays below 16 KiB).
@@ -119,98 +120,7 @@ def close_abandoned(out_dir: Path, reason: str) -> dict | None:
     return doc
 
 
-class _BlockRecorder:
-    """Takes steps one at a time (`record`) or several at once (`record_steps`), hands on whole blocks."""
-
-    def __init__(self, usv_safe_radius_m: float):
-        self.metrics = RunMetrics(usv_safe_radius_m=usv_safe_radius_m)
-        self._block: StepBlock | None = None
-        self._t = None
-
-    def record(self, t: float, usv_ids, states: np.ndarray, tau: np.ndarray, psi_err: np.ndarray,
-               obstacle_ids, obstacle_positions: np.ndarray, obstacle_safe_radius_m: np.ndarray,
-               obstacle_avoid_radius_m: np.ndarray, e_h: np.ndarray, target: np.ndarray,
-               saturated_u: np.ndarray, saturated_r: np.ndarray, *, safety=None, sigma=None):
-        """Append one step: states (n, 6), tau (n, 2), psi_err (n,), obstacles (m, 2), e_h (3,).
-
-        `safety` = (active, unavoidable_usv, unavoidable_obstacle, evading, evasion_late), bool (n,) each: what the
-        safety layer did (the ``safety_*`` keys of metrics.json). `sigma`: the commanded sigma_d [m^2], X_h[2]
-        (run.mcap draws the spread it asks for).
-        """
-        block = self._block_for(usv_ids, obstacle_ids)
-        block.put(block.size, t, states, tau, psi_err, obstacle_positions, obstacle_safe_radius_m,
-                  obstacle_avoid_radius_m, e_h, target, saturated_u, saturated_r, safety, sigma)
-        block.size += 1
-        self._t = t
-        self._recorded()
-
-    def record_steps(self, t_s: np.ndarray, usv_ids, states: np.ndarray, tau: np.ndarray, psi_err: np.ndarray,
-                     obstacle_ids, obstacle_positions: np.ndarray, obstacle_safe_radius_m: np.ndarray,
-                     obstacle_avoid_radius_m: np.ndarray, e_h: np.ndarray, target: np.ndarray,
-                     saturated_u: np.ndarray, saturated_r: np.ndarray, *, safety=None, sigma=None):
-        """Append B consecutive steps: `record`'s arrays with a leading step axis, t_s (B,)."""
-        done = 0
-        while done < len(t_s):
-            block = self._block_for(usv_ids, obstacle_ids)
-            take = min(len(t_s) - done, block.capacity - block.size)
-            rows = slice(done, done + take)
-            block.put(slice(block.size, block.size + take), t_s[rows], states[rows], tau[rows], psi_err[rows],
-                      obstacle_positions[rows], obstacle_safe_radius_m[rows], obstacle_avoid_radius_m[rows],
-                      e_h[rows], target[rows], saturated_u[rows], saturated_r[rows],
-                      None if safety is None else [a[rows] for a in safety], None if sigma is None else sigma[rows])
-            block.size += take
-            done += take
-            self._t = float(t_s[done - 1])
-            self._recorded()
-
-    @property
-    def recorded_steps(self) -> int:
-        """Steps recorded so far, those still in the block included."""
-        return self.metrics.steps + (self._block.size if self._block is not None else 0)
-
-    def _block_for(self, usv_ids, obstacle_ids) -> StepBlock:
-        """The block to add to: the current one (never full: `_recorded` writes it) unless it holds
-        other USVs or obstacles."""
-        block = self._block
-        if block is not None and block.holds(usv_ids, obstacle_ids):
-            return block
-        self._write_block()
-        self._block = StepBlock(usv_ids, obstacle_ids)
-        return self._block
-
-    def _write_block(self):
-        """Hand on the steps held (measure them; `ResultsWriter` writes them too) and empty the block."""
-        block = self._block
-        if block is not None and block.size:
-            self.metrics.add_block(*block.metrics_arguments())
-            block.size = 0
-
-    def _recorded(self):
-        if self._block.size == self._block.capacity:
-            self._write_block()
-
-
-class MetricsOnly(_BlockRecorder):
-    """The `ResultsWriter` interface without files: for studies that run many scenarios."""
-
-    def __init__(self, usv_safe_radius_m: float):
-        super().__init__(usv_safe_radius_m)
-        self._started = time.perf_counter()
-
-    def finish(self, **extra) -> dict:
-        self._write_block()
-        self.metrics.extra.update(extra)
-        return {"complete": True, "wall_time_s": time.perf_counter() - self._started,
-                **self.metrics.as_dict()}
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return None
-
-
-class ResultsWriter(_BlockRecorder):
+class ResultsWriter(BlockRecorder):
     """Streams one run's results into `out_dir`; use as a context manager.
 
     Call `record` (or `record_steps`) for every step, in step order, then `finish`.
@@ -220,10 +130,13 @@ class ResultsWriter(_BlockRecorder):
     back to the last block written (see the module's docstring); a writer that could
     not even start leaves nothing. With `parquet`, the Parquet files are written too; with
     `foxglove`, run.mcap and/or the live server (with a server, each call's steps go out at once).
+    With `background` (not with a live server), the files are written on a thread of their own
+    (`usv_swarm.results_background`), in the same order, to the same bytes; a failed write is
+    raised by the next call that hands on a block, or by `finish`.
     """
 
     def __init__(self, out_dir: str | Path, scenario_document: dict, usv_safe_radius_m: float, *,
-                 parquet: bool = False, foxglove: FoxgloveOutput | None = None):
+                 parquet: bool = False, foxglove: FoxgloveOutput | None = None, background: bool = False):
         super().__init__(usv_safe_radius_m)
         self.out_dir = Path(out_dir)
         self._started = time.perf_counter()
@@ -233,6 +146,8 @@ class ResultsWriter(_BlockRecorder):
         self._parquet: ParquetTables | None = None
         self._foxglove: FoxgloveLog | None = None
         self._live = foxglove is not None and foxglove.ws is not None
+        self._work: BackgroundWork | None = None
+        self._closed: dict | None = None
         self._logged = 0  # steps of the block already given to `foxglove`
         created = []
         try:
@@ -265,14 +180,13 @@ class ResultsWriter(_BlockRecorder):
                 path.unlink(missing_ok=True)
             where = "" if isinstance(exc, LiveServerError) else f"cannot write the results folder {self.out_dir}: "
             raise ResultsWriteError(f"{where}{exc} (nothing written)") from None
+        if background and not self._live:
+            self._work = BackgroundWork(f"results {self.out_dir.name}")
 
     def flush(self):
         """Write out every row recorded so far and a metrics.json describing exactly them."""
         self._write_block()
-        try:
-            write_metrics(self.out_dir, self._document(False, "running"))
-        except OSError as exc:
-            self._write_failed(exc)
+        self._do(self._write_running_metrics)
         self._last_flush = time.perf_counter()
 
     def finish(self, **extra) -> dict:
@@ -297,17 +211,36 @@ class ResultsWriter(_BlockRecorder):
         else:
             super()._recorded()
 
-    def _log_foxglove(self):
-        """Give `foxglove` the block's steps it has not had yet."""
-        block = self._block
+    def _log_foxglove(self, block: StepBlock | None = None):
+        """Give `foxglove` the steps of `block` (default: the one being filled) it has not had yet."""
+        block = self._block if block is None else block
         if self._foxglove is not None and block is not None and block.size > self._logged:
             self._foxglove.add(block, self._logged, block.size)
             self._logged = block.size
 
+    def _do(self, work, *args):
+        """work(*args) now, or on the background thread after the work handed on before it."""
+        if self._work is None:
+            work(*args)
+            return
+        self._raise_background_failure()
+        self._work.put(work, *args)
+
+    def _raise_background_failure(self):
+        failure = self._work.failure if self._work is not None else None
+        if failure is not None:
+            self._work.finish()
+            raise failure
+
     def _write_block(self):
         """Write the block's rows and flush them: the files' sizes and the metrics (with the entries
-        `finish` added) now describe each other."""
+        `finish` added) now describe each other. In the background a fresh block takes the next steps."""
         block = self._block
+        if self._work is not None and block is not None and block.size:
+            self._block = StepBlock(block.usv_ids, block.obstacle_ids)
+        self._do(self._write_held, block)
+
+    def _write_held(self, block: StepBlock | None):
         if block is not None and block.size:
             tables = block.tables()
             try:
@@ -318,12 +251,18 @@ class ResultsWriter(_BlockRecorder):
                 if self._parquet is not None:
                     for name, columns in tables.items():
                         self._parquet.add(name, columns)
-                self._log_foxglove()
+                self._log_foxglove(block)
             except OSError as exc:
                 self._write_failed(exc)
-            super()._write_block()
+            self._measure(block)
         self._logged = 0
         self._committed = self._snapshot()
+
+    def _write_running_metrics(self):
+        try:
+            write_metrics(self.out_dir, self._document(False, "running"))
+        except OSError as exc:
+            self._write_failed(exc)
 
     def _snapshot(self) -> dict:
         """The flushed files' sizes and the metrics of the steps in them."""
@@ -344,8 +283,18 @@ class ResultsWriter(_BlockRecorder):
 
     def _close(self, complete: bool, reason: str | None) -> dict | None:
         if self._finished:
+            if self._work is not None:
+                self._work.finish()
             return None
         self._write_block()
+        if self._work is None:
+            return self._close_written(complete, reason)
+        self._work.put(self._close_written, complete, reason)
+        self._work.finish()
+        self._raise_background_failure()
+        return self._closed
+
+    def _close_written(self, complete: bool, reason: str | None) -> dict | None:
         try:
             if self._parquet is not None:
                 self._parquet.close()
@@ -361,12 +310,14 @@ class ResultsWriter(_BlockRecorder):
             write_metrics(self.out_dir, doc)
         except OSError as exc:
             self._write_failed(exc)
+        self._closed = doc
         return doc
 
     def _write_failed(self, exc: OSError):
         """Cut the files back to the last block written, say why in metrics.json, raise `ResultsWriteError`."""
         self._finished = True
-        self._block = None
+        if self._work is None:  # in the background the run's thread owns the block, and hears of this next
+            self._block = None
         self._close_files()
         if self._parquet is not None:
             self._parquet.discard()
