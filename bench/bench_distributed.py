@@ -104,6 +104,8 @@ def distributed(scenario: Path, out: Path, mode: str) -> dict:
     else:
         late = [n["tick_lateness"] for k, n in nodes.items() if k.startswith("plant/")][0]
         row.update(jitter_p99_us=m["step_period_jitter"]["p99_us"], jitter_max_us=m["step_period_jitter"]["max_us"],
+                   state_jitter_p99_us=m["state_period_jitter"]["p99_us"],
+                   state_jitter_max_us=m["state_period_jitter"]["max_us"],
                    tick_late_p99_us=late["p99_us"], zero_thrust_steps=m["zero_thrust_steps"],
                    steps_skipped=m["steps_skipped"],
                    ticks_skipped=sum(n.get("ticks_skipped", 0) for n in nodes.values()))
@@ -128,7 +130,9 @@ def _table(name: str, duration_s: float, rows: list[dict]) -> str:
             notes = (f"round trip {r['round_trip_us']:.0f} us (p99 {r['round_trip_p99_us']:.0f}), "
                      f"controller compute {r['compute_us']:.0f} us")
         elif r["mode"] == "realtime":
-            notes = (f"step jitter p99 {r['jitter_p99_us']:.0f} us (max {r['jitter_max_us']:.0f}), "
+            notes = (f"step jitter p99 by the plants' stamps {r['state_jitter_p99_us']:.0f} us (max "
+                     f"{r['state_jitter_max_us']:.0f}), at the recorder {r['jitter_p99_us']:.0f} us (max "
+                     f"{r['jitter_max_us']:.0f}), steps skipped {r['steps_skipped']}, "
                      f"plant tick lateness p99 {r['tick_late_p99_us']:.0f} us, ticks skipped "
                      f"{r['ticks_skipped']}, zero-thrust steps {r['zero_thrust_steps']}")
         rss = f"{r['rss_mb']:.0f}" + (f" (max node {r['rss_max_node_mb']:.0f})" if "rss_max_node_mb" in r else "")

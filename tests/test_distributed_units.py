@@ -260,3 +260,37 @@ def test_realtime_scheduling_is_taken_where_allowed_and_refused_with_the_reason(
     assert "refused SCHED_FIFO 10" in warning and "--realtime-priority 0" in warning
     assert recorded.startswith("normal (SCHED_FIFO 10 refused") and fifo == "False"
     assert _scheduling_in_a_process(0, unprivileged=False) == ["None", "normal", "False"]
+
+
+def test_a_client_node_waits_for_a_router_that_starts_after_it(tmp_path):
+    """Zenoh's client tries its router once by default; the nodes' configs retry for 10 s (unless the
+    user's file sets connect/timeout_ms), so nodes and router may start in any order."""
+    import socket
+    import threading
+    import time
+
+    import zenoh
+
+    from usv_swarm.zenoh_config import make_config
+
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    endpoint = f"tcp/127.0.0.1:{port}"
+    own = tmp_path / "client.json5"
+    own.write_text('{ mode: "client", connect: { timeout_ms: 0 } }')
+    assert json.loads(make_config(connect=[endpoint], config_file=own).get_json("connect/timeout_ms")) == 0
+    assert json.loads(make_config(connect=[endpoint]).get_json("connect/timeout_ms")) is None  # peers retry anyway
+    router_conf = make_config(listen=[endpoint], mode="router")
+    sessions = []
+    starter = threading.Timer(1.0, lambda: sessions.append(zenoh.open(router_conf)))
+    started = time.monotonic()
+    starter.start()
+    try:
+        client = zenoh.open(make_config(connect=[endpoint], mode="client"))
+        client.close()
+    finally:
+        starter.join()
+        for s in sessions:
+            s.close()
+    assert time.monotonic() - started >= 1.0

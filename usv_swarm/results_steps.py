@@ -62,7 +62,7 @@ class BlockRecorder:
 
     @property
     def recorded_steps(self) -> int:
-        """Steps recorded so far, those still in the block included."""
+        """Steps measured so far and those in the block (not those queued for a background writer)."""
         return self.metrics.steps + (self._block.size if self._block is not None else 0)
 
     def _block_for(self, usv_ids, obstacle_ids) -> StepBlock:

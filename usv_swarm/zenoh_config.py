@@ -48,6 +48,10 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser, *, swarm: bool = True, 
                                 f"(default {DEFAULT_RUN_ID!r}; `usv-swarm run` makes a fresh one)")
 
 
+#: How long a client node keeps trying to reach its router at the start (unless its file says) [ms].
+CLIENT_CONNECT_TIMEOUT_MS = 10_000
+
+
 def make_config(listen: Sequence[str] = (), connect: Sequence[str] = (),
                 config_file: str | Path | None = None, mode: str = "peer",
                 auth: RunAuth | None = None) -> zenoh.Config:
@@ -72,6 +76,10 @@ def make_config(listen: Sequence[str] = (), connect: Sequence[str] = (),
         conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
     if auth is not None:
         conf.insert_json5("transport/auth/usrpwd", json.dumps(auth.zenoh_json()))
+    if json.loads(conf.get_json("mode")) == "client" and json.loads(conf.get_json("connect/timeout_ms")) is None:
+        # Zenoh's client tries its router once and gives up: nodes and router would have to start in
+        # order (a CI run lost that race). Retrying for a while lets them start in any order.
+        conf.insert_json5("connect/timeout_ms", str(CLIENT_CONNECT_TIMEOUT_MS))
     return conf
 
 
