@@ -162,7 +162,8 @@ def _may_fail_at_their_distance(p, nu, D, Dp, m11, m22, du, dv, T, near_m, alpha
     The cutoff R_ij bounds |n'| by 2 W / r for every pair; at distance d it is at most
     (|w_i| + |w_j|) / d. Each USV's rate bound B_i is B0_i + bmax_i |n'| (S5: |c'|, |s'| <= |r_i| + |n'|),
     so a pair cannot fail when alpha (d - r - bmax_i - bmax_j) > |w_i| + |w_j| + B0_i + B0_j
-    + (bmax_i + bmax_j)(|w_i| + |w_j|) / max(d, r): tested at d / 1.01, as R_ij is at 1.01 R_ij.
+    + (bmax_i + bmax_j)(|w_i| + |w_j|) / max(d, r) (B0: `rate_still`), tested at d / 1.01 as R_ij is at
+    1.01 R_ij.
     """
     u, v, r = nu[:, 0], nu[:, 1], nu[:, 2]
     speed = np.hypot(u, v)
