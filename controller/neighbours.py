@@ -122,6 +122,13 @@ def _cross_pairs_grid(p, q, radius_q, self_pairs):
 
 
 @jit
+def _cell_index(position_in_cells, cells):
+    """The cell of a coordinate in cell units, clamped to the grid in floats first: an infinite reach
+    (a runaway state) then scans the whole grid instead of converting inf to an integer."""
+    return int(min(max(np.floor(position_in_cells), 0.0), cells - 1.0))
+
+
+@jit
 def _scan_reach(p, offset_m, reach_m, factor, table, first, second):
     """Fill first/second with the pairs of `usv_pairs_within_reach`, unordered; their count, or -1 if too short."""
     x0, y0, cell_m, columns, rows, start, order = table
@@ -130,18 +137,18 @@ def _scan_reach(p, offset_m, reach_m, factor, table, first, second):
         # a finds (a, b) when b's reach is shorter, or as long and b later: then the pair's radius is
         # at most factor (offset + 2 reach_a), which a's scan covers (1e-9 over it for the rounding).
         scan = factor * (offset_m + 2.0 * reach_m[a]) * (1.0 + 1e-9)
+        if not scan <= np.inf:  # NaN: scan everything rather than convert NaN to an index
+            scan = np.inf
         xa, ya = p[a, 0], p[a, 1]
-        for column in range(max(int(np.floor((xa - scan - x0) / cell_m)), 0),
-                            min(int(np.floor((xa + scan - x0) / cell_m)), columns - 1) + 1):
+        for column in range(_cell_index((xa - scan - x0) / cell_m, columns),
+                            _cell_index((xa + scan - x0) / cell_m, columns) + 1):
             # Only the rows of this column that the scan's circle reaches.
             gap = max(0.0, x0 + column * cell_m - xa, xa - x0 - (column + 1) * cell_m)
             if gap > scan:
                 continue
             half = np.sqrt(scan * scan - gap * gap)
-            low = max(int(np.floor((ya - half - y0) / cell_m)), 0)
-            high = min(int(np.floor((ya + half - y0) / cell_m)), rows - 1)
-            if low > high:
-                continue
+            low = _cell_index((ya - half - y0) / cell_m, rows)
+            high = _cell_index((ya + half - y0) / cell_m, rows)
             for s in range(start[column * rows + low], start[column * rows + high + 1]):
                 b = order[s]
                 if reach_m[b] > reach_m[a] or (reach_m[b] == reach_m[a] and b <= a):

@@ -286,3 +286,16 @@ def test_circulation_is_the_repulsion_turned_towards_the_target_side():
     assert not obstacle_circulation_field(np.array([[-60.0, 0.0]]), obstacle, r_o, R_o, 0.5, goal,
                                           np.array([True]), 2.0).any()
     assert not obstacle_circulation_field(p, obstacle, r_o, R_o, 0.5, goal, np.array([False]), 2.0).any()
+
+
+def test_an_infinite_reach_pairs_that_usv_with_every_other():
+    """A runaway state's reach (inf) must widen the search, not break it: every pair of that USV is in."""
+    from controller.neighbours import usv_pairs_within_reach
+
+    rng = np.random.default_rng(11)
+    p = rng.uniform(0, 2000.0, (300, 2))
+    reach = np.full(300, 5.0)
+    reach[17] = np.inf
+    pairs = usv_pairs_within_reach(p, 10.5, reach, 1.01)
+    partners = set(pairs[pairs[:, 0] == 17, 1].tolist()) | set(pairs[pairs[:, 1] == 17, 0].tolist())
+    assert partners == set(range(300)) - {17}
