@@ -88,6 +88,7 @@ from .safety import (
     safety_filter,
     safety_layer,
     surge_correction,
+    usv_reach_terms,
 )
 from .law import control_law
 from .swarm import ControlOutput, FilterState, TaskCommand, control_step, initial_filter_state, warm_up
@@ -174,6 +175,7 @@ __all__ = [
     "task_pull",
     "usv_field",
     "usv_pairs_within",
+    "usv_reach_terms",
     "usv_potential",
     "task_speed_limit_correction",
     "velocity_error",

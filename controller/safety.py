@@ -56,6 +56,7 @@ __all__ = [
     "safety_filter",
     "safety_layer",
     "surge_correction",
+    "usv_reach_terms",
 ]
 
 #: A constraint counts as met when its residual (S6) is above -_TOL [m/s].
@@ -121,16 +122,23 @@ def barrier_rate(n_x, n_y, w_rel_x, w_rel_y, rate_i, rate_j):
 
 
 @jit
-def pair_reach_m(nu, D, Dp, m11, m22, du, dv, T, near_m, alpha):
-    """(S8) Each USV's share rho_i = bmax_i + (|w_i| + B_i) / alpha of the pair cutoff R_ij = r + rho_i + rho_j [m]."""
+def usv_reach_terms(nu, D, Dp, m11, m22, du, dv, T):
+    """(S8) Each USV's bmax_i = D + (m22/dv)|v| (S3 with |c|, |s| <= 1), speed |w_i|, and B0_i, its braking
+    reach's rate bound (S5) for any tau_u in [-T, T] with the direction n fixed: B_i = B0_i + bmax_i |n'|."""
     u, v, r = nu[:, 0], nu[:, 1], nu[:, 2]
-    speed = np.hypot(u, v)
-    turn = np.abs(r) + 2.0 * max(0.0, speed.max()) / near_m
     sway_run = m22 / dv
     b_max = D + sway_run * np.abs(v)
-    rate_max = (Dp * (np.abs(m22 * v * r) + du * np.abs(u) + T) / m11 + D * turn
-                + sway_run * (np.abs((m11 * u * r + dv * v) / m22) + np.abs(v) * turn))
-    return b_max + (speed + rate_max) / alpha
+    rate_fixed_n = (Dp * (np.abs(m22 * v * r) + du * np.abs(u) + T) / m11
+                    + sway_run * np.abs((m11 * u * r + dv * v) / m22) + b_max * np.abs(r))
+    return b_max, np.hypot(u, v), rate_fixed_n
+
+
+@jit
+def pair_reach_m(b_max, speed, rate_fixed_n, near_m, alpha):
+    """(S8) Each USV's share rho_i = bmax_i + (|w_i| + B_i) / alpha of the pair cutoff R_ij = r + rho_i + rho_j [m],
+    |n'| <= 2 W / r in B_i (`usv_reach_terms`), W the swarm's largest speed."""
+    turn_of_n = 2.0 * max(0.0, speed.max()) / near_m
+    return b_max + (speed + rate_fixed_n + b_max * turn_of_n) / alpha
 
 
 def _hull_arrays(hull: HullModel, params: ControllerParams):
@@ -150,34 +158,29 @@ def pair_cutoff_m(eta: np.ndarray, nu: np.ndarray, hull: HullModel, params: Cont
     m11, m22, du, dv, T = _hull_arrays(hull, params)
     u = nu[:, 0]
     near_m = params.usv_safe_radius_m + params.safety_margin_m
-    rho = pair_reach_m(nu, braking_distance(u, m11, du, T), braking_distance_slope(u, m11, du, T), m11, m22, du, dv,
-                       T, near_m, params.safety_alpha)
+    terms = usv_reach_terms(nu, braking_distance(u, m11, du, T), braking_distance_slope(u, m11, du, T), m11, m22,
+                            du, dv, T)
+    rho = pair_reach_m(*terms, near_m, params.safety_alpha)
     return near_m + rho[:, None] + rho[None, :]
 
 
 @jit
-def _may_fail_at_their_distance(p, nu, D, Dp, m11, m22, du, dv, T, near_m, alpha, pairs):
+def _may_fail_at_their_distance(p, pairs, b_max, speed, rate_fixed_n, near_m, alpha):
     """(S8) The rows (i, j) of `pairs` whose residual (S6) may be negative at their own distance d.
 
     The cutoff R_ij bounds |n'| by 2 W / r for every pair; at distance d it is at most
-    (|w_i| + |w_j|) / d. Each USV's rate bound B_i is B0_i + bmax_i |n'| (S5: |c'|, |s'| <= |r_i| + |n'|),
-    so a pair cannot fail when alpha (d - r - bmax_i - bmax_j) > |w_i| + |w_j| + B0_i + B0_j
-    + (bmax_i + bmax_j)(|w_i| + |w_j|) / max(d, r) (B0: `rate_still`), tested at d / 1.01 as R_ij is at
-    1.01 R_ij.
+    (|w_i| + |w_j|) / d. With B_i = B0_i + bmax_i |n'| (`usv_reach_terms`) a pair cannot fail when
+    alpha (d - r - bmax_i - bmax_j) > |w_i| + |w_j| + B0_i + B0_j + (bmax_i + bmax_j)(|w_i| + |w_j|) / max(d, r),
+    tested at d / 1.01 as R_ij is at 1.01 R_ij.
     """
-    u, v, r = nu[:, 0], nu[:, 1], nu[:, 2]
-    speed = np.hypot(u, v)
-    sway_run = m22 / dv
-    b_max = D + sway_run * np.abs(v)
-    rate_still = (Dp * (np.abs(m22 * v * r) + du * np.abs(u) + T) / m11
-                  + sway_run * np.abs((m11 * u * r + dv * v) / m22) + b_max * np.abs(r))
     keep = np.empty(pairs.shape[0], dtype=np.bool_)
     for k in range(pairs.shape[0]):
         i, j = pairs[k, 0], pairs[k, 1]
         d = np.hypot(p[i, 0] - p[j, 0], p[i, 1] - p[j, 1]) / 1.01
         closing = speed[i] + speed[j]
         turning = (b_max[i] + b_max[j]) * closing / max(d, near_m)
-        keep[k] = alpha * (d - near_m - b_max[i] - b_max[j]) <= closing + rate_still[i] + rate_still[j] + turning
+        keep[k] = (alpha * (d - near_m - b_max[i] - b_max[j])
+                   <= closing + rate_fixed_n[i] + rate_fixed_n[j] + turning)
     return pairs[keep]
 
 
@@ -189,9 +192,9 @@ def candidate_usv_pairs(eta, nu, D, Dp, m11, m22, du, dv, T, near_m, alpha):
         pairs = usv_pairs_within(eta[:, :2], np.inf)
     else:
         # 1 % beyond the bound: the bound is exact arithmetic, the distances are floats.
-        within = usv_pairs_within_reach(eta[:, :2], near_m, pair_reach_m(nu, D, Dp, m11, m22, du, dv, T, near_m,
-                                                                         alpha), 1.01)
-        pairs = _may_fail_at_their_distance(eta[:, :2], nu, D, Dp, m11, m22, du, dv, T, near_m, alpha, within)
+        terms = usv_reach_terms(nu, D, Dp, m11, m22, du, dv, T)
+        within = usv_pairs_within_reach(eta[:, :2], near_m, pair_reach_m(*terms, near_m, alpha), 1.01)
+        pairs = _may_fail_at_their_distance(eta[:, :2], within, *terms, near_m, alpha)
     return pairs[:, 0].copy(), pairs[:, 1].copy()
 
 

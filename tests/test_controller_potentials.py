@@ -288,14 +288,22 @@ def test_circulation_is_the_repulsion_turned_towards_the_target_side():
     assert not obstacle_circulation_field(p, obstacle, r_o, R_o, 0.5, goal, np.array([False]), 2.0).any()
 
 
-def test_an_infinite_reach_pairs_that_usv_with_every_other():
-    """A runaway state's reach (inf) must widen the search, not break it: every pair of that USV is in."""
+@pytest.mark.parametrize("runaway", [np.inf, np.nan])
+def test_a_runaway_reach_widens_the_search_and_leaves_the_other_pairs_alone(runaway):
+    """A runaway state's reach (inf, or NaN) must not break the search: an infinite one pairs that USV
+    with every other, and either way the other pairs are those every pair tested gives."""
     from controller.neighbours import usv_pairs_within_reach
 
     rng = np.random.default_rng(11)
-    p = rng.uniform(0, 2000.0, (300, 2))
-    reach = np.full(300, 5.0)
-    reach[17] = np.inf
+    n = 300
+    p = rng.uniform(0, 2000.0, (n, 2))
+    reach = np.full(n, 5.0)
+    reach[17] = runaway
     pairs = usv_pairs_within_reach(p, 10.5, reach, 1.01)
-    partners = set(pairs[pairs[:, 0] == 17, 1].tolist()) | set(pairs[pairs[:, 1] == 17, 0].tolist())
-    assert partners == set(range(300)) - {17}
+    with_17 = (pairs == 17).any(axis=1)
+    partners = set(pairs[with_17].ravel().tolist()) - {17}
+    assert partners == (set(range(n)) - {17} if np.isinf(runaway) else set())
+    i, j = np.triu_indices(n, k=1)
+    radius = 1.01 * (10.5 + reach[i] + reach[j])
+    others = (i != 17) & (j != 17) & (((p[i] - p[j]) ** 2).sum(axis=1) <= radius * radius)
+    np.testing.assert_array_equal(pairs[~with_17], np.column_stack([i[others], j[others]]))

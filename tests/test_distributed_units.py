@@ -294,3 +294,25 @@ def test_a_client_node_waits_for_a_router_that_starts_after_it(tmp_path):
         for s in sessions:
             s.close()
     assert time.monotonic() - started >= 1.0
+
+
+def test_probes_have_their_publishers_real_size_and_are_ignored_as_data():
+    """A publisher's first message of a size costs Zenoh about 10 ms (6 kB, 2026-12-23): the handshake's
+    probes carry the records a publisher will send, all zero, so that cost is paid before t0; a node
+    counts one as heard and takes no data from it."""
+    import zenoh
+
+    from usv_swarm.wire import PROBE_STEP, decode
+
+    with zenoh.open(make_config()) as session:
+        key = "usv/s/r/state/plant-1"
+        inbox = session.declare_subscriber(key, zenoh.handlers.FifoChannel(8))
+        node = _offline_node(5)
+        node.session, node._decl, node._probed = session, [], []
+        node._congestion = zenoh.CongestionControl.DROP
+        node.publisher(key, MsgType.STATE, 100)
+        node.send_probes()
+        payload = inbox.recv().payload.to_bytes()
+    msg = decode(payload)
+    assert msg.step == PROBE_STEP and len(msg.records) == 100 and not msg.records["x"].any()
+    assert node._decode("state", key, payload) is None and ("state", "plant-1") in node.heard

@@ -17,15 +17,19 @@ MAX_COMMAND_DISTANCE_M = 1e6
 MAX_SIGMA_M2 = 1e8
 
 
+def _whole_number(text: str, low: int, high: float, expected: str, allowed: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}") from None
+    if not low <= value <= high:
+        raise argparse.ArgumentTypeError(f"must be {allowed}, got {text!r}")
+    return value
+
+
 def port_number(text: str) -> int:
     """An argparse type: a TCP port, 0 (any free one) to 65535."""
-    try:
-        port = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a port number, got {text!r}") from None
-    if not 0 <= port <= 65535:
-        raise argparse.ArgumentTypeError(f"must be 0-65535, got {text!r}")
-    return port
+    return _whole_number(text, 0, 65535, "a port number", "0-65535")
 
 
 def positive_seconds(text: str) -> float:
@@ -41,24 +45,12 @@ def positive_seconds(text: str) -> float:
 
 def positive_count(text: str) -> int:
     """An argparse type: a whole number >= 1."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {text!r}")
-    return value
+    return _whole_number(text, 1, math.inf, "a whole number", ">= 1")
 
 
 def fifo_priority(text: str) -> int:
     """An argparse type: a SCHED_FIFO priority 1-99, or 0 for the normal scheduler."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number 0-99, got {text!r}") from None
-    if not 0 <= value <= 99:
-        raise argparse.ArgumentTypeError(f"must be 0 (normal scheduling) or a priority 1-99, got {text!r}")
-    return value
+    return _whole_number(text, 0, 99, "a whole number 0-99", "0 (normal scheduling) or a priority 1-99")
 
 
 def check_teleop_command(x_m: float, y_m: float, sigma_m2: float) -> tuple[float, float, float]:
