@@ -1,6 +1,6 @@
 """Controller time per step for swarms of several sizes.
 
-    python bench/bench_controller.py            # control_step, 6 / 100 / 1000 USVs, safety layer on and off
+    python bench/bench_controller.py            # a run's step (ControlStep), 6 / 100 / 1000 USVs, safety on and off
     python bench/bench_controller.py --pairs    # dense vs grid pair searches
     python bench/bench_controller.py --compile  # numba: first call with an empty cache, then from the cache
     python bench/bench_controller.py --cutoff   # safety layer: the swarm's widest pair cutoff (S8) vs each pair's
@@ -8,7 +8,9 @@
 Swarms are drawn uniformly at the density of one USV per 420 m^2 (about three
 neighbours within R_r = 20 m each), with 5 obstacles, all at rest headings random;
 the hull is the paper's 13 m USV. The figure is the median over repeated calls of one
-step, measured after a warm-up (compiled, and the filter's matrix exponential cached).
+step, measured after a warm-up (compiled, and the filter's matrix exponential cached),
+of `ControlStep` (what the in-process loop and the controller node call: the fleet's
+arguments packed once) and, for comparison, of the one-off `control_step`.
 --cutoff runs the safety layer at n = 1000 over the pairs within the swarm-wide cutoff
 (near + 2 max rho, what S8 was before each pair had its own) and within each pair's own
 (near + rho_i + rho_j), with 0, 1 and 10 USVs at 15 m/s among the rest, in one process.
@@ -33,6 +35,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from controller import (  # noqa: E402
     ControllerParams,
+    ControlStep,
     HullModel,
     NeighbourSearch,
     TaskCommand,
@@ -70,8 +73,8 @@ def _median_us(fn, repeats: int) -> float:
 def bench_control_step(sizes: list[int], m: int, repeats: int, seed: int) -> None:
     rng = np.random.default_rng(seed)
     on, off = ControllerParams(), ControllerParams(safety_filter="off")
-    print(f"control_step, {m} obstacles, median of {repeats} calls")
-    print(f"{'n':>6} {'us/step':>10} {'us/USV':>8} {'no safety':>10} {'pairs<R_r':>10}")
+    print(f"ControlStep (a run's step) and control_step, {m} obstacles, median of {repeats} calls")
+    print(f"{'n':>6} {'us/step':>10} {'us/USV':>8} {'no safety':>10} {'control_step':>13} {'pairs<R_r':>10}")
     for n in sizes:
         eta, nu, obstacles, side = _swarm(n, m, rng)
         hull = HullModel.uniform(n, **PAPER_HULL)
@@ -80,10 +83,13 @@ def bench_control_step(sizes: list[int], m: int, repeats: int, seed: int) -> Non
         R_o = np.full(m, on.obstacle_avoid_radius_m)
         state = initial_filter_state(eta)
         us_on, us_off = (
-            _median_us(lambda p=p: control_step(eta, nu, command, obstacles, r_o, R_o, hull, p, state, 0.01), repeats)
+            _median_us(lambda step=ControlStep(hull, p, 0.01): step(eta, nu, command, obstacles, r_o, R_o, state),
+                       repeats)
             for p in (on, off))
+        us_once = _median_us(lambda: control_step(eta, nu, command, obstacles, r_o, R_o, hull, on, state, 0.01),
+                             repeats)
         pairs = len(usv_pairs_within(eta[:, :2], on.usv_avoid_radius_m))
-        print(f"{n:>6} {us_on:>10.1f} {us_on / n:>8.2f} {us_off:>10.1f} {pairs:>10}")
+        print(f"{n:>6} {us_on:>10.1f} {us_on / n:>8.2f} {us_off:>10.1f} {us_once:>13.1f} {pairs:>10}")
 
 
 def bench_pair_search(repeats: int, seed: int) -> None:

@@ -116,10 +116,10 @@ def sim_cases(name: str, variant: str) -> list[Case]:
     elif variant == "printed":
         scenario = dataclasses.replace(scenario, controller=ControllerParams.from_preset("paper-printed"))
     seen: list[tuple[Case, bool]] = []
-    original = usv_swarm.loop.control_step
+    # The loop calls a ControlStep since issue 12; a checkout from before it (--root) calls control_step.
+    prepared = getattr(usv_swarm.loop, "ControlStep", None)
 
-    def recording(*args, obstacle_velocities=None):
-        out, nxt = original(*args, obstacle_velocities=obstacle_velocities)
+    def record(args, obstacle_velocities, out):
         eta, nu, command, obs, r_o, R_o, hull, params, state, dt = args
         copied = (_copy(eta), _copy(nu), TaskCommand(X_h=command.X_h.copy(), X_h_dot=command.X_h_dot.copy()),
                   _copy(np.asarray(obs, dtype=float)), _copy(np.asarray(r_o, dtype=float)),
@@ -129,13 +129,29 @@ def sim_cases(name: str, variant: str) -> list[Case]:
                       or out.min_obstacle_distance_m < np.inf)
         velocities = np.zeros((len(r_o), 2)) if obstacle_velocities is None else _copy(obstacle_velocities)
         seen.append((Case(f"{name}:{variant}:step {len(seen)}", copied, velocities), acting))
-        return out, nxt
 
-    usv_swarm.loop.control_step = recording
+    if prepared is not None:
+        original = prepared.__call__
+
+        def recording(self, eta, nu, command, obs, r_o, R_o, state, *, obstacle_velocities=None):
+            out, nxt = original(self, eta, nu, command, obs, r_o, R_o, state, obstacle_velocities=obstacle_velocities)
+            record((eta, nu, command, obs, r_o, R_o, self.hull, self.params, state, self.dt), obstacle_velocities, out)
+            return out, nxt
+        owner, attribute = prepared, "__call__"
+    else:
+        original = usv_swarm.loop.control_step
+
+        def recording(*args, obstacle_velocities=None):
+            out, nxt = original(*args, obstacle_velocities=obstacle_velocities)
+            record(args, obstacle_velocities, out)
+            return out, nxt
+        owner, attribute = usv_swarm.loop, "control_step"
+
+    setattr(owner, attribute, recording)
     try:
         run_inprocess(scenario, None, progress=False)
     finally:
-        usv_swarm.loop.control_step = original
+        setattr(owner, attribute, original)
     chosen = set(range(0, len(seen), EVERY_STEP))
     acting = [k for k, (_, a) in enumerate(seen) if a and k not in chosen]
     chosen |= set(acting[:: max(1, len(acting) // ACTIVE_STEPS)][:ACTIVE_STEPS])

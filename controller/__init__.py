@@ -10,7 +10,8 @@ Layers and modules:
 - :mod:`controller.safety`: the safety layer, a braking-distance barrier on the surge
   force between the task layer and the allocation (S1-S8, docs/safety.md);
 - :mod:`controller.law`: the compiled law, every layer in one call, and its arguments;
-- :mod:`controller.swarm`: the controller's state and :func:`control_step`;
+- :mod:`controller.swarm`: the controller's state, :func:`control_step`, and :class:`ControlStep`
+  (the same with the fleet's arguments packed once for a run);
 - :mod:`controller.evasion`: ship evasion, the safety layer's steering (S9-S16);
 - :mod:`controller.gains`: the yaw-law gains of a hull other than the paper's (G1-G4);
 - :mod:`controller.params`: hull model and validated parameters with the defaults;
@@ -91,7 +92,7 @@ from .safety import (
     usv_reach_terms,
 )
 from .law import control_law
-from .swarm import ControlOutput, FilterState, TaskCommand, control_step, initial_filter_state, warm_up
+from .swarm import ControlOutput, ControlStep, FilterState, TaskCommand, control_step, initial_filter_state, warm_up
 from .teleop import (
     SwarmCollapsedError,
     apply_task_jacobian_pinv,
@@ -108,6 +109,7 @@ __all__ = [
     "AuxiliaryField",
     "CentreFeedback",
     "ControlOutput",
+    "ControlStep",
     "ControllerParams",
     "ControllerParamsError",
     "FilterState",

@@ -14,7 +14,10 @@ directory); where none is writable the functions compile in memory each run, wit
 Where numpy's result is not the one libm gives, the functions below call numpy itself: on an AVX-512
 machine numpy's float64 arctan2 and log1p are SVML's, which differ from libm's in the last bit for
 about 7 % of inputs. Calling numpy keeps the compiled step bit-identical with the numpy one (and the
-recorded trajectories) on any machine, at about 1 us per call.
+recorded trajectories) on any machine, at about 2 us per call (numba's object mode). Without
+AVX-512 (NUMPY_MATH_IS_LIBM) numpy calls libm as the compiled code does, and they compile
+natively: the choice is made when a function compiles, and numba keys its cache on the CPU's
+features, so a cache is never shared between the two kinds of machine.
 """
 
 from __future__ import annotations
@@ -28,9 +31,21 @@ import numba
 import numpy as np
 from numba.core import caching
 
-__all__ = ["jit", "numpy_arctan2", "numpy_log1p", "einsum_sum_of_squares"]
+__all__ = ["NUMPY_MATH_IS_LIBM", "jit", "numpy_arctan2", "numpy_log1p", "einsum_sum_of_squares"]
 
 PACKAGE_DIR = Path(__file__).resolve().parent
+
+
+def _cpu_features() -> dict:
+    try:
+        from numpy._core._multiarray_umath import __cpu_features__
+    except ImportError:  # numpy 1.x
+        from numpy.core._multiarray_umath import __cpu_features__
+    return __cpu_features__
+
+
+#: numpy's float64 arctan2 and log1p are libm's: numpy dispatches them to SVML on AVX-512 (SKX) CPUs only.
+NUMPY_MATH_IS_LIBM = not _cpu_features().get("AVX512_SKX", False)
 
 
 @functools.lru_cache(maxsize=1)
@@ -96,6 +111,8 @@ def jit(func):
 @jit
 def numpy_arctan2(y, x):
     """numpy's np.arctan2(y, x) of two 1-D arrays (see the module docstring)."""
+    if NUMPY_MATH_IS_LIBM:
+        return np.arctan2(y, x)
     with numba.objmode(out="float64[:]"):
         out = np.arctan2(y, x)
     return out
@@ -104,6 +121,8 @@ def numpy_arctan2(y, x):
 @jit
 def numpy_log1p(x):
     """numpy's np.log1p(x) of a 1-D array (see the module docstring)."""
+    if NUMPY_MATH_IS_LIBM:
+        return np.log1p(x)
     with numba.objmode(out="float64[:]"):
         out = np.log1p(x)
     return out

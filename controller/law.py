@@ -1,10 +1,10 @@
 """The compiled control law: Eqs. 3-31 and the safety layer in one call, and its arguments.
 
-:func:`control_law` calls the layers' compiled equations in the order of the paper; the
-`*_arguments` helpers turn a :class:`~controller.params.HullModel` and
-:class:`~controller.params.ControllerParams` into the arrays and flags it takes. For a fleet
-without limits of its own under GainRule.GIVEN those follow from (params, n, dt) alone and are
-computed once. :func:`controller.swarm.control_step` is the checked entry point.
+:func:`control_law` calls the layers' compiled equations in the order of the paper;
+:func:`arguments` packs a :class:`~controller.params.HullModel` and
+:class:`~controller.params.ControllerParams` into the two arrays it takes besides the step's
+inputs. :func:`controller.swarm.control_step` is the checked entry point, and
+:class:`controller.swarm.ControlStep` the same with the arguments packed once for a run.
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ from .potentials import auxiliary_field, obstacle_circulation_field
 from .safety import safety_layer
 from .teleop import _MEAN_SQUARE_VALUE, _PRINTED_VALUE, apply_task_jacobian_pinv, swarm_task_state, task_error
 
-__all__ = ["arguments", "control_law"]
+__all__ = ["FLEET_ROWS", "SETTINGS", "arguments", "control_law"]
 
 
 @jit
@@ -50,23 +50,40 @@ def _add_circulation(eta_dot_a, p, obstacles, obstacle_velocities, r_o, R_o, cla
         eta_dot_a[k, 1] += k1k4 * field[k, 1]
 
 
+#: Rows of control_law's `fleet` array, each of shape (n,): the hull's inertia and damping, its limits,
+#: the yaw gains and the heading filter's transition (`filter_transition`).
+FLEET_ROWS = ("m11", "m22", "m33", "du", "dv", "dr", "tau_u_max", "tau_r_max", "lam", "k6", "layer_width", "zeta",
+              "omega", "a00", "a01", "a10", "a11")
+#: Entries of control_law's `settings` array: ControllerParams' values, its options as 1.0 (on) or 0.0.
+SETTINGS = ("k1", "k2", "k3", "k4", "k5", "usv_safe_m", "usv_avoid_m", "clamp_margin_m", "mean_square", "speed_limit",
+            "speed_limit_mps", "feedforward", "boundary_layer", "safety", "safety_alpha", "safety_margin_m",
+            "circulation", "centre_pinv")
+
+
 @jit
 def control_law(eta, nu, X_h, X_h_dot, obstacles, obstacle_velocities, r_o, R_o, escaping, escape_tau, escape_theta,
-                evaded, psi_a, psi_a_dot,
-                m11, m22, m33, du, dv, dr, tau_u_max, tau_r_max, lam, k6, layer_width, zeta, omega, transition,
-                k1, k2, k3, k4, k5, usv_safe_m, usv_avoid_m, clamp_margin_m, mean_square, speed_limit,
-                speed_limit_mps, feedforward, boundary_layer, safety, safety_alpha, safety_margin_m, circulation,
-                centre_pinv):
-    """Eqs. 3-31 and the safety layer for one step, from control_step's arguments, the hull's arrays, the
-    yaw gains (arrays of shape (n,) or (1,)), the filter's `filter_transition`, and ControllerParams' values
-    with its options as flags. Rows where `escaping` take `escape_tau` and `escape_theta` for tau' and
-    Eq. 25's angle (ship evasion, S16); `evaded` is the obstacle each USV evades, -1 for none.
+                evaded, psi_a, psi_a_dot, fleet, settings):
+    """Eqs. 3-31 and the safety layer for one step, from control_step's arguments and those of `arguments`:
+    `fleet` (rows FLEET_ROWS, shape (17, n)) and `settings` (SETTINGS). Rows where `escaping` take
+    `escape_tau` and `escape_theta` for tau' and Eq. 25's angle (ship evasion, S16); `evaded` is the
+    obstacle each USV evades, -1 for none.
 
     Returns rows (tau_u, tau_r, psi_err, theta, S, next psi^a, next psi^a') of shape (7, n); rows
     (saturated_u, saturated_r, safety active, braking, unavoidable USV, unavoidable obstacle) of shape
     (6, n); rows (e_h, X_s) of shape (2, 3); then min_usv_distance_m, min_obstacle_distance_m,
     usv_pairs_inside_safe, obstacle_pairs_inside_safe and min_safety_barrier_m.
     """
+    # Two packed arrays rather than thirty-five arguments: numba checks and unboxes each argument of a call
+    # from Python, about 0.1 us apiece.
+    m11, m22, m33, du, dv, dr = fleet[0], fleet[1], fleet[2], fleet[3], fleet[4], fleet[5]
+    tau_u_max, tau_r_max, lam, k6, layer_width = fleet[6], fleet[7], fleet[8], fleet[9], fleet[10]
+    zeta, omega, transition = fleet[11], fleet[12], fleet[13:17]
+    k1, k2, k3, k4, k5 = settings[0], settings[1], settings[2], settings[3], settings[4]
+    usv_safe_m, usv_avoid_m, clamp_margin_m = settings[5], settings[6], settings[7]
+    mean_square, speed_limit, speed_limit_mps = settings[8] > 0.0, settings[9] > 0.0, settings[10]
+    feedforward, boundary_layer, safety = settings[11] > 0.0, settings[12] > 0.0, settings[13] > 0.0
+    safety_alpha, safety_margin_m, circulation = settings[14], settings[15], settings[16]
+    centre_pinv = settings[17] > 0.0
     # A flag rather than the option's string: a string argument costs more to pass in than the step's sums.
     normalisation = _MEAN_SQUARE_VALUE if mean_square else _PRINTED_VALUE
     p, psi, r = eta[:, :2], eta[:, 2], nu[:, 2]
@@ -121,41 +138,45 @@ def control_law(eta, nu, X_h, X_h_dot, obstacles, obstacle_velocities, r_o, R_o,
     return per_usv, flags, task, min_usv, min_obstacle, inside_usv, inside_obstacle, min_barrier
 
 
-def _law_parameters(params: ControllerParams) -> tuple:
-    """control_law's arguments from k1 on: ControllerParams' values, its options as flags."""
+def _settings(params: ControllerParams) -> np.ndarray:
+    """control_law's `settings` (SETTINGS): ControllerParams' values, its options as 1.0 or 0.0."""
     limit = params.task_speed_limit_mps
-    return (params.k1, params.k2, params.k3, params.k4, params.k5_value, params.usv_safe_radius_m,
-            params.usv_avoid_radius_m, params.barrier_clamp_margin_m,
-            params.sigma_normalisation is SigmaNormalisation.MEAN_SQUARE,
-            limit is not None, 0.0 if limit is None else limit, params.virtual_control is VirtualControl.FEEDFORWARD,
-            params.yaw_switching is YawSwitching.BOUNDARY_LAYER, params.safety_filter is SafetyFilter.BRAKING_BARRIER,
-            params.safety_alpha, params.safety_margin_m, params.obstacle_circulation,
-            params.centre_feedback is CentreFeedback.PSEUDO_INVERSE)
+    values = (params.k1, params.k2, params.k3, params.k4, params.k5_value, params.usv_safe_radius_m,
+              params.usv_avoid_radius_m, params.barrier_clamp_margin_m,
+              params.sigma_normalisation is SigmaNormalisation.MEAN_SQUARE,
+              limit is not None, 0.0 if limit is None else limit, params.virtual_control is VirtualControl.FEEDFORWARD,
+              params.yaw_switching is YawSwitching.BOUNDARY_LAYER, params.safety_filter is SafetyFilter.BRAKING_BARRIER,
+              params.safety_alpha, params.safety_margin_m, params.obstacle_circulation,
+              params.centre_feedback is CentreFeedback.PSEUDO_INVERSE)
+    return np.array(values, dtype=float)
 
 
-def _hull_arguments(hull: HullModel, params: ControllerParams, dt: float) -> tuple:
-    """control_law's arguments from tau_u_max on: limits and yaw gains per USV, the filter's transition
-    (shape (4, n), or (4, 1) for one zeta and omega), the parameters."""
+def _gain_rows(hull: HullModel, params: ControllerParams, dt: float) -> np.ndarray:
+    """FLEET_ROWS from tau_u_max on, shape (11, n) or (11, 1) for one set of yaw gains and no limits per USV."""
     g = yaw_gains(hull, params, dt)
-    gains = [np.atleast_1d(np.asarray(v, dtype=float)) for v in (g.lam, g.k6, g.boundary_layer_width, g.zeta, g.omega)]
-    return (hull.surge_limit(params), hull.yaw_limit(params), *gains, filter_transition(g.zeta, g.omega, dt),
-            *_law_parameters(params))
+    rows = [hull.surge_limit(params), hull.yaw_limit(params), g.lam, g.k6, g.boundary_layer_width, g.zeta, g.omega,
+            *filter_transition(g.zeta, g.omega, dt)]
+    return np.array(np.broadcast_arrays(*(np.atleast_1d(np.asarray(v, dtype=float)) for v in rows)))
 
 
 @functools.lru_cache(maxsize=16)
-def _fleet_arguments(params: ControllerParams, n: int, dt: float) -> tuple:
-    """`_hull_arguments` of n USVs without limits of their own under GainRule.GIVEN: params and dt alone
-    give them, so they are computed once (hashing ControllerParams once a step, not thrice)."""
+def _fleet_rows(params: ControllerParams, n: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """`_gain_rows` and `_settings` of n USVs without limits of their own under GainRule.GIVEN: params and dt
+    alone give them, so they are computed once per (params, n, dt)."""
     hull = HullModel.uniform(n, m11=1.0, m22=1.0, m33=1.0, du=1.0, dv=1.0, dr=1.0)
-    arguments = _hull_arguments(hull, params, dt)
-    for a in arguments:
-        if isinstance(a, np.ndarray):
-            a.flags.writeable = False
-    return arguments
+    return _gain_rows(hull, params, dt), _settings(params)
 
 
-def arguments(hull: HullModel, params: ControllerParams, dt: float) -> tuple:
-    """control_law's arguments from tau_u_max on, for `hull` under `params` at step dt [s]."""
+def arguments(hull: HullModel, params: ControllerParams, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """control_law's `fleet` and `settings` for `hull` under `params` at step dt [s], read-only."""
     if params.gains is GainRule.GIVEN and hull.tau_u_max_n is None and hull.tau_r_max_nm is None:
-        return _fleet_arguments(params, hull.n, dt)
-    return _hull_arguments(hull, params, dt)
+        gains, settings = _fleet_rows(params, hull.n, dt)
+    else:
+        gains, settings = _gain_rows(hull, params, dt), _settings(params)
+    fleet = np.empty((len(FLEET_ROWS), hull.n))
+    fleet[:6] = hull.m11, hull.m22, hull.m33, hull.du, hull.dv, hull.dr
+    fleet[6:] = gains
+    settings = settings.copy()
+    # Read-only always: numba compiles one specialisation per writeability, and these are never written.
+    fleet.flags.writeable = settings.flags.writeable = False
+    return fleet, settings

@@ -28,7 +28,8 @@ from .law import arguments, control_law
 from .params import ControllerParams, HullModel, SafetyFilter, SigmaNormalisation
 from .teleop import sigma_divisor, swarm_task_state, task_error
 
-__all__ = ["ControlOutput", "FilterState", "TaskCommand", "control_step", "initial_filter_state", "warm_up"]
+__all__ = ["ControlOutput", "ControlStep", "FilterState", "TaskCommand", "control_step", "initial_filter_state",
+           "warm_up"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -69,7 +70,7 @@ class TaskCommand:
     def __post_init__(self) -> None:
         for name in ("X_h", "X_h_dot"):
             arr = np.array(getattr(self, name), dtype=float)
-            if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+            if arr.shape != (3,) or not np.isfinite(arr).all():
                 raise ValueError(f"TaskCommand.{name} must be 3 finite numbers, got {arr.tolist()}")
             arr.flags.writeable = False
             object.__setattr__(self, name, arr)
@@ -141,24 +142,24 @@ def _obstacles_valid(r_o, R_o, margin_m, obstacle_velocities):
     return radii, bool(np.all(np.isfinite(obstacle_velocities)))
 
 
-def _check_inputs(eta, nu, command, obstacle_positions, r_o, R_o, hull, params, filter_state, dt,
-                  obstacle_velocities):
-    # Ten positional parameters: a swapped argument must fail here, not deep in the law.
-    for name, value, kind in (
-        ("command", command, TaskCommand),
-        ("hull", hull, HullModel),
-        ("params", params, ControllerParams),
-        ("filter_state", filter_state, FilterState),
-    ):
+def _check_fleet(hull, params, dt) -> None:
+    for name, value, kind in (("hull", hull, HullModel), ("params", params, ControllerParams)):
         if not isinstance(value, kind):
             raise TypeError(f"{name} must be a {kind.__name__}, got {type(value).__name__}")
-    n = eta.shape[0] if eta.ndim == 2 else -1
-    if eta.shape != (n, 3) or n < 2:
-        raise ValueError(f"eta must have shape (n, 3) with n >= 2, got {eta.shape}")
+    if not (math.isfinite(dt) and dt > 0.0):
+        raise ValueError(f"dt must be a positive finite number of seconds, got {dt!r}")
+
+
+def _check_step(eta, nu, command, obstacle_positions, r_o, R_o, n, margin, filter_state, obstacle_velocities):
+    # Positional parameters: a swapped argument must fail here, not deep in the law.
+    for name, value, kind in (("command", command, TaskCommand), ("filter_state", filter_state, FilterState)):
+        if not isinstance(value, kind):
+            raise TypeError(f"{name} must be a {kind.__name__}, got {type(value).__name__}")
+    if eta.shape != (n, 3):
+        raise ValueError(f"eta must have shape (n, 3) with n >= 2, got {eta.shape}" if eta.ndim != 2 or
+                         eta.shape[0] < 2 or eta.shape[1] != 3 else f"hull describes {n} USVs, eta has {eta.shape[0]}")
     if nu.shape != (n, 3):
         raise ValueError(f"nu must have shape ({n}, 3) like eta, got {nu.shape}")
-    if hull.n != n:
-        raise ValueError(f"hull describes {hull.n} USVs, eta has {n}")
     if filter_state.psi_a.shape != (n,) or filter_state.psi_a_dot.shape != (n,):
         raise ValueError(
             f"filter_state must hold ({n},) arrays, got {filter_state.psi_a.shape} and "
@@ -172,8 +173,9 @@ def _check_inputs(eta, nu, command, obstacle_positions, r_o, R_o, hull, params, 
         )
     if obstacle_velocities.shape != (m, 2):
         raise ValueError(f"obstacle_velocities must be finite with shape ({m}, 2), got {obstacle_velocities.shape}")
+    if not m:
+        return
     # CLAMP freezes the barrier at r + margin, which must lie inside the barrier's support.
-    margin = params.barrier_clamp_margin_m
     radii_ok, velocities_ok = _obstacles_valid(r_o, R_o, margin, obstacle_velocities)
     if not radii_ok:
         raise ValueError(
@@ -182,13 +184,11 @@ def _check_inputs(eta, nu, command, obstacle_positions, r_o, R_o, hull, params, 
         )
     if not velocities_ok:
         raise ValueError(f"obstacle_velocities must be finite with shape ({m}, 2), got {obstacle_velocities.shape}")
-    if not (math.isfinite(dt) and dt > 0.0):
-        raise ValueError(f"dt must be a positive finite number of seconds, got {dt!r}")
 
 
 def _no_escape(n: int) -> tuple:
-    """`_escape` where no obstacle moves. Fresh writable arrays: read-only ones are another type to
-    numba, and the law would compile a second time mid-run when a ship starts to move."""
+    """`_escape` where no obstacle moves. Writable arrays: read-only ones are another type to numba, and
+    the law would compile a second time mid-run when a ship starts to move."""
     escaping = np.zeros(n, dtype=np.bool_)
     return escaping, np.zeros((n, 2)), np.zeros(n), np.full(n, -1, dtype=np.intp), escaping
 
@@ -198,9 +198,6 @@ def _escape(eta, nu, obstacles, obstacle_velocities, r_o, hull: HullModel, param
     obstacle evaded (n,), and the late flags (n,). Numpy, outside the compiled law: it runs only where an
     obstacle moves."""
     n = eta.shape[0]
-    if (params.safety_filter is not SafetyFilter.BRAKING_BARRIER or not obstacles.shape[0]
-            or not obstacle_velocities.any()):
-        return _no_escape(n)
     tau, theta = np.zeros((n, 2)), np.zeros(n)
     psi = eta[:, 2]
     w = earth_velocity(psi, nu)[:, :2]
@@ -210,6 +207,81 @@ def _escape(eta, nu, obstacles, obstacle_velocities, r_o, hull: HullModel, param
     if on.any():
         tau[on], theta[on] = escape_input(psi[on], w[on], ev.velocity[on], hull.m11[on], hull.du[on], thrust[on])
     return np.ascontiguousarray(on), tau, theta, np.asarray(ev.ship, dtype=np.intp), ev.late
+
+
+class ControlStep:
+    """:func:`control_step` for one fleet, one ControllerParams and one dt, checked and packed once.
+
+    A run calls the law with the same hull, parameters and step every time: this is what the
+    in-process loop and the controller node call. Checking and packing those each step was a
+    third of a 6-USV step (docs/performance.md).
+
+    Parameters
+    ----------
+    hull : HullModel
+        Inertia, damping and limits of the n USVs.
+    params : ControllerParams
+        Gains, radii, limits and options.
+    dt : float
+        Time from one call to the next [s].
+    """
+
+    def __init__(self, hull: HullModel, params: ControllerParams, dt: float):
+        _check_fleet(hull, params, dt)
+        self.hull, self.params, self.dt = hull, params, float(dt)
+        self._fleet, self._settings = arguments(hull, params, self.dt)
+        self._evasion = params.safety_filter is SafetyFilter.BRAKING_BARRIER
+        # The law's inputs where no ship moves; it only reads them.
+        self._still = _no_escape(hull.n)[:4]
+
+    def __call__(
+        self,
+        eta: np.ndarray,
+        nu: np.ndarray,
+        command: TaskCommand,
+        obstacle_positions: np.ndarray,
+        obstacle_safe_radius_m: np.ndarray,
+        obstacle_avoid_radius_m: np.ndarray,
+        filter_state: FilterState,
+        *,
+        obstacle_velocities: np.ndarray | None = None,
+    ) -> tuple[ControlOutput, FilterState]:
+        """The output and the next filter state; arguments as those of :func:`control_step`."""
+        # C-contiguous float arrays: the compiled law then has one specialisation whoever calls it.
+        eta = np.ascontiguousarray(eta, dtype=float)
+        nu = np.ascontiguousarray(nu, dtype=float)
+        obstacles = np.ascontiguousarray(obstacle_positions, dtype=float).reshape(-1, 2)
+        r_o = np.ascontiguousarray(obstacle_safe_radius_m, dtype=float).reshape(-1)
+        R_o = np.ascontiguousarray(obstacle_avoid_radius_m, dtype=float).reshape(-1)
+        obs_vel = (np.zeros_like(obstacles) if obstacle_velocities is None
+                   else np.ascontiguousarray(obstacle_velocities, dtype=float).reshape(-1, 2))
+        n = self.hull.n
+        _check_step(eta, nu, command, obstacles, r_o, R_o, n, self.params.barrier_clamp_margin_m, filter_state,
+                    obs_vel)
+        if self._evasion and obstacles.shape[0] and obs_vel.any():
+            escape = _escape(eta, nu, obstacles, obs_vel, r_o, self.hull, self.params)
+            evading, late = escape[0], escape[4]
+        else:
+            escape = self._still
+            evading = late = np.zeros(n, dtype=np.bool_)
+        out = control_law(
+            eta, nu, command.X_h, command.X_h_dot, obstacles, obs_vel, r_o, R_o, *escape[:4],
+            np.ascontiguousarray(filter_state.psi_a, dtype=float), np.ascontiguousarray(filter_state.psi_a_dot, dtype=float),
+            self._fleet, self._settings,
+        )  # fmt: skip
+        per_usv, flags, task, min_usv, min_obstacle, inside_usv, inside_obstacle, min_barrier = out
+        # Not ControlOutput(...): a frozen dataclass's __init__ sets its twenty fields one by one through
+        # object.__setattr__, about 5 us a step; the instance is the same.
+        output = object.__new__(ControlOutput)
+        output.__dict__.update(
+            tau_u=per_usv[0], tau_r=per_usv[1], psi_err=per_usv[2], e_h=task[0], X_s=task[1], saturated_u=flags[0],
+            saturated_r=flags[1], theta=per_usv[3], sliding_surface=per_usv[4], min_usv_distance_m=min_usv,
+            min_obstacle_distance_m=min_obstacle, usv_pairs_inside_safe=inside_usv,
+            obstacle_pairs_inside_safe=inside_obstacle, safety_active=flags[2], safety_braking=flags[3],
+            safety_unavoidable_usv=flags[4], safety_unavoidable_obstacle=flags[5], min_safety_barrier_m=min_barrier,
+            safety_evading=evading, safety_evasion_late=late,
+        )  # fmt: skip
+        return output, FilterState(psi_a=per_usv[5], psi_a_dot=per_usv[6])
 
 
 def control_step(
@@ -229,7 +301,8 @@ def control_step(
     """Swarm control law of Eqs. 3-31 for one step; returns the output and the next filter state.
 
     The output is computed from the measured state and the current filter state; the
-    filter is then advanced by dt with the raw desired heading psi + theta held.
+    filter is then advanced by dt with the raw desired heading psi + theta held. A loop
+    that calls it with the same hull, params and dt every step calls :class:`ControlStep`.
 
     Parameters
     ----------
@@ -263,34 +336,8 @@ def control_step(
     FilterState
         Filter state for the next call.
     """
-    # C-contiguous float arrays: the compiled law then has one specialisation whoever calls it.
-    eta = np.ascontiguousarray(eta, dtype=float)
-    nu = np.ascontiguousarray(nu, dtype=float)
-    obstacles = np.ascontiguousarray(obstacle_positions, dtype=float).reshape(-1, 2)
-    r_o = np.ascontiguousarray(obstacle_safe_radius_m, dtype=float).reshape(-1)
-    R_o = np.ascontiguousarray(obstacle_avoid_radius_m, dtype=float).reshape(-1)
-    obs_vel = (np.zeros_like(obstacles) if obstacle_velocities is None
-               else np.ascontiguousarray(obstacle_velocities, dtype=float).reshape(-1, 2))
-    _check_inputs(eta, nu, command, obstacles, r_o, R_o, hull, params, filter_state, dt, obs_vel)
-
-    escape = _escape(eta, nu, obstacles, obs_vel, r_o, hull, params)
-    out = control_law(
-        eta, nu, command.X_h, command.X_h_dot, obstacles, obs_vel, r_o, R_o, *escape[:4],
-        np.ascontiguousarray(filter_state.psi_a, dtype=float), np.ascontiguousarray(filter_state.psi_a_dot, dtype=float),
-        hull.m11, hull.m22, hull.m33, hull.du, hull.dv, hull.dr, *arguments(hull, params, float(dt)),
-    )  # fmt: skip
-    per_usv, flags, task, min_usv, min_obstacle, inside_usv, inside_obstacle, min_barrier = out
-    tau_u, tau_r, psi_err, theta, S, next_psi_a, next_psi_a_dot = per_usv
-    saturated_u, saturated_r, active, braking, unavoidable_usv, unavoidable_obstacle = flags
-    output = ControlOutput(
-        tau_u=tau_u, tau_r=tau_r, psi_err=psi_err, e_h=task[0], X_s=task[1], saturated_u=saturated_u,
-        saturated_r=saturated_r, theta=theta, sliding_surface=S, min_usv_distance_m=min_usv,
-        min_obstacle_distance_m=min_obstacle, usv_pairs_inside_safe=inside_usv,
-        obstacle_pairs_inside_safe=inside_obstacle, safety_active=active, safety_braking=braking,
-        safety_unavoidable_usv=unavoidable_usv, safety_unavoidable_obstacle=unavoidable_obstacle,
-        min_safety_barrier_m=min_barrier, safety_evading=escape[0], safety_evasion_late=escape[4],
-    )  # fmt: skip
-    return output, FilterState(psi_a=next_psi_a, psi_a_dot=next_psi_a_dot)
+    return ControlStep(hull, params, dt)(eta, nu, command, obstacle_positions, obstacle_safe_radius_m,
+                                         obstacle_avoid_radius_m, filter_state, obstacle_velocities=obstacle_velocities)
 
 
 def warm_up() -> float:

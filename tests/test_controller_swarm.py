@@ -1,4 +1,4 @@
-"""control_step: composition of the layers, purity, options and input checks."""
+"""control_step and ControlStep: composition of the layers, purity, options and input checks."""
 
 import dataclasses
 
@@ -8,6 +8,7 @@ import pytest
 from controller import (
     CentreFeedback,
     ControllerParams,
+    ControlStep,
     FilterState,
     HullModel,
     TaskCommand,
@@ -31,6 +32,7 @@ from controller import (
     wrap_angle,
     yaw_moment,
 )
+from controller._jit import NUMPY_MATH_IS_LIBM, numpy_arctan2, numpy_log1p
 from controller.potentials import obstacle_circulation_field
 
 PAPER_HULL = dict(m11=120e3, m22=177.9e3, m33=636e5, du=215e2, dv=147e3, dr=802e4)
@@ -241,3 +243,47 @@ def test_task_speed_limit_leaves_slow_pulls_alone():
     aux = combined_auxiliary_field(p, obstacles, r_o, R_o, ControllerParams())
     correction = task_speed_limit_correction(p, e_h, aux.phi_dispersion, 0.5, 1e6)
     np.testing.assert_array_equal(correction, 0.0)
+
+
+def _outputs(out):
+    return {f.name: getattr(out, f.name) for f in dataclasses.fields(out)}
+
+
+def test_a_control_step_reused_over_a_run_equals_control_step_each_step():
+    eta, nu, command, obstacles, r_o, R_o, _, state = make_case()
+    rng = np.random.default_rng(3)
+    hull = HullModel(**{k: np.full(7, v) * rng.uniform(0.8, 1.2, 7) for k, v in PAPER_HULL.items()},
+                     tau_u_max_n=rng.uniform(1e5, 3e5, 7), tau_r_max_nm=rng.uniform(1e5, 5e5, 7))
+    params = ControllerParams(gains="from_hull")
+    step = ControlStep(hull, params, DT)
+    velocities = np.array([[3.0, 0.0], [0.0, 0.0]])
+    prepared, once = state, state
+    for k in range(5):
+        moving = velocities if k % 2 else None
+        a, prepared = step(eta, nu, command, obstacles, r_o, R_o, prepared, obstacle_velocities=moving)
+        b, once = control_step(eta, nu, command, obstacles, r_o, R_o, hull, params, once, DT,
+                               obstacle_velocities=moving)
+        for name, value in _outputs(b).items():
+            np.testing.assert_array_equal(_outputs(a)[name], value, err_msg=name)
+        np.testing.assert_array_equal(prepared.psi_a, once.psi_a)
+        np.testing.assert_array_equal(prepared.psi_a_dot, once.psi_a_dot)
+        eta = eta + np.column_stack((nu[:, :2], nu[:, 2])) * DT
+
+
+def test_control_step_refuses_a_bad_fleet_when_it_is_made():
+    eta, *_ = make_case()
+    hull = HullModel.uniform(len(eta), **PAPER_HULL)
+    with pytest.raises(TypeError, match="params must be a ControllerParams"):
+        ControlStep(hull, {"k1": 1.0}, DT)
+    with pytest.raises(ValueError, match="dt must be a positive finite number"):
+        ControlStep(hull, ControllerParams(), float("nan"))
+
+
+@pytest.mark.skipif(not NUMPY_MATH_IS_LIBM, reason="numpy's arctan2 and log1p are SVML's here: called as numpy")
+def test_where_numpy_math_is_libm_the_compiled_arctan2_and_log1p_round_as_numpy():
+    # The compiled step calls them natively on that condition: each bit must still be numpy's.
+    rng = np.random.default_rng(11)
+    for scale in (1e-6, 1.0, 1e3, 1e8):
+        y, x = rng.normal(0.0, scale, 200_000), rng.normal(0.0, scale, 200_000)
+        np.testing.assert_array_equal(numpy_arctan2(y, x), np.arctan2(y, x))
+        np.testing.assert_array_equal(numpy_log1p(np.abs(x)), np.log1p(np.abs(x)))

@@ -10,12 +10,11 @@ from typing import Mapping
 
 import numpy as np
 
-from controller import (ControlOutput, ControllerParams, HullModel, TaskCommand, control_step,
-                        initial_filter_state)
+from controller import ControlOutput, ControllerParams, ControlStep, HullModel, TaskCommand, initial_filter_state
 
 
 class SwarmController:
-    """Holds the Eq. 31 filter state between steps; everything else is recomputed each step."""
+    """Holds the Eq. 31 filter state between steps, and the law's arguments that follow from the fleet and dt."""
 
     def __init__(self, params: ControllerParams, hull_parameters: Mapping[str, np.ndarray], dt_s: float,
                  limits: tuple[np.ndarray, np.ndarray] | None = None):
@@ -25,6 +24,7 @@ class SwarmController:
         self.hull = HullModel(**{role: np.asarray(v, dtype=float) for role, v in hull_parameters.items()},
                               tau_u_max_n=tau_u_max, tau_r_max_nm=tau_r_max)
         self.dt_s = float(dt_s)
+        self._control_step = ControlStep(self.hull, params, self.dt_s)
         self._filter = None
 
     def reset(self):
@@ -41,8 +41,7 @@ class SwarmController:
         eta, nu = states[:, :3], states[:, 3:]
         if self._filter is None:
             self._filter = initial_filter_state(eta)
-        out, self._filter = control_step(
-            eta, nu, TaskCommand(X_h=np.asarray(X_h, float), X_h_dot=np.asarray(X_h_dot, float)),
-            obstacle_positions, obstacle_safe_radius_m, obstacle_avoid_radius_m,
-            self.hull, self.params, self._filter, self.dt_s, obstacle_velocities=obstacle_velocities)
+        out, self._filter = self._control_step(
+            eta, nu, TaskCommand(X_h=X_h, X_h_dot=X_h_dot), obstacle_positions, obstacle_safe_radius_m,
+            obstacle_avoid_radius_m, self._filter, obstacle_velocities=obstacle_velocities)
         return out
