@@ -70,7 +70,8 @@ class TaskCommand:
     def __post_init__(self) -> None:
         for name in ("X_h", "X_h_dot"):
             arr = np.array(getattr(self, name), dtype=float)
-            if arr.shape != (3,) or not np.isfinite(arr).all():
+            # math.isfinite over three floats: np.isfinite(arr).all() is most of a command's cost, 3 us.
+            if arr.shape != (3,) or not all(map(math.isfinite, arr.tolist())):
                 raise ValueError(f"TaskCommand.{name} must be 3 finite numbers, got {arr.tolist()}")
             arr.flags.writeable = False
             object.__setattr__(self, name, arr)
