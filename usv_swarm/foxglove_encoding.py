@@ -16,6 +16,8 @@ front of the template, which the SDK encoded without it (protobuf takes fields i
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 #: Doubles no real message holds: their 8 bytes mark where a template's values go.
@@ -56,7 +58,9 @@ class Template:
         return out
 
 
+@functools.lru_cache(maxsize=4096)
 def _varint(value: int) -> bytes:
+    # Cached: a run's steps repeat the same nanoseconds each second and the same seconds a hundred times.
     out = bytearray()
     while value > 0x7F:
         out.append(value & 0x7F | 0x80)

@@ -166,7 +166,8 @@ class ResultsWriter(BlockRecorder):
             if parquet:
                 self._parquet = ParquetTables(self.out_dir, CSV_COLUMNS)
             if foxglove is not None:
-                self._foxglove = FoxgloveLog(self.out_dir, foxglove)
+                usv_ids = [usv["id"] for usv in scenario_document.get("usv", ())]
+                self._foxglove = FoxgloveLog(self.out_dir, foxglove, usv_ids)
             self._committed = self._snapshot()
             created.append(self.out_dir / "metrics.json")
             write_metrics(self.out_dir, self._document(False, "running"))

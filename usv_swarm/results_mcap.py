@@ -282,7 +282,8 @@ class FoxgloveLog:
     cannot be made, `LiveServerError` when the server's address cannot be bound.
     """
 
-    def __init__(self, out_dir: Path, output: FoxgloveOutput):
+    def __init__(self, out_dir: Path, output: FoxgloveOutput, usv_ids=()):
+        """`usv_ids`: the run's USVs, whose pose channels are made before the live server starts."""
         context = self._context = foxglove.Context()
         self._tmp = out_dir / MCAP_TMP_NAME if output.mcap else None
         self.path = out_dir / MCAP_NAME if output.mcap else None
@@ -297,6 +298,11 @@ class FoxgloveLog:
         self._task = foxglove.Channel("/task_error", schema=TASK_ERROR_SCHEMA, message_encoding="json", context=context)
         self._obstacles = _protobuf_channel("/scene/obstacles", SceneUpdate, context)
         self._target = _protobuf_channel("/scene/target", SceneUpdate, context)
+        # Every channel before the server: a client then has them all in its first advertisement. One made
+        # while a client is connected is advertised to it before the server knows it, and a subscription
+        # sent at once is refused ("unknown channel": tests/test_results_mcap.py failed so once in CI).
+        for usv in usv_ids:
+            self._pose_channel(int(usv))
         self._pose_template, self._target_template = _pose_template(), _target_template()
         self._obstacle_templates: dict[tuple[int, ...], Template] = {}
         try:
@@ -340,16 +346,22 @@ class FoxgloveLog:
         tf, tau_log, task_log = self._tf.base.log, self._tau.base.log, self._task.base.log
         obstacles_log, target_log = self._obstacles.base.log, self._target.base.log
         pose_logs = [pose.base.log for pose in channels]
+        # Slices of one bytes object per kind: a row of a uint8 array and its tobytes() cost four times as much.
+        pose_bytes, pose_size = poses.tobytes(), poses.shape[1]
+        obstacle_bytes, obstacle_size = obstacles.tobytes(), obstacles.shape[1]
+        target_bytes, target_size = targets.tobytes(), targets.shape[1]
         for j, t_s in enumerate(block.t_s[steps].tolist()):
             ns = round(t_s * 1e9)
             stamp = timestamp_field(ns)
             tf(stamp + self._tf_body, ns)
-            for i, pose_log in enumerate(pose_logs):
-                pose_log(stamp + poses[j * n + i].tobytes(), ns)
+            at = j * n * pose_size
+            for pose_log in pose_logs:
+                pose_log(stamp + pose_bytes[at:at + pose_size], ns)
+                at += pose_size
             tau_log(b'{"usvs":[' + b",".join(tau[j * n:(j + 1) * n]) + b"]}", ns)
             task_log(task[j], ns)
-            obstacles_log(obstacles[j].tobytes(), ns)
-            target_log(targets[j].tobytes(), ns)
+            obstacles_log(obstacle_bytes[j * obstacle_size:(j + 1) * obstacle_size], ns)
+            target_log(target_bytes[j * target_size:(j + 1) * target_size], ns)
         if self._file is not None and self._file.error is not None:
             raise self._file.error
 
@@ -384,7 +396,7 @@ class FoxgloveLog:
             server.stop()
 
     def _pose_channel(self, usv: int) -> foxglove.Channel:
-        """A USV's pose channel, made when it is first recorded."""
+        """A USV's pose channel, made when it is first recorded if it was not among `usv_ids`."""
         if usv not in self._poses:
             self._poses[usv] = _protobuf_channel(f"/usv/{usv}/pose", PoseInFrame, self._context)
         return self._poses[usv]
