@@ -8,7 +8,8 @@
 Swarms are drawn uniformly at the density of one USV per 420 m^2 (about three
 neighbours within R_r = 20 m each), with 5 obstacles, all at rest headings random;
 the hull is the paper's 13 m USV. The figure is the median over repeated calls of one
-step, measured after a warm-up (compiled, and the filter's matrix exponential cached),
+step, measured after half a second of warm-up calls (compiled, the filter's matrix exponential
+cached, and the CPU up to speed: `WARM_UP_S`),
 of `ControlStep` (what the in-process loop and the controller node call: the fleet's
 arguments packed once) and, for comparison, of the one-off `control_step`.
 --cutoff runs the safety layer at n = 1000 over the pairs within the swarm-wide cutoff
@@ -60,8 +61,16 @@ def _swarm(n: int, m: int, rng: np.random.Generator):
     return eta, nu, obstacles, side
 
 
+#: Calls before the timed ones: on this VM the first few hundred calls of a step run up to twice as slow
+#: (6 USVs: a median of 95 us over 300 calls after one warm-up call, 54 us over 3000; 2026-12-24).
+WARM_UP_S = 0.5
+
+
 def _median_us(fn, repeats: int) -> float:
+    warm_until = time.perf_counter() + WARM_UP_S
     fn()
+    while time.perf_counter() < warm_until:
+        fn()
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()

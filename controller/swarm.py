@@ -138,9 +138,9 @@ class ControlOutput:
 
 @jit
 def _obstacles_valid(r_o, R_o, margin_m, obstacle_velocities):
-    """(every 0 < r_o < R_o - margin, every velocity finite)"""
+    """(every 0 < r_o < R_o - margin, every velocity finite, any velocity not 0)"""
     radii = bool(np.all((r_o > 0.0) & (r_o + margin_m < R_o)))
-    return radii, bool(np.all(np.isfinite(obstacle_velocities)))
+    return radii, bool(np.all(np.isfinite(obstacle_velocities))), bool(np.any(obstacle_velocities != 0.0))
 
 
 def _check_fleet(hull, params, dt) -> None:
@@ -151,7 +151,8 @@ def _check_fleet(hull, params, dt) -> None:
         raise ValueError(f"dt must be a positive finite number of seconds, got {dt!r}")
 
 
-def _check_step(eta, nu, command, obstacle_positions, r_o, R_o, n, margin, filter_state, obstacle_velocities):
+def _check_step(eta, nu, command, obstacle_positions, r_o, R_o, n, margin, filter_state, obstacle_velocities) -> bool:
+    """Raise for inputs the law cannot take; return whether any obstacle moves."""
     # Positional parameters: a swapped argument must fail here, not deep in the law.
     for name, value, kind in (("command", command, TaskCommand), ("filter_state", filter_state, FilterState)):
         if not isinstance(value, kind):
@@ -175,9 +176,9 @@ def _check_step(eta, nu, command, obstacle_positions, r_o, R_o, n, margin, filte
     if obstacle_velocities.shape != (m, 2):
         raise ValueError(f"obstacle_velocities must be finite with shape ({m}, 2), got {obstacle_velocities.shape}")
     if not m:
-        return
+        return False
     # CLAMP freezes the barrier at r + margin, which must lie inside the barrier's support.
-    radii_ok, velocities_ok = _obstacles_valid(r_o, R_o, margin, obstacle_velocities)
+    radii_ok, velocities_ok, moving = _obstacles_valid(r_o, R_o, margin, obstacle_velocities)
     if not radii_ok:
         raise ValueError(
             f"each obstacle needs 0 < safe radius < avoid radius - {margin} m, "
@@ -185,6 +186,7 @@ def _check_step(eta, nu, command, obstacle_positions, r_o, R_o, n, margin, filte
         )
     if not velocities_ok:
         raise ValueError(f"obstacle_velocities must be finite with shape ({m}, 2), got {obstacle_velocities.shape}")
+    return moving
 
 
 def _no_escape(n: int) -> tuple:
@@ -232,8 +234,10 @@ class ControlStep:
         self.hull, self.params, self.dt = hull, params, float(dt)
         self._fleet, self._settings = arguments(hull, params, self.dt)
         self._evasion = params.safety_filter is SafetyFilter.BRAKING_BARRIER
-        # The law's inputs where no ship moves; it only reads them.
+        # The law's inputs where no ship moves, which it only reads, and the outputs' flags then (read-only).
         self._still = _no_escape(hull.n)[:4]
+        self._not_evading = np.zeros(hull.n, dtype=np.bool_)
+        self._not_evading.flags.writeable = False
 
     def __call__(
         self,
@@ -257,14 +261,14 @@ class ControlStep:
         obs_vel = (np.zeros_like(obstacles) if obstacle_velocities is None
                    else np.ascontiguousarray(obstacle_velocities, dtype=float).reshape(-1, 2))
         n = self.hull.n
-        _check_step(eta, nu, command, obstacles, r_o, R_o, n, self.params.barrier_clamp_margin_m, filter_state,
-                    obs_vel)
-        if self._evasion and obstacles.shape[0] and obs_vel.any():
+        moving = _check_step(eta, nu, command, obstacles, r_o, R_o, n, self.params.barrier_clamp_margin_m,
+                             filter_state, obs_vel)
+        if self._evasion and moving:
             escape = _escape(eta, nu, obstacles, obs_vel, r_o, self.hull, self.params)
             evading, late = escape[0], escape[4]
         else:
             escape = self._still
-            evading = late = np.zeros(n, dtype=np.bool_)
+            evading = late = self._not_evading
         out = control_law(
             eta, nu, command.X_h, command.X_h_dot, obstacles, obs_vel, r_o, R_o, *escape[:4],
             np.ascontiguousarray(filter_state.psi_a, dtype=float), np.ascontiguousarray(filter_state.psi_a_dot, dtype=float),
