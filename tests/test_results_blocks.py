@@ -192,6 +192,30 @@ def test_a_change_of_obstacle_set_starts_a_new_block(tmp_path):
     assert (tmp_path / "obstacles.csv").read_text() == a + b.split("\n", 1)[1]
 
 
+@pytest.mark.parametrize("kind", [tuple, list])
+def test_the_same_ids_object_with_other_obstacles_starts_a_new_block(tmp_path, kind):
+    # The writer compares the ids of a step once per object (tuples: a loop's); a list changed in place
+    # between two steps is the same object with other ids.
+    rng = np.random.default_rng(4)
+    first, second = random_steps(rng, 4, 2, 5), random_steps(rng, 4, 3, 4)
+    for s in second:
+        s["t"] += 1.0
+    usv_ids = kind([1, 2, 3, 4])
+    obstacle_ids = [1, 2]
+    with ResultsWriter(tmp_path, {"run": {"name": "x"}}, 4.0) as writer:
+        held = kind(obstacle_ids)
+        feed(writer, first, usv_ids, held, rng)
+        if kind is list:
+            held.append(3)
+        else:
+            held = (1, 2, 3)
+        feed(writer, second, usv_ids, held, rng)
+        writer.finish()
+    a = reference_csv(first, [1, 2, 3, 4], [1, 2])["obstacles.csv"]
+    b = reference_csv(second, [1, 2, 3, 4], [1, 2, 3])["obstacles.csv"]
+    assert (tmp_path / "obstacles.csv").read_text() == a + b.split("\n", 1)[1]
+
+
 def test_an_aborted_writer_keeps_every_step_recorded(tmp_path):
     rng = np.random.default_rng(5)
     steps = random_steps(rng, 3, 1, 4)  # fewer than a block: nothing was written before the abort

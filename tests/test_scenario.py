@@ -3,10 +3,12 @@
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from conftest import PROJECT_ROOT, SCENARIOS
 from usv_swarm.scenario import ScenarioError, load_scenario, scenario_to_dict
+from usv_swarm.scenario_model import Track
 
 MINIMAL = """
 [run]
@@ -176,3 +178,18 @@ def test_bridge_problems_are_reported_with_the_scenario_problems(tmp_path):
     text = str(info.value)
     assert "bridge.links[1].url = 'udp:127.0.0.1:1'" in text
     assert "operator.sigma_m2 = -1.0" in text
+
+
+def test_a_track_position_is_np_interp_to_the_bit():
+    # The run loops ask for it every step in floats; the trajectories were recorded with np.interp.
+    rng = np.random.default_rng(5)
+    for trial in range(400):
+        n = int(rng.integers(1, 8))
+        times = np.cumsum(rng.uniform(0.01, 50.0, n)) - rng.uniform(0.0, 30.0)
+        xs, ys = rng.normal(0.0, rng.choice([1.0, 1e3, 1e6]), n), rng.normal(0.0, 100.0, n)
+        if trial % 7 == 0:
+            ys[:] = 5.0  # a flat track
+        track = Track(tuple(times.tolist()), tuple(xs.tolist()), tuple(ys.tolist()))
+        for t in np.concatenate([rng.uniform(times[0] - 10.0, times[-1] + 10.0, 100), times, [np.nan, np.inf]]):
+            expected = [np.interp(t, track.t_s, track.x_m), np.interp(t, track.t_s, track.y_m)]
+            np.testing.assert_array_equal(track.position(t), expected, err_msg=f"t = {t!r}, track {track}")

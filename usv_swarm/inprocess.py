@@ -79,7 +79,7 @@ def run_inprocess(scenario: Scenario, out_dir: str | Path | None, *, progress: b
         plant.setup(scenario.initial_states(), start_time_s=0.0)
         controller = SwarmController(scenario.controller, plant.hull_parameters(), dt,
                                      scenario.actuator_limits(plant.vehicle_ids))
-        obstacle_ids = [ob.id for ob in scenario.obstacles]
+        obstacle_ids = tuple(ob.id for ob in scenario.obstacles)
         warm_up()  # the loop's time is the loop's, not numba's (a minute on a cold cache)
         started = time.perf_counter()
         r_r = scenario.controller.usv_safe_radius_m

@@ -22,6 +22,7 @@ class BlockRecorder:
     def __init__(self, usv_safe_radius_m: float):
         self.metrics = RunMetrics(usv_safe_radius_m=usv_safe_radius_m)
         self._block: StepBlock | None = None
+        self._usv_ids_seen = self._obstacle_ids_seen = None
         self._t = None
 
     def record(self, t: float, usv_ids, states: np.ndarray, tau: np.ndarray, psi_err: np.ndarray,
@@ -69,11 +70,16 @@ class BlockRecorder:
         """The block to add to: the current one (never full: `_recorded` writes it) unless it holds
         other USVs or obstacles."""
         block = self._block
-        if block is not None and block.holds(usv_ids, obstacle_ids):
+        # The same tuples as the last call's: a loop's ids, compared once (np.array_equal twice is 6 us a step).
+        if block is not None and usv_ids is self._usv_ids_seen and obstacle_ids is self._obstacle_ids_seen:
             return block
-        self._write_block()
-        self._block = StepBlock(usv_ids, obstacle_ids)
-        return self._block
+        if block is None or not block.holds(usv_ids, obstacle_ids):
+            self._write_block()
+            self._block = block = StepBlock(usv_ids, obstacle_ids)
+        # Tuples only: a list may change between two calls and still be the same object.
+        immutable = isinstance(usv_ids, tuple) and isinstance(obstacle_ids, tuple)
+        self._usv_ids_seen, self._obstacle_ids_seen = (usv_ids, obstacle_ids) if immutable else (None, None)
+        return block
 
     def _write_block(self):
         """Hand on the steps held (measure them; `ResultsWriter` writes them too) and empty the block."""

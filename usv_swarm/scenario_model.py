@@ -6,7 +6,9 @@ works on these objects only, in SI units and the scenario's NED frame.
 
 from __future__ import annotations
 
+import bisect
 import functools
+import math
 
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,6 +42,17 @@ class ScenarioError(ValueError):
                          + "\n  - ".join(problems))
 
 
+def _segment_value(t: float, times: tuple, values: tuple, k: int) -> float:
+    """numpy's interpolation on segment k (times[k] < t < times[k + 1]), its operations in its order."""
+    slope = (values[k + 1] - values[k]) / (times[k + 1] - times[k])
+    value = slope * (t - times[k]) + values[k]
+    if math.isnan(value):  # numpy tries the other end, then a flat segment's value
+        value = slope * (t - times[k + 1]) + values[k + 1]
+        if math.isnan(value) and values[k] == values[k + 1]:
+            value = values[k]
+    return value
+
+
 @dataclass(frozen=True)
 class Track:
     """A piecewise-linear path through timed waypoints (t [s], x north [m], y east [m]).
@@ -52,14 +65,26 @@ class Track:
     y_m: tuple[float, ...]
 
     def position(self, t: float) -> np.ndarray:
-        return np.array([np.interp(t, self.t_s, self.x_m), np.interp(t, self.t_s, self.y_m)])
+        """(x, y) at t [m], as np.interp gives it (to the bit), in floats: the run loops ask every step, and
+        np.interp of a scalar over tuples costs 5 us."""
+        times = self.t_s
+        t = float(t)
+        if len(times) > 1 and math.isnan(t):
+            return np.array([t, t])
+        if len(times) == 1 or t <= times[0] or t >= times[-1]:
+            k = 0 if t <= times[0] else -1
+            return np.array([self.x_m[k], self.y_m[k]])
+        k = bisect.bisect_right(times, t) - 1
+        if times[k] == t:
+            return np.array([self.x_m[k], self.y_m[k]])
+        return np.array([_segment_value(t, times, self.x_m, k), _segment_value(t, times, self.y_m, k)])
 
     def velocity(self, t: float) -> np.ndarray:
         """The slope of the segment holding t [m/s]; zero outside the track's span."""
         times = self.t_s
         if len(times) < 2 or t < times[0] or t >= times[-1]:
             return np.zeros(2)
-        k = int(np.searchsorted(times, t, side="right")) - 1
+        k = bisect.bisect_right(times, t) - 1
         dt = times[k + 1] - times[k]
         return np.array([(self.x_m[k + 1] - self.x_m[k]) / dt, (self.y_m[k + 1] - self.y_m[k]) / dt])
 
