@@ -14,8 +14,9 @@ from plants.fmu_exporters import embedded_python
 from plants.process import ProcessPlant
 from usv_swarm.loop import SwarmController
 from usv_swarm.results import ResultsWriter
+from usv_swarm.results_mcap import FoxgloveOutput, foxglove_output
+from usv_swarm.results_process import ResultsProcess, can_fork
 from usv_swarm.results_steps import MetricsOnly
-from usv_swarm.results_mcap import foxglove_output
 from usv_swarm.results_parquet import wants_parquet
 from usv_swarm.scenario import HullSpec, Scenario, scenario_to_dict
 
@@ -29,6 +30,18 @@ def _fmu_plant(hull: HullSpec, ids: tuple[int, ...]) -> Plant:
     if reason is not None:
         return ProcessPlant(path, ids, reason=f"the FMU embeds Python: {reason}", **kwargs)
     return FmuPlant(path, ids, **kwargs)
+
+
+def _results_writer(out_dir, scenario_document: dict, usv_safe_radius_m: float, *, parquet: bool,
+                    foxglove: FoxgloveOutput | None):
+    """The run's results writer: in a process of its own where the platform forks (`usv_swarm.results_process`),
+    else on a thread; in the loop's own thread with a live server, which shows each step as it is recorded."""
+    if foxglove is not None and foxglove.ws is not None:
+        return ResultsWriter(out_dir, scenario_document, usv_safe_radius_m, parquet=parquet, foxglove=foxglove)
+    if can_fork():
+        return ResultsProcess(out_dir, scenario_document, usv_safe_radius_m, parquet=parquet, foxglove=foxglove)
+    return ResultsWriter(out_dir, scenario_document, usv_safe_radius_m, parquet=parquet, foxglove=foxglove,
+                         background=True)
 
 
 def make_plant(scenario: Scenario, usv_ids=None) -> Plant:
@@ -85,10 +98,9 @@ def run_inprocess(scenario: Scenario, out_dir: str | Path | None, *, progress: b
         r_r = scenario.controller.usv_safe_radius_m
         rows = len(scenario.usv_ids) * (n_steps + 1)
         recorder = (MetricsOnly(r_r) if out_dir is None
-                    else ResultsWriter(out_dir, scenario_to_dict(scenario), r_r, parquet=wants_parquet(parquet, rows),
-                                       foxglove=foxglove_output(mcap, foxglove_ws, rows,
-                                                                scenario.controller.sigma_normalisation),
-                                       background=True))
+                    else _results_writer(out_dir, scenario_to_dict(scenario), r_r, parquet=wants_parquet(parquet, rows),
+                                         foxglove=foxglove_output(mcap, foxglove_ws, rows,
+                                                                  scenario.controller.sigma_normalisation)))
         with recorder as writer:
             bar = tqdm(total=n_steps, unit="step", disable=not progress, desc=scenario.run.name,
                        mininterval=0.5)
