@@ -152,7 +152,7 @@ def _settings(params: ControllerParams) -> np.ndarray:
 
 
 def _gain_rows(hull: HullModel, params: ControllerParams, dt: float) -> np.ndarray:
-    """FLEET_ROWS from tau_u_max on, shape (11, n) or (11, 1) for one set of yaw gains and no limits per USV."""
+    """FLEET_ROWS from tau_u_max on, shape (11, n): the limits, the yaw gains and the filter's transition."""
     g = yaw_gains(hull, params, dt)
     rows = [hull.surge_limit(params), hull.yaw_limit(params), g.lam, g.k6, g.boundary_layer_width, g.zeta, g.omega,
             *filter_transition(g.zeta, g.omega, dt)]

@@ -216,8 +216,8 @@ class ControlStep:
     """:func:`control_step` for one fleet, one ControllerParams and one dt, checked and packed once.
 
     A run calls the law with the same hull, parameters and step every time: this is what the
-    in-process loop and the controller node call. Checking and packing those each step was a
-    third of a 6-USV step (docs/performance.md).
+    in-process loop and the controller node call. Checking and packing those every step, into the
+    49 arguments the law took then, made a 6-USV step 88 us against 47 now (docs/performance.md).
 
     Parameters
     ----------

@@ -19,6 +19,8 @@ from usv_swarm.nodes.assembly import StepAssembler
 from usv_swarm.wire import (COMMAND_DTYPE, OBSTACLE_DTYPE, STATE_DTYPE, TAU_DTYPE, Keys, MsgType, TauFlag,
                             decode, encode)
 from usv_swarm.zenoh_config import make_config
+from usv_swarm.nodes.errors import RunAborted, vanished_node, vanished_reason
+from usv_swarm.nodes.recorder import _root_abort
 
 
 def test_stats_percentiles_and_moments():
@@ -316,3 +318,24 @@ def test_probes_have_their_publishers_real_size_and_are_ignored_as_data():
     msg = decode(payload)
     assert msg.step == PROBE_STEP and len(msg.records) == 100 and not msg.records["x"].any()
     assert node._decode("state", key, payload) is None and ("state", "plant-1") in node.heard
+
+
+def test_the_recorder_names_the_abort_at_the_root_of_a_cascade():
+    # The controller is killed; the operator ends the run for it, and plant-3, seeing the operator go
+    # before the controller, ends it "because the operator vanished": whichever abort comes first.
+    def abort(source, cause):
+        return RunAborted(f"plant node '{source}' ended the run: {cause}", source=source, cause=cause)
+
+    controller_lost = vanished_reason("controller", "controller", "usv/x/alive/controller/controller")
+    operator = abort("operator", controller_lost)
+    plant_3 = abort("plant-3", vanished_reason("operator", "operator", "usv/x/alive/operator/operator"))
+    plant_1 = abort("plant-1", controller_lost)
+    for order in ([plant_3, operator, plant_1], [plant_3, plant_1, operator], [operator, plant_3]):
+        assert _root_abort(order[0], order) in (operator, plant_1)
+    assert _root_abort(plant_3, [plant_3]) is plant_3  # nothing it relays came in
+    # Two nodes that each say the other vanished: no loop, one of them.
+    a = abort("a", vanished_reason("plant", "b", "k"))
+    b = abort("b", vanished_reason("plant", "a", "k"))
+    assert _root_abort(a, [a, b]) in (a, b)
+    assert vanished_node("operator node 'operator' vanished (its liveliness token k is gone)") == "operator"
+    assert vanished_node("no TAU for step 3") is None

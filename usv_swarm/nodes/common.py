@@ -20,7 +20,7 @@ import numpy as np
 import zenoh
 
 from usv_swarm.nodes import clocks
-from usv_swarm.nodes.errors import PeerLost, RunAborted, RunEnded
+from usv_swarm.nodes.errors import PeerLost, RunAborted, RunEnded, vanished_reason
 from usv_swarm.nodes.inbox import Inbox, Item, Latest
 from usv_swarm.scenario import Scenario, scenario_to_dict
 from usv_swarm.wire import PROBE_STEP, RECORD_DTYPES, Keys, MsgType, encode
@@ -228,8 +228,7 @@ class Node(Inbox):
         self.present.pop(name, None)
         if (self.watching and self.plan is not None and name in self.plan.members
                 and name not in self.finished and name != self.name):
-            raise PeerLost(f"{role} node '{name}' vanished (its liveliness token "
-                           f"{self.keys.alive(role, name)} is gone)")
+            raise PeerLost(vanished_reason(role, name, self.keys.alive(role, name)))
 
     def _on_event(self, key: str, payload: bytes) -> Item | None:
         """Decode an event; the sender is the node its key names, which only that node may publish on.
@@ -272,7 +271,8 @@ class Node(Inbox):
         if kind == "finished":
             self.finished[source] = doc
         elif kind == "abort":
-            raise RunAborted(f"{role} node '{source}' ended the run: {doc.get('reason', '(no reason given)')}")
+            cause = doc.get("reason", "(no reason given)")
+            raise RunAborted(f"{role} node '{source}' ended the run: {cause}", source=source, cause=str(cause))
         return Item("event", source, key=key, data=doc, role=role)
 
     def wait_for_finish_of(self, names, timeout_s: float):

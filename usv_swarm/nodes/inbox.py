@@ -176,23 +176,23 @@ class Inbox:
             self._decode(kind, key, payloads[i])
         return headers["step"][ok], records[ok], headers["wall_ns"][ok]
 
-    def drain(self) -> tuple[list[Item], RunAborted | None]:
+    def drain(self) -> tuple[list[Item], list[RunAborted]]:
         """Items already in the inbox, without waiting and without raising for lost peers or aborts.
 
-        Also returns the first ``abort`` met: when one node fails, the others can vanish before
-        its abort arrives (events and liveliness travel separately), and the abort names the cause.
+        Also returns the ``abort`` events met, in order: when one node fails, the others can vanish
+        before its abort arrives (events and liveliness travel separately), and the aborts name the cause.
         """
-        items, aborted, self.watching = [], None, False
+        items, aborts, self.watching = [], [], False
         while True:
             try:
                 item = self.next(0.0)
             except RunAborted as exc:
-                aborted = aborted or exc
+                aborts.append(exc)
                 continue
             except RunEnded:
                 continue
             if item is None:
-                return items, aborted
+                return items, aborts
             items.append(item)
 
     def _decode(self, kind: str, key: str, payload: bytes) -> Item | None:

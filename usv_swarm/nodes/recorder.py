@@ -31,7 +31,7 @@ from usv_swarm.nodes.assembly import ReadySteps, StepAssembler
 from usv_swarm.nodes.checks import DATA_KINDS
 from usv_swarm.nodes.clocks import Clock, Stats
 from usv_swarm.nodes.common import OFF_CRITICAL_PATH_NICENESS, PROGRESS_EVERY, Node
-from usv_swarm.nodes.errors import InputTimeout, PeerLost, RunAborted, RunEnded, Terminated
+from usv_swarm.nodes.errors import InputTimeout, PeerLost, RunAborted, RunEnded, Terminated, vanished_node
 from usv_swarm.nodes.inbox import Item, Queued
 from usv_swarm.nodes.handshake import await_start
 from usv_swarm.nodes.controller import expected_inputs
@@ -167,11 +167,14 @@ def main(conf: zenoh.Config, node_args: dict, out_dir: str | Path, *, stale_peri
                         # The cause, the other nodes' departures and the data sent just before travel
                         # separately from the event that ended the run: gather them before closing.
                         time.sleep(_END_GATHER_S)
-                    items, aborted = node.drain()
+                    items, aborts = node.drain()
                     _store(node, assembler, items, lambda: None)
+                    aborted = _root_abort(aborts[0], aborts) if aborts else None
                     reason = exc.reason
                     if isinstance(exc, PeerLost):
                         reason = _all_lost_members(node, plan, exc, aborted)
+                    elif isinstance(exc, RunAborted):
+                        reason = _root_abort(exc, aborts).reason
                     elif isinstance(exc, InputTimeout) and aborted is not None:
                         # The recorder is downstream of everyone: when a producer falls silent, the
                         # node waiting on it times out at about the same moment and names it.
@@ -197,6 +200,22 @@ def main(conf: zenoh.Config, node_args: dict, out_dir: str | Path, *, stale_peri
 
 #: After an abort or a lost member, how long the recorder gathers what was still in flight [s].
 _END_GATHER_S = 0.5
+
+
+def _root_abort(first: RunAborted, aborts: list[RunAborted]) -> RunAborted:
+    """The abort that `first` relays, through every abort met: one whose cause is the loss of a node
+    that itself ended the run ("plant-3 ended the run: operator vanished", the operator having ended
+    it because the controller vanished) stands for that node's abort. Which of them reaches the
+    recorder first is a race between events and liveliness, which travel separately."""
+    by_source = {a.source: a for a in aborts if a.source is not None}
+    seen, current = set(), first
+    while current.cause is not None and current.source not in seen:
+        seen.add(current.source)
+        relayed = by_source.get(vanished_node(current.cause))
+        if relayed is None:
+            break
+        current = relayed
+    return current
 
 
 def _all_lost_members(node: Node, plan, first: PeerLost, aborted: RunAborted | None) -> str:
