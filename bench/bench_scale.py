@@ -121,12 +121,12 @@ class RssSampler:
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
 
-    @staticmethod
-    def _name(proc: psutil.Process) -> str:
+    def _name(self, proc: psutil.Process) -> str:
         argv = proc.cmdline()
         if "node" in argv and "--name" in argv:
             return f"{argv[argv.index('node') + 1]}/{argv[argv.index('--name') + 1]}"
-        return "launcher"
+        # A child forked by the run itself (the in-process run's results writer) keeps its argv.
+        return "launcher" if proc.pid == self._root.pid else "writer"
 
     def _run(self):
         while not self._stop.wait(self._period_s):
@@ -209,8 +209,10 @@ def realtime(scenario: Path, out: Path, plant_nodes: int) -> dict:
 
 
 def _rss_text(growth: dict) -> str:
+    """Each process's growth; the launcher's only where no node runs (it then is the run)."""
+    nodes = any("/" in name for name in growth)
     return ", ".join(f"{name.split('/')[-1]} {a:.0f}->{b:.0f}" for name, (a, b) in sorted(growth.items())
-                     if name != "launcher" or len(growth) == 1)
+                     if name != "launcher" or not nodes)
 
 
 def tables(rows: list[tuple[int, dict, dict]], dt_s: float) -> str:
