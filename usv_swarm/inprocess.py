@@ -34,8 +34,9 @@ def _fmu_plant(hull: HullSpec, ids: tuple[int, ...]) -> Plant:
 
 def _results_writer(out_dir, scenario_document: dict, usv_safe_radius_m: float, *, parquet: bool,
                     foxglove: FoxgloveOutput | None):
-    """The run's results writer: in a process of its own where the platform forks (`usv_swarm.results_process`),
-    else on a thread; in the loop's own thread with a live server, which shows each step as it is recorded."""
+    """The run's results writer: in a process of its own where this process may fork one (`usv_swarm.results_process`;
+    not in a study's worker), else on a thread; in the loop's own thread with a live server, which shows each step
+    as it is recorded."""
     if foxglove is not None and foxglove.ws is not None:
         return ResultsWriter(out_dir, scenario_document, usv_safe_radius_m, parquet=parquet, foxglove=foxglove)
     if can_fork():

@@ -38,8 +38,10 @@ _POLL_S = 0.2
 
 
 def can_fork() -> bool:
-    """Whether this platform forks a process cheaply and safely for the writer (Linux)."""
-    return sys.platform.startswith("linux") and "fork" in multiprocessing.get_all_start_methods()
+    """Whether this process may fork the writer: on Linux (cheap and safe there), and not itself a daemonic
+    worker (a study's, which multiprocessing lets have no children)."""
+    return (sys.platform.startswith("linux") and "fork" in multiprocessing.get_all_start_methods()
+            and not multiprocessing.current_process().daemon)
 
 
 class ResultsProcess(BlockRecorder):
