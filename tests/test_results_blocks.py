@@ -290,16 +290,25 @@ def test_the_background_writer_writes_the_same_bytes(tmp_path, parquet):
             feed(writer, steps[700:], list(range(1, 8)), [1, 2], feed_rng)
             writer.finish(mode="test")
         folders[background] = out
-    names = sorted(p.name for p in folders[False].iterdir())
-    assert names == sorted(p.name for p in folders[True].iterdir()) and ("trajectory.parquet" in names) == parquet
+    names = assert_same_results(folders[False], folders[True])
+    assert ("trajectory.parquet" in names) == parquet
+
+
+def without_wall_time(metrics: dict) -> dict:
+    return {k: v for k, v in metrics.items() if k != "wall_time_s"}
+
+
+def assert_same_results(a_dir, b_dir) -> list[str]:
+    """Two results folders with the same files, each byte for byte, metrics.json but its wall time; their names."""
+    names = sorted(p.name for p in a_dir.iterdir())
+    assert names == sorted(p.name for p in b_dir.iterdir())
     for name in names:
-        a, b = (folders[bg] / name for bg in (False, True))
+        a, b = a_dir / name, b_dir / name
         if name == "metrics.json":
-            ma, mb = (json.loads(p.read_text()) for p in (a, b))
-            assert {k: v for k, v in ma.items() if k != "wall_time_s"} == {k: v for k, v in mb.items()
-                                                                          if k != "wall_time_s"}
+            assert without_wall_time(json.loads(a.read_text())) == without_wall_time(json.loads(b.read_text()))
         else:
             assert a.read_bytes() == b.read_bytes(), name
+    return names
 
 
 def test_background_work_keeps_order_and_stops_at_the_first_failure():

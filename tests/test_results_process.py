@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from conftest import PROJECT_ROOT
-from test_results_blocks import feed, random_steps
+from test_results_blocks import assert_same_results, feed, random_steps, without_wall_time
 from usv_swarm.results import ResultsWriteError, ResultsWriter
 from usv_swarm.results_mcap import foxglove_output
 from usv_swarm.results_process import ResultsProcess, can_fork
@@ -42,17 +42,8 @@ def test_the_writer_process_writes_the_writers_bytes(tmp_path):
     mcap = foxglove_output("on", None, 7000, "printed")
     own = _write(ResultsWriter(tmp_path / "own", DOC, 4.0, parquet=True, foxglove=mcap), steps)
     child = _write(ResultsProcess(tmp_path / "child", DOC, 4.0, parquet=True, foxglove=mcap), steps)
-    assert {k: v for k, v in own.items() if k != "wall_time_s"} == {k: v for k, v in child.items() if k != "wall_time_s"}
-    names = sorted(p.name for p in (tmp_path / "own").iterdir())
-    assert names == sorted(p.name for p in (tmp_path / "child").iterdir()) and "run.mcap" in names
-    for name in names:
-        a, b = ((tmp_path / side / name) for side in ("own", "child"))
-        if name == "metrics.json":
-            ma, mb = (json.loads(p.read_text()) for p in (a, b))
-            assert {k: v for k, v in ma.items() if k != "wall_time_s"} == {k: v for k, v in mb.items()
-                                                                          if k != "wall_time_s"}
-        else:
-            assert a.read_bytes() == b.read_bytes(), name
+    assert without_wall_time(own) == without_wall_time(child)
+    assert "run.mcap" in assert_same_results(tmp_path / "own", tmp_path / "child")
 
 
 def test_a_folder_the_writer_cannot_make_fails_at_the_start(tmp_path):
@@ -80,7 +71,7 @@ _KILLED_RUN = """
 import os, signal, sys
 import numpy as np
 sys.path.insert(0, sys.argv[2])
-from test_results_blocks import feed, random_steps
+from test_results_blocks import assert_same_results, feed, random_steps, without_wall_time
 from usv_swarm.results_process import ResultsProcess
 writer = ResultsProcess(sys.argv[1], {"run": {"name": "x"}}, 4.0)
 feed(writer, random_steps(np.random.default_rng(5), 7, 3, 500), tuple(range(1, 8)), (1, 2, 3),
