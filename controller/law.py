@@ -139,7 +139,7 @@ def control_law(eta, nu, X_h, X_h_dot, obstacles, obstacle_velocities, r_o, R_o,
 
 
 def _settings(params: ControllerParams) -> np.ndarray:
-    """control_law's `settings` (SETTINGS): ControllerParams' values, its options as 1.0 or 0.0."""
+    """control_law's `settings` (SETTINGS): ControllerParams' values, its options as 1.0 or 0.0; read-only."""
     limit = params.task_speed_limit_mps
     values = (params.k1, params.k2, params.k3, params.k4, params.k5_value, params.usv_safe_radius_m,
               params.usv_avoid_radius_m, params.barrier_clamp_margin_m,
@@ -148,7 +148,9 @@ def _settings(params: ControllerParams) -> np.ndarray:
               params.yaw_switching is YawSwitching.BOUNDARY_LAYER, params.safety_filter is SafetyFilter.BRAKING_BARRIER,
               params.safety_alpha, params.safety_margin_m, params.obstacle_circulation,
               params.centre_feedback is CentreFeedback.PSEUDO_INVERSE)
-    return np.array(values, dtype=float)
+    settings = np.array(values, dtype=float)
+    settings.flags.writeable = False
+    return settings
 
 
 def _gain_rows(hull: HullModel, params: ControllerParams, dt: float) -> np.ndarray:
@@ -176,7 +178,7 @@ def arguments(hull: HullModel, params: ControllerParams, dt: float) -> tuple[np.
     fleet = np.empty((len(FLEET_ROWS), hull.n))
     fleet[:6] = hull.m11, hull.m22, hull.m33, hull.du, hull.dv, hull.dr
     fleet[6:] = gains
-    settings = settings.copy()
-    # Read-only always: numba compiles one specialisation per writeability, and these are never written.
-    fleet.flags.writeable = settings.flags.writeable = False
+    # Read-only always (`_settings` too): numba compiles one specialisation per writeability, and these are
+    # never written.
+    fleet.flags.writeable = False
     return fleet, settings

@@ -157,9 +157,10 @@ def _check_step(eta, nu, command, obstacle_positions, r_o, R_o, n, margin, filte
     for name, value, kind in (("command", command, TaskCommand), ("filter_state", filter_state, FilterState)):
         if not isinstance(value, kind):
             raise TypeError(f"{name} must be a {kind.__name__}, got {type(value).__name__}")
-    if eta.shape != (n, 3):
-        raise ValueError(f"eta must have shape (n, 3) with n >= 2, got {eta.shape}" if eta.ndim != 2 or
-                         eta.shape[0] < 2 or eta.shape[1] != 3 else f"hull describes {n} USVs, eta has {eta.shape[0]}")
+    if eta.ndim != 2 or eta.shape[1] != 3 or eta.shape[0] < 2:
+        raise ValueError(f"eta must have shape (n, 3) with n >= 2, got {eta.shape}")
+    if eta.shape[0] != n:
+        raise ValueError(f"hull describes {n} USVs, eta has {eta.shape[0]}")
     if nu.shape != (n, 3):
         raise ValueError(f"nu must have shape ({n}, 3) like eta, got {nu.shape}")
     if filter_state.psi_a.shape != (n,) or filter_state.psi_a_dot.shape != (n,):
@@ -190,10 +191,9 @@ def _check_step(eta, nu, command, obstacle_positions, r_o, R_o, n, margin, filte
 
 
 def _no_escape(n: int) -> tuple:
-    """`_escape` where no obstacle moves. Writable arrays: read-only ones are another type to numba, and
-    the law would compile a second time mid-run when a ship starts to move."""
-    escaping = np.zeros(n, dtype=np.bool_)
-    return escaping, np.zeros((n, 2)), np.zeros(n), np.full(n, -1, dtype=np.intp), escaping
+    """The law's escape arguments where no obstacle moves (`_escape`'s first four). Writable arrays: read-only
+    ones are another type to numba, and the law would compile a second time mid-run when a ship starts to move."""
+    return np.zeros(n, dtype=np.bool_), np.zeros((n, 2)), np.zeros(n), np.full(n, -1, dtype=np.intp)
 
 
 def _escape(eta, nu, obstacles, obstacle_velocities, r_o, hull: HullModel, params: ControllerParams) -> tuple:
@@ -235,7 +235,7 @@ class ControlStep:
         self._fleet, self._settings = arguments(hull, params, self.dt)
         self._evasion = params.safety_filter is SafetyFilter.BRAKING_BARRIER
         # The law's inputs where no ship moves, which it only reads, and the outputs' flags then (read-only).
-        self._still = _no_escape(hull.n)[:4]
+        self._still = _no_escape(hull.n)
         self._not_evading = np.zeros(hull.n, dtype=np.bool_)
         self._not_evading.flags.writeable = False
 

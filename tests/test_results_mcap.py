@@ -30,8 +30,8 @@ from test_results_failures import small_disk  # noqa: F401 (a fixture)
 from usv_swarm.distributed import run_distributed
 from usv_swarm.inprocess import run_inprocess
 from usv_swarm.results import ResultsWriter, close_abandoned
-from usv_swarm.results_mcap import (AUTO_MAX_TRAJECTORY_ROWS, MCAP_NAME, MCAP_TMP_NAME, FoxgloveOptionError,
-                                    foxglove_output, parse_ws_address, wants_mcap)
+from usv_swarm.results_mcap import (AUTO_MAX_TRAJECTORY_ROWS, MCAP_NAME, MCAP_TMP_NAME, FoxgloveLog,
+                                    FoxgloveOptionError, FoxgloveOutput, foxglove_output, parse_ws_address, wants_mcap)
 from usv_swarm.scenario import load_scenario
 
 pytestmark = pytest.mark.timeout(180)
@@ -284,3 +284,31 @@ def test_the_live_server_sends_the_poses_during_a_realtime_run(tmp_path):
         pose = pose_class.FromString(payload)
         row = trajectory[log_ns]
         assert (pose.pose.position.x, pose.pose.position.y) == (float(row["x"]), float(row["y"]))
+
+
+async def _first_advertisement(port: int, deadline: float) -> list[str]:
+    while True:
+        try:
+            ws = await websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"])
+            break
+        except OSError:
+            if time.monotonic() > deadline:
+                raise
+            await asyncio.sleep(0.1)
+    async with ws:
+        while True:
+            frame = json.loads(await asyncio.wait_for(ws.recv(), deadline - time.monotonic()))
+            if frame["op"] == "advertise":
+                return sorted(c["topic"] for c in frame["channels"])
+
+
+def test_a_live_client_has_every_pose_channel_before_the_first_step(tmp_path):
+    # A channel made while a client is connected reaches it before the server knows it, and a subscription
+    # sent at once is refused: every USV's channel must exist when the server starts.
+    port = _free_port()
+    log = FoxgloveLog(tmp_path, FoxgloveOutput(False, ("127.0.0.1", port), "printed"), usv_ids=(1, 2, 3))
+    try:
+        topics = asyncio.run(_first_advertisement(port, time.monotonic() + 30))
+    finally:
+        log.close()
+    assert {"/usv/1/pose", "/usv/2/pose", "/usv/3/pose"} <= set(topics)

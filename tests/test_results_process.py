@@ -34,6 +34,7 @@ def _write(writer, steps):
     with writer:
         feed(writer, steps[:700], tuple(range(1, 8)), (1, 2, 3), feed_rng)
         feed(writer, steps[700:], tuple(range(1, 8)), (1, 2), feed_rng)
+        assert writer.recorded_steps == len(steps)  # sent and held, whichever side measures them
         return writer.finish(mode="test")
 
 

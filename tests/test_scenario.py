@@ -180,7 +180,7 @@ def test_bridge_problems_are_reported_with_the_scenario_problems(tmp_path):
     assert "operator.sigma_m2 = -1.0" in text
 
 
-def test_a_track_position_is_np_interp_to_the_bit():
+def test_a_track_position_is_np_interp_to_the_bit_and_its_velocity_the_segments_slope():
     # The run loops ask for it every step in floats; the trajectories were recorded with np.interp.
     rng = np.random.default_rng(5)
     for trial in range(400):
@@ -193,3 +193,8 @@ def test_a_track_position_is_np_interp_to_the_bit():
         for t in np.concatenate([rng.uniform(times[0] - 10.0, times[-1] + 10.0, 100), times, [np.nan, np.inf]]):
             expected = [np.interp(t, track.t_s, track.x_m), np.interp(t, track.t_s, track.y_m)]
             np.testing.assert_array_equal(track.position(t), expected, err_msg=f"t = {t!r}, track {track}")
+            if n > 1 and times[0] <= t < times[-1]:  # the velocity's segment, as np.searchsorted found it
+                k = int(np.searchsorted(times, t, side="right")) - 1
+                dt = times[k + 1] - times[k]
+                slope = [(xs[k + 1] - xs[k]) / dt, (ys[k + 1] - ys[k]) / dt]
+                np.testing.assert_array_equal(track.velocity(t), slope, err_msg=f"t = {t!r}, track {track}")
