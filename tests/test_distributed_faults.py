@@ -3,7 +3,8 @@
 Covered: a realtime run keeps its invariants and records jitter; killing the controller
 makes the plants hold zero thrust and the recorder close the results incomplete; a
 stuck controller (SIGSTOP) is caught by the age of its TAU; garbage and messages of
-another protocol version are dropped and logged; teleop takes over X_h mid-run.
+another protocol version are dropped and logged; teleop takes over X_h mid-run; in
+lockstep the recorder's block frames carry exactly the messages sent one by one.
 """
 
 import argparse
@@ -24,9 +25,9 @@ import zenoh
 from test_distributed_lockstep import write_scenario
 from usv_swarm.distributed import Cluster, run_distributed, start_run, supervise
 from usv_swarm.inprocess import run_inprocess
-from usv_swarm.wire import PROBE_STEP
 from usv_swarm.scenario import load_scenario
-from usv_swarm.wire import COMMAND_DTYPE, TAU_DTYPE, Keys, MsgType, StateFlag, decode, encode
+from usv_swarm.wire import (COMMAND_DTYPE, PROBE_STEP, PROTOCOL_VERSION, TAU_DTYPE, Keys, MsgType, StateFlag, decode,
+                            decode_block, encode, encode_block)
 from usv_swarm.zenoh_config import make_config
 
 pytestmark = [pytest.mark.timeout(120), pytest.mark.slow]
@@ -47,6 +48,7 @@ class Observer:
                                               auth=cluster.local_run.auth))
         self.states: queue.SimpleQueue = queue.SimpleQueue()
         self.events: queue.SimpleQueue = queue.SimpleQueue()
+        self._progress = 0
         self.session.declare_subscriber(self.keys.state_all, self._on_state)
         self.session.declare_subscriber(self.keys.events_all, lambda s: self.events.put(
             json.loads(s.payload.to_bytes())))
@@ -64,7 +66,21 @@ class Observer:
                 return doc
 
     def wait_progress(self, steps: int, timeout_s: float = 30.0) -> dict:
-        return self.wait_event(lambda d: d["event"] == "progress" and d["step"] >= steps, timeout_s)
+        doc = self.wait_event(lambda d: d["event"] == "progress" and d["step"] >= steps, timeout_s)
+        self._progress = max(self._progress, doc["step"])
+        return doc
+
+    def latest_progress(self) -> int:
+        """The most steps a progress event has reported so far (taking the events that came)."""
+        steps = self._progress
+        while True:
+            try:
+                doc = self.events.get_nowait()
+            except queue.Empty:
+                self._progress = steps
+                return steps
+            if doc["event"] == "progress":
+                steps = max(steps, doc["step"])
 
     def put(self, key: str, payload: bytes):
         self.session.put(f"{self.keys.root}/{key}", payload)
@@ -170,14 +186,15 @@ def test_stuck_controller_is_caught_by_the_age_of_its_tau(tmp_path):
 def _garbage(swarm_epoch_ns: int) -> list[tuple[str, bytes]]:
     tau = np.zeros(1, dtype=TAU_DTYPE)
     other_version = bytearray(encode(MsgType.TAU, tau, epoch_ns=swarm_epoch_ns, step=1, t_s=0.0, wall_ns=0))
-    other_version[2] = 2
+    other_version[2] = PROTOCOL_VERSION + 1
     command = encode(MsgType.COMMAND, np.zeros(1, dtype=COMMAND_DTYPE), epoch_ns=swarm_epoch_ns, step=5,
                      t_s=0.0, wall_ns=0)
     # Another version last on each key: a ring channel of size 1 only shows a node the newest one.
     return [("tau", b"\x00garbage"), ("tau", command), ("tau", bytes(other_version)),
             ("command", b"UV\x01\x03" + b"\xff" * 50), ("command", bytes(other_version)),
             ("obstacles", b""), ("state/plant-1", b"not a state"), ("state/plant-1", bytes(other_version)),
-            ("event/operator/intruder", b"{not json")]
+            ("event/operator/intruder", b"{not json"), ("block/tau", b"UB\x02\x00\x09"),
+            ("block/tau", encode_block([bytes(other_version)])), ("block/state/plant-1", encode_block([b"short"]))]
 
 
 @pytest.mark.parametrize("mode", ["lockstep", "realtime"])
@@ -208,13 +225,46 @@ def test_garbage_and_other_versions_are_dropped_and_logged(tmp_path, mode):
         assert metrics["nodes"][name]["dropped"] > 0, name
     logs = {n.name: n.log_path.read_text() for n in cluster.nodes}
     for name in ("plant-1", "controller", "recorder"):
-        assert "dropped a message" in logs[name] and "protocol version 2, this node speaks 1" in logs[name], name
+        assert "dropped a message" in logs[name] and f"protocol version {PROTOCOL_VERSION + 1}, this node speaks {PROTOCOL_VERSION}" in logs[name], name
     assert "malformed" in logs["controller"] and "not a JSON event" in logs["recorder"]
     assert f"dropped a message on usv/{scenario.run.swarm}/{cluster.run_id}/teleop" in logs["operator"]
     if mode == "lockstep":
         run_inprocess(scenario, tmp_path / "inprocess", progress=False)
         for name in ("trajectory.csv", "task_errors.csv"):
             assert (out / name).read_bytes() == (tmp_path / "inprocess" / name).read_bytes(), name
+
+
+def test_lockstep_block_frames_carry_the_messages_sent_step_by_step(tmp_path):
+    scenario = load_scenario(write_scenario(tmp_path, 2.5))
+    out = tmp_path / "out"
+    with Cluster(scenario.source, "lockstep", out / "logs") as cluster:
+        recorder = start_run(cluster, scenario, out, plant_nodes=2, progress=False)
+        with Observer(cluster, scenario.run.swarm) as watch:
+            sent: queue.SimpleQueue = queue.SimpleQueue()
+            for key in (watch.keys.state_all, watch.keys.tau, watch.keys.state_blocks_all, watch.keys.tau_blocks):
+                watch.session.declare_subscriber(key, lambda s: sent.put((str(s.key_expr), s.payload.to_bytes())))
+            failed = supervise(cluster, recorder, scenario.run.n_steps, progress=False)
+    assert failed == []
+    by_key: dict[str, list[bytes]] = {}
+    while not sent.empty():
+        key, payload = sent.get()
+        by_key.setdefault(key, []).append(payload)
+    root = watch.keys.root
+    plants = [k.rsplit("/", 1)[1] for k in by_key if k.startswith(f"{root}/state/")]
+    assert len(plants) == 2
+    last = scenario.run.n_steps
+    for key in [f"{root}/tau", *(f"{root}/state/{p}" for p in plants)]:
+        # The watcher joins as the nodes start: it may miss what they sent before it subscribed.
+        one_by_one = {decode(p).step: p for p in by_key[key] if decode(p).step != PROBE_STEP}
+        frames = [decode_block(f) for f in by_key[watch.keys.block(key)]]
+        data_frames = [f for f in frames if decode(f[0]).step != PROBE_STEP]  # a probe's frame holds one probe
+        framed = [m for f in data_frames for m in f]
+        first = decode(framed[0]).step
+        assert first % 100 == 0 and first < last - 100, key
+        assert [decode(m).step for m in framed] == list(range(first, last + 1)), key
+        assert framed == [one_by_one[k] for k in range(first, last + 1)], f"{key}: not the same bytes"
+        assert [len(f) for f in data_frames[:-1]] == [100] * (len(data_frames) - 1), key
+    assert json.loads((out / "metrics.json").read_text())["complete"]
 
 
 def test_teleop_takes_over_the_target_mid_run(tmp_path):
@@ -277,10 +327,13 @@ def test_lockstep_members_wait_for_a_recorder_that_trails_but_keeps_writing(tmp_
                 watch.wait_event(lambda d: d["event"] == "finished" and d["node"] == "operator", 60)
                 paused.append(time.monotonic())
                 for _ in range(2):  # each pause within the timeout; the two together beyond it and the grace
+                    written = watch.latest_progress()
                     recorder.proc.send_signal(signal.SIGSTOP)
                     time.sleep(pause_s)
                     recorder.proc.send_signal(signal.SIGCONT)
-                    time.sleep(0.5)
+                    # Stopped again at its first progress: a fixed 0.5 s let a recorder fed blocks of steps
+                    # write all the ~1000 steps left, so that the second pause came after its last progress.
+                    watch.wait_progress(written + 1)
 
             paused = []
             pauser = threading.Thread(target=pause_the_recorder)

@@ -2,6 +2,8 @@
 
 - `usv_swarm.wire.decode`: arbitrary bytes and mutated valid messages give a
   `Message` or a `WireError`, and `implausible_records` judges any decoded one;
+- `usv_swarm.wire.decode_block`: arbitrary bytes and mutated valid block frames give
+  their messages or a `WireError`;
 - JSON events, through `Node.next` (the public path to `Node._on_event`): arbitrary
   bytes, arbitrary JSON and event-shaped documents give an item, None (dropped) or a
   `RunEnded` (an ``abort`` ends the run by design), never another exception;
@@ -30,8 +32,8 @@ from usv_swarm.nodes.checks import implausible_records
 from usv_swarm.nodes.common import Node
 from usv_swarm.nodes.errors import RunEnded
 from usv_swarm.scenario import Scenario, ScenarioError, load_scenario
-from usv_swarm.wire import (HEADER_SIZE, MAGIC, PROTOCOL_VERSION, RECORD_DTYPES, Keys, Message, MsgType, WireError,
-                            decode, encode)
+from usv_swarm.wire import (BLOCK_MAGIC, HEADER_SIZE, MAGIC, PROTOCOL_VERSION, RECORD_DTYPES, Keys, Message, MsgType,
+                            WireError, decode, decode_block, encode, encode_block)
 from usv_swarm.zenoh_config import make_config
 
 FUZZ = settings(max_examples=150, deadline=None, derandomize=True, database=None,
@@ -94,6 +96,57 @@ def test_wire_decode_of_mutated_messages_gives_a_message_or_a_wire_error(payload
 def test_the_mutation_strategy_reaches_valid_messages():
     payload = _valid_message(MsgType.STATE, 2, b"\x01")
     assert payload[:2] == MAGIC and payload[2] == PROTOCOL_VERSION and len(decode(payload).records) == 2
+
+
+@st.composite
+def mutated_blocks(draw) -> tuple[list[bytes], bytes]:
+    """(messages, a block frame of them with bytes flipped, cut or appended: or none, half the time)."""
+    messages = draw(st.lists(st.binary(max_size=40), max_size=5))
+    frame = bytearray(encode_block(messages))
+    if draw(st.booleans()):
+        for _ in range(draw(st.integers(1, 3))):
+            how = draw(st.sampled_from(["flip", "cut", "append"]))
+            if how == "flip":
+                i = draw(st.integers(0, len(frame) - 1))
+                frame[i] = draw(st.integers(0, 255))
+            elif how == "cut":
+                del frame[draw(st.integers(0, len(frame))):]
+            else:
+                frame += draw(st.binary(min_size=1, max_size=16))
+    return messages, bytes(frame)
+
+
+def _unframe_or_refuse(frame: bytes) -> list[bytes] | None:
+    try:
+        messages = decode_block(frame)
+    except WireError:
+        return None
+    # Whatever it accepts is a partition of the frame after its header, each part after its length.
+    assert 8 + sum(4 + len(m) for m in messages) == len(frame)
+    return messages
+
+
+@FUZZ
+@given(st.binary(max_size=256))
+def test_block_decode_of_arbitrary_bytes_gives_messages_or_a_wire_error(frame):
+    _unframe_or_refuse(frame)
+
+
+@FUZZ
+@given(mutated_blocks())
+def test_block_decode_of_mutated_frames_gives_messages_or_a_wire_error(case):
+    messages, frame = case
+    unframed = _unframe_or_refuse(frame)
+    if frame == encode_block(messages):
+        assert unframed == messages
+
+
+def test_a_block_frame_of_another_version_is_refused_as_one():
+    frame = bytearray(encode_block([b"x"]))
+    assert frame[:2] == BLOCK_MAGIC and frame[2] == PROTOCOL_VERSION
+    frame[2] = PROTOCOL_VERSION + 1
+    with pytest.raises(WireError, match=f"protocol version {PROTOCOL_VERSION + 1}, this node speaks"):
+        decode_block(bytes(frame))
 
 
 # -- JSON events ---------------------------------------------------------------------------

@@ -27,7 +27,7 @@ from test_distributed_lockstep import assert_same_results, wait_for, write_scena
 from usv_swarm.distributed import Cluster, supervise
 from usv_swarm.inprocess import run_inprocess
 from usv_swarm.scenario import load_scenario
-from usv_swarm.wire import STATE_DTYPE, TAU_DTYPE, MsgType, encode
+from usv_swarm.wire import STATE_DTYPE, TAU_DTYPE, MsgType, encode, encode_block
 
 PROJECT = Path(__file__).resolve().parent.parent
 NODES = ("controller/controller", "operator/operator", "recorder/recorder", "plant/plant-1", "plant/plant-3",
@@ -92,7 +92,9 @@ def _forged(n_usv: int, epoch: int, step: int) -> dict[str, bytes]:
     state["usv"] = [1, 2]
     state["x"] = 1e4
     header = dict(epoch_ns=epoch, step=step, t_s=0.0, wall_ns=time.time_ns())
-    return {"tau": encode(MsgType.TAU, tau, **header), "state/plant-1": encode(MsgType.STATE, state, **header),
+    forged_tau, forged_state = encode(MsgType.TAU, tau, **header), encode(MsgType.STATE, state, **header)
+    return {"tau": forged_tau, "state/plant-1": forged_state, "block/tau": encode_block([forged_tau]),
+            "block/state/plant-1": encode_block([forged_state]),
             "event/controller/controller": json.dumps({"event": "abort", "node": "controller", "role": "controller",
                                                        "epoch_ns": epoch, "reason": "forged"}).encode()}
 
@@ -116,10 +118,11 @@ def test_certs_make_one_identity_per_node_and_a_default_deny_router(tmp_path):
     assert acl["enabled"] and acl["default_permission"] == "deny"
     subject = {s["id"]: s["cert_common_names"] for s in acl["subjects"]}
     rules = {r["id"]: r for r in acl["rules"]}
-    tau_senders = {cn for p in acl["policies"] for r in p["rules"] for s in p["subjects"] for cn in subject[s]
-                   if rules[r]["flows"] == ["ingress"] and rules[r]["messages"] == ["put"]
-                   and "usv/s1/*/tau" in rules[r]["key_exprs"]}
-    assert tau_senders == {"controller/controller"}
+    def senders(key: str) -> set[str]:
+        return {cn for p in acl["policies"] for r in p["rules"] for s in p["subjects"] for cn in subject[s]
+                if rules[r]["flows"] == ["ingress"] and rules[r]["messages"] == ["put"] and key in rules[r]["key_exprs"]}
+    assert senders("usv/s1/*/tau") == senders("usv/s1/*/block/tau") == {"controller/controller"}
+    assert senders("usv/s1/*/block/state/plant-3") == {"plant/plant-3"}
     node = zenoh.Config.from_file(str(pki / "plant-3" / "zenoh.json5"))
     assert json.loads(node.get_json("mode")) == "client"
     assert json.loads(node.get_json("listen/endpoints")) == []

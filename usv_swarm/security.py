@@ -6,9 +6,9 @@ accepts the router only if its certificate (signed by the same CA) names the
 address the node dialled. The certificate's Common Name is the node's identity,
 ``<role>/<name>``; the router's access control (default deny) matches it
 (`cert_common_names`) and lets each node send and receive only what its role
-needs on the keys of `usv_swarm.wire.Keys`: only the controller publishes TAU and
-run control, only plant nodes publish STATE, and only on their own
-``state/<name>``, only the operator publishes COMMAND and OBSTACLES, and every
+needs on the keys of `usv_swarm.wire.Keys`: only the controller publishes TAU (and its
+blocks) and run control, only plant nodes publish STATE, and only on their own
+``state/<name>`` (and ``block/state/<name>``), only the operator publishes COMMAND and OBSTACLES, and every
 node publishes events and its liveliness token only under its own role and name.
 Clients open no listener, so every message passes the router and its rules.
 docs/security.md has the threat model, the recipe and how to check it.
@@ -73,12 +73,12 @@ def _node_rules(role: str, name: str, root: str) -> tuple[dict[str, list[str]], 
     if role == "controller":
         inputs = [f"{root}/state/*", f"{root}/command", f"{root}/obstacles", events_all]
         ingress = {**own, **watch, "query": [f"{root}/hull/*"]}
-        ingress["put"] = ingress["put"] + [f"{root}/tau"]
+        ingress["put"] = ingress["put"] + [f"{root}/tau", f"{root}/block/tau"]
         egress = {**tokens, "reply": [f"{root}/hull/*"]}
     elif role == "plant":
         inputs = [f"{root}/tau", events_all]
         ingress = {**own, **watch, "declare_queryable": [f"{root}/hull/{name}"], "reply": [f"{root}/hull/{name}"]}
-        ingress["put"] = ingress["put"] + [f"{root}/state/{name}"]
+        ingress["put"] = ingress["put"] + [f"{root}/state/{name}", f"{root}/block/state/{name}"]
         egress = {**tokens, "query": [f"{root}/hull/{name}"]}
     elif role == "operator":
         inputs = [events_all]
@@ -86,8 +86,9 @@ def _node_rules(role: str, name: str, root: str) -> tuple[dict[str, list[str]], 
         ingress = {**own, **watch, "declare_queryable": asks, "reply": asks}
         ingress["put"] = ingress["put"] + [f"{root}/command", f"{root}/obstacles"]
         egress = {**tokens, "query": asks}
-    elif role == "recorder":
-        inputs = [f"{root}/state/*", f"{root}/tau", f"{root}/command", f"{root}/obstacles", events_all]
+    elif role == "recorder":  # lockstep: STATE and TAU in blocks; realtime: one message per step
+        inputs = [f"{root}/state/*", f"{root}/tau", f"{root}/block/state/*", f"{root}/block/tau",
+                  f"{root}/command", f"{root}/obstacles", events_all]
         ingress = {**own, **watch}
         egress = dict(tokens)
     elif role == "bridge":  # the MAVLink bridge beside a run: it only follows TAU and STATE

@@ -3,7 +3,9 @@
 Every payload is one message: a fixed 40-byte little-endian header followed by
 ``count`` records of the message type's numpy structured dtype (little-endian,
 packed). Records of several vehicles travel in one message, so a node sends one
-payload per step however many vehicles it hosts. See docs/protocol.md.
+payload per step however many vehicles it hosts. In lockstep the recorder takes STATE and
+TAU in blocks of steps instead: a block frame (`encode_block`) holds whole messages as they
+were sent one by one. See docs/protocol.md.
 
 Header (struct ``<2sBBIqqdq``):
 
@@ -29,7 +31,8 @@ from enum import IntEnum
 
 import numpy as np
 
-PROTOCOL_VERSION = 1
+#: 2 (2026-12-24): in lockstep the recorder takes STATE and TAU in block frames (`encode_block`).
+PROTOCOL_VERSION = 2
 #: The step number of a probe: a message with no records that only proves a data path at start.
 PROBE_STEP = -1
 MAGIC = b"UV"
@@ -171,6 +174,45 @@ def decode_many(payloads: list[bytes], msg_type: MsgType) -> tuple[np.ndarray, n
     return whole["header"], np.ascontiguousarray(whole["records"])
 
 
+#: A block frame: magic ``b"UB"``, the protocol version (u8), a zero byte and the message count (u32),
+#: then each message as a u32 byte length and its bytes.
+BLOCK_MAGIC = b"UB"
+_BLOCK_HEADER = struct.Struct("<2sBBI")
+_BLOCK_LENGTH = struct.Struct("<I")
+
+
+def encode_block(messages: list[bytes]) -> bytes:
+    """One block frame holding `messages` (each an `encode` payload), in their order."""
+    parts = [_BLOCK_HEADER.pack(BLOCK_MAGIC, PROTOCOL_VERSION, 0, len(messages))]
+    for message in messages:
+        parts += (_BLOCK_LENGTH.pack(len(message)), message)
+    return b"".join(parts)
+
+
+def decode_block(payload: bytes | bytearray | memoryview) -> list[bytes]:
+    """The messages of a block frame, undecoded; `WireError` (or `WireVersionError`) when it is not one."""
+    payload = bytes(payload)
+    if len(payload) < _BLOCK_HEADER.size:
+        raise WireError(f"block of {len(payload)} bytes is shorter than its {_BLOCK_HEADER.size}-byte header")
+    magic, version, _, count = _BLOCK_HEADER.unpack_from(payload)
+    if magic != BLOCK_MAGIC:
+        raise WireError(f"bad block magic {magic!r}, expected {BLOCK_MAGIC!r}")
+    if version != PROTOCOL_VERSION:
+        raise WireVersionError(f"protocol version {version}, this node speaks {PROTOCOL_VERSION}")
+    messages, at = [], _BLOCK_HEADER.size
+    for i in range(count):
+        if at + _BLOCK_LENGTH.size > len(payload):
+            raise WireError(f"block of {count} messages ends after {i}")
+        (length,), at = _BLOCK_LENGTH.unpack_from(payload, at), at + _BLOCK_LENGTH.size
+        if at + length > len(payload):
+            raise WireError(f"message {i} of the block needs {length} bytes, {len(payload) - at} are left")
+        messages.append(payload[at:at + length])
+        at += length
+    if at != len(payload):
+        raise WireError(f"{len(payload) - at} bytes after the block's {count} messages")
+    return messages
+
+
 #: The run id of nodes started without one (``--run-id``); `usv-swarm run` makes a fresh one per run.
 DEFAULT_RUN_ID = "default"
 
@@ -205,6 +247,10 @@ class Keys:
         self.obstacles = f"{root}/obstacles"
         #: Liveliness tokens: <root>/alive/<role>/<name>.
         self.alive_all = f"{root}/alive/**"
+        #: Lockstep: every plant node's STATE in blocks, for the recorder (`block`).
+        self.state_blocks_all = self.block(self.state_all)
+        #: Lockstep: the controller's TAU in blocks, for the recorder.
+        self.tau_blocks = self.block(self.tau)
         #: Human-readable events (JSON): <root>/event/<role>/<name>.
         self.events_all = f"{root}/event/**"
         #: Queryable on the operator: a person's COMMAND; the reply (JSON) acknowledges it.
@@ -214,6 +260,10 @@ class Keys:
 
     def state(self, node: str) -> str:
         return f"{self.root}/state/{node}"
+
+    def block(self, key: str) -> str:
+        """The key of `key`'s messages in block frames: ``<root>/block/`` and the rest of `key`."""
+        return f"{self.root}/block/{key[len(self.root) + 1:]}"
 
     def alive(self, role: str, name: str) -> str:
         return f"{self.root}/alive/{role}/{name}"

@@ -23,7 +23,7 @@ from usv_swarm.nodes import clocks
 from usv_swarm.nodes.errors import PeerLost, RunAborted, RunEnded, vanished_reason
 from usv_swarm.nodes.inbox import Inbox, Item, Latest
 from usv_swarm.scenario import Scenario, scenario_to_dict
-from usv_swarm.wire import PROBE_STEP, RECORD_DTYPES, Keys, MsgType, encode
+from usv_swarm.wire import PROBE_STEP, RECORD_DTYPES, Keys, MsgType, encode, encode_block
 
 ROLES = ("plant", "controller", "operator", "recorder")
 MODES = ("lockstep", "realtime")
@@ -159,22 +159,24 @@ class Node(Inbox):
 
         self._decl.append(self.session.declare_subscriber(key, on_sample))
 
-    def publisher(self, key: str, msg_type: MsgType, records: int) -> zenoh.Publisher:
-        """A data publisher of messages of `records` records, probed during the handshake.
+    def publisher(self, key: str, msg_type: MsgType, records: int, *, framed: bool = False) -> zenoh.Publisher:
+        """A data publisher of messages of `records` records, probed during the handshake; `framed`:
+        of block frames of them (`usv_swarm.nodes.feed`), probed with a frame of one probe.
 
         Lockstep data must never be dropped (block); realtime data is the latest or nothing (drop).
         """
         pub = self.session.declare_publisher(key, congestion_control=self._congestion)
         self._decl.append(pub)
-        self._probed.append((pub, msg_type, records))
+        self._probed.append((pub, msg_type, records, framed))
         return pub
 
     def send_probes(self):
         # Full-size probes: a publisher's first message of a size costs Zenoh about 10 ms (200 USVs,
         # 2026-12-23), which made a realtime run's first STATE and TAU miss their ticks.
-        for pub, msg_type, records in self._probed:
-            pub.put(encode(msg_type, np.zeros(records, dtype=RECORD_DTYPES[msg_type]),
-                           epoch_ns=self.plan.epoch_ns, step=PROBE_STEP, t_s=0.0, wall_ns=time.time_ns()))
+        for pub, msg_type, records, framed in self._probed:
+            probe = encode(msg_type, np.zeros(records, dtype=RECORD_DTYPES[msg_type]),
+                           epoch_ns=self.plan.epoch_ns, step=PROBE_STEP, t_s=0.0, wall_ns=time.time_ns())
+            pub.put(encode_block([probe]) if framed else probe)
 
     def ring(self, key: str, msg_type: MsgType) -> "Latest":
         return Latest(self, key, msg_type)

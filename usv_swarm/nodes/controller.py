@@ -28,6 +28,7 @@ from usv_swarm.nodes.clocks import Clock, Stats
 from usv_swarm.nodes.common import OPERATOR_LEAD, RECORDER_WINDOW, Node, RunPlan
 from usv_swarm.nodes.inbox import Queued
 from usv_swarm.nodes.errors import InputTimeout, RunEnded, StartRefused
+from usv_swarm.nodes.feed import RecorderFeed
 from usv_swarm.nodes.handshake import coordinate_start
 from usv_swarm.wire import TAU_DTYPE, Message, MsgType, TauFlag, encode
 
@@ -140,9 +141,12 @@ def tau_flags(out) -> np.ndarray:
 
 
 class _TauPublisher:
+    """TAU to the plants every step; in lockstep the same messages to the recorder in blocks."""
+
     def __init__(self, node: Node, usv_ids: np.ndarray):
         self._node = node
         self._pub = node.publisher(node.keys.tau, MsgType.TAU, len(usv_ids))
+        self._feed = RecorderFeed(node, node.keys.tau, MsgType.TAU, len(usv_ids)) if node.mode == "lockstep" else None
         self._records = np.zeros(len(usv_ids), dtype=TAU_DTYPE)
         self._records["usv"] = usv_ids
 
@@ -159,11 +163,20 @@ class _TauPublisher:
             self._records[name] = 0.0
         self._records["flags"] = TauFlag.SAFE_STOP
         self._send(step)
+        self.flush()
+
+    def flush(self):
+        """Send the recorder the TAU it has not had yet."""
+        if self._feed is not None:
+            self._feed.flush()
 
     def _send(self, step: int):
         plan = self._node.plan
-        self._pub.put(encode(MsgType.TAU, self._records, epoch_ns=plan.epoch_ns, step=step,
-                             t_s=step * plan.step_s, wall_ns=time.time_ns()))
+        payload = encode(MsgType.TAU, self._records, epoch_ns=plan.epoch_ns, step=step,
+                         t_s=step * plan.step_s, wall_ns=time.time_ns())
+        self._pub.put(payload)
+        if self._feed is not None:
+            self._feed.add(payload)
 
 
 def expected_inputs(plan: RunPlan) -> set[tuple[str, str]]:
@@ -209,6 +222,7 @@ def main(conf: zenoh.Config, node_args: dict, *, stale_periods: int = 5) -> int:
             node.event("abort", reason=reason)
             node.close()
             raise
+        tau.flush()
         node.finish_run(stats)
     return 0
 

@@ -21,7 +21,7 @@ import zenoh
 from usv_swarm.nodes.checks import DATA_KINDS, implausible_records, plausible
 from usv_swarm.nodes.errors import RunAborted, RunEnded, SafeStopAsked
 from usv_swarm.wire import (MAGIC, PROBE_STEP, PROTOCOL_VERSION, RECORD_DTYPES, Message, MsgType, WireError,
-                            WireVersionError, decode, decode_many)
+                            WireVersionError, decode, decode_block, decode_many)
 
 #: Drops of one key logged individually before they are only counted (and logged at powers of ten).
 _DROPS_LOGGED = 3
@@ -229,11 +229,15 @@ class Queued:
     No Python runs on Zenoh's receiving threads per message, as a callback does (it takes the GIL
     each time). A full channel holds Zenoh's link back, and so its senders: only for lockstep,
     whose windows keep the senders within `capacity` messages of the taker.
+
+    `framed`: the key carries block frames (`usv_swarm.wire.encode_block`); their messages are
+    taken as if they had come one by one, and a frame that is not one is dropped.
     """
 
-    def __init__(self, node: "Inbox", key: str, kind: str, capacity: int):
+    def __init__(self, node: "Inbox", key: str, kind: str, capacity: int, *, framed: bool = False):
         self._node = node
         self._kind = kind
+        self._framed = framed
         self._sub = node.session.declare_subscriber(key, zenoh.handlers.FifoChannel(capacity))
         node._decl.append(self._sub)
         node.rings.append(self)
@@ -243,8 +247,17 @@ class Queued:
         """The messages waiting, undecoded: one item per key."""
         runs: dict[str, list[bytes]] = {}
         while (sample := self._sub.try_recv()) is not None:
-            runs.setdefault(str(sample.key_expr), []).append(sample.payload.to_bytes())
-        return [Item(self._kind, last_chunk(key), key=key, payloads=p) for key, p in runs.items()]
+            key = str(sample.key_expr)
+            if not self._framed:
+                runs.setdefault(key, []).append(sample.payload.to_bytes())
+                continue
+            try:
+                runs.setdefault(key, []).extend(decode_block(sample.payload.to_bytes()))
+            except WireVersionError as exc:
+                self._node.drop(key, str(exc))
+            except WireError as exc:
+                self._node.drop(key, f"malformed: {exc}")
+        return [Item(self._kind, last_chunk(key), key=key, payloads=p) for key, p in runs.items() if p]
 
     def pull(self):
         """During the handshake: decode what came, so probes count; keep the data for the step loop."""

@@ -23,15 +23,20 @@ from usv_swarm.nodes.checks import float_view
 from usv_swarm.nodes.clocks import Clock, Stats
 from usv_swarm.nodes.common import Node
 from usv_swarm.nodes.errors import InputTimeout, RunAborted, RunEnded, Terminated
+from usv_swarm.nodes.feed import RecorderFeed
 from usv_swarm.nodes.handshake import await_start
 from usv_swarm.wire import STATE_DTYPE, MsgType, StateFlag, TauFlag, encode
 
 
 
 class _StatePublisher:
+    """STATE to the controller every step; in lockstep the same messages to the recorder in blocks."""
+
     def __init__(self, node: Node, plant: Plant):
         self._node = node
-        self._pub = node.publisher(node.keys.state(node.name), MsgType.STATE, len(plant.vehicle_ids))
+        key, n = node.keys.state(node.name), len(plant.vehicle_ids)
+        self._pub = node.publisher(key, MsgType.STATE, n)
+        self._feed = RecorderFeed(node, key, MsgType.STATE, n) if node.mode == "lockstep" else None
         self._records = np.zeros(len(plant.vehicle_ids), dtype=STATE_DTYPE)
         self._records["usv"] = plant.vehicle_ids
         self._states = float_view(MsgType.STATE, self._records)
@@ -41,8 +46,16 @@ class _StatePublisher:
         self._states[:] = self._plant.state()
         self._records["flags"] = flags
         plan = self._node.plan
-        self._pub.put(encode(MsgType.STATE, self._records, epoch_ns=plan.epoch_ns, step=step,
-                             t_s=step * plan.step_s, wall_ns=time.time_ns()))
+        payload = encode(MsgType.STATE, self._records, epoch_ns=plan.epoch_ns, step=step,
+                         t_s=step * plan.step_s, wall_ns=time.time_ns())
+        self._pub.put(payload)
+        if self._feed is not None:
+            self._feed.add(payload)
+
+    def flush(self):
+        """Send the recorder the states it has not had yet."""
+        if self._feed is not None:
+            self._feed.flush()
 
 
 class _TauRows:
@@ -90,6 +103,7 @@ def main(conf: zenoh.Config, node_args: dict, plant: Plant, *, stale_periods: in
                 stats = _run_realtime(node, plant, states, tau_input, stale_periods)
         except RunEnded as exc:
             node.log.error("%s", exc.reason)
+            states.flush()
             if node.plan is not None and not isinstance(exc, Terminated):
                 node.event("abort", reason=exc.reason)
             if node.plan is not None and node.plan.t0_wall_ns:
@@ -100,12 +114,14 @@ def main(conf: zenoh.Config, node_args: dict, plant: Plant, *, stale_periods: in
             # The model cannot step any more: say why, and that this is the last state.
             node.event("abort", reason=f"plant '{node.name}' failed: {exc}")
             states.publish(node.step, StateFlag.ZERO_THRUST | StateFlag.STOPPED)
+            states.flush()
             # Links stay open until the recorder, which leaves once it has the abort, is gone:
             # closing at once can lose the event, and the result would blame a vanished node.
             if node.plan is not None:
                 node.wait_for_finish_of(node.plan.names("recorder"), node.input_timeout_s)
             node.close()
             raise
+        states.flush()
         node.finish_run(stats)
     return 0
 
@@ -232,3 +248,4 @@ def _hold_zero_thrust(node: Node, plant: Plant, states: _StatePublisher, cause: 
                     pass
     finally:
         states.publish(k, StateFlag.ZERO_THRUST | StateFlag.STOPPED)
+        states.flush()

@@ -1,0 +1,43 @@
+"""Lockstep: a node's STATE or TAU for the recorder, sent in block frames of many steps.
+
+The messages of a step go to the node that waits for them (the controller, the plants) one
+by one, as before. The recorder trails the run: a message per step and sender cost it more
+CPU in Zenoh's receiving threads than in writing the files (sim 1: some 16,000 frames), and
+each put went to two links, one of them off the run's critical path. It now gets the same
+messages, byte for byte, in frames of up to `PROGRESS_EVERY` steps (`usv_swarm.wire.encode_block`).
+
+What a node held but had not sent when it is killed is lost to the record: at most one block
+(the steps before it are in the results); a node that ends otherwise sends what it holds first.
+"""
+
+from __future__ import annotations
+
+from usv_swarm.nodes.common import PROGRESS_EVERY, RECORDER_WINDOW, Node
+from usv_swarm.wire import HEADER_SIZE, RECORD_DTYPES, MsgType, encode_block
+
+#: Bytes of messages a block holds at most: with 1000 USVs a block is a few steps, not a hundred.
+BLOCK_BYTES = 1 << 18
+if PROGRESS_EVERY + PROGRESS_EVERY >= RECORDER_WINDOW:
+    # The controller waits for the recorder's progress, which waits for the blocks.
+    raise ValueError("a block and a progress interval must fit in the recorder's window")
+
+
+class RecorderFeed:
+    """Gathers one publisher's messages and sends them to the recorder's block key every few steps."""
+
+    def __init__(self, node: Node, key: str, msg_type: MsgType, records: int):
+        self._pub = node.publisher(node.keys.block(key), msg_type, records, framed=True)
+        size = HEADER_SIZE + records * RECORD_DTYPES[msg_type].itemsize
+        self._steps = max(1, min(PROGRESS_EVERY, BLOCK_BYTES // size))
+        self._held: list[bytes] = []
+
+    def add(self, payload: bytes):
+        self._held.append(payload)
+        if len(self._held) >= self._steps:
+            self.flush()
+
+    def flush(self):
+        """Send what is held (nothing when nothing is)."""
+        if self._held:
+            self._pub.put(encode_block(self._held))
+            self._held = []
