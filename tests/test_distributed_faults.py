@@ -241,8 +241,10 @@ def test_lockstep_block_frames_carry_the_messages_sent_step_by_step(tmp_path):
         recorder = start_run(cluster, scenario, out, plant_nodes=2, progress=False)
         with Observer(cluster, scenario.run.swarm) as watch:
             sent: queue.SimpleQueue = queue.SimpleQueue()
-            for key in (watch.keys.state_all, watch.keys.tau, watch.keys.state_blocks_all, watch.keys.tau_blocks):
-                watch.session.declare_subscriber(key, lambda s: sent.put((str(s.key_expr), s.payload.to_bytes())))
+            keys = watch.keys
+            for key in (keys.state_all, keys.tau, keys.command, keys.obstacles):
+                for each in (key, keys.block(key)):
+                    watch.session.declare_subscriber(each, lambda s: sent.put((str(s.key_expr), s.payload.to_bytes())))
             failed = supervise(cluster, recorder, scenario.run.n_steps, progress=False)
     assert failed == []
     by_key: dict[str, list[bytes]] = {}
@@ -253,7 +255,7 @@ def test_lockstep_block_frames_carry_the_messages_sent_step_by_step(tmp_path):
     plants = [k.rsplit("/", 1)[1] for k in by_key if k.startswith(f"{root}/state/")]
     assert len(plants) == 2
     last = scenario.run.n_steps
-    for key in [f"{root}/tau", *(f"{root}/state/{p}" for p in plants)]:
+    for key in [f"{root}/tau", f"{root}/command", f"{root}/obstacles", *(f"{root}/state/{p}" for p in plants)]:
         # The watcher joins as the nodes start: it may miss what they sent before it subscribed.
         one_by_one = {decode(p).step: p for p in by_key[key] if decode(p).step != PROBE_STEP}
         frames = [decode_block(f) for f in by_key[watch.keys.block(key)]]

@@ -8,8 +8,8 @@ address the node dialled. The certificate's Common Name is the node's identity,
 (`cert_common_names`) and lets each node send and receive only what its role
 needs on the keys of `usv_swarm.wire.Keys`: only the controller publishes TAU (and its
 blocks) and run control, only plant nodes publish STATE, and only on their own
-``state/<name>`` (and ``block/state/<name>``), only the operator publishes COMMAND and OBSTACLES, and every
-node publishes events and its liveliness token only under its own role and name.
+``state/<name>`` (and ``block/state/<name>``), only the operator publishes COMMAND and
+OBSTACLES (and their blocks), and every node publishes events and its liveliness token only under its own role and name.
 Clients open no listener, so every message passes the router and its rules.
 docs/security.md has the threat model, the recipe and how to check it.
 
@@ -84,11 +84,12 @@ def _node_rules(role: str, name: str, root: str) -> tuple[dict[str, list[str]], 
         inputs = [events_all]
         asks = [f"{root}/teleop", f"{root}/stop"]
         ingress = {**own, **watch, "declare_queryable": asks, "reply": asks}
-        ingress["put"] = ingress["put"] + [f"{root}/command", f"{root}/obstacles"]
+        ingress["put"] = ingress["put"] + [f"{root}/command", f"{root}/obstacles", f"{root}/block/command",
+                                           f"{root}/block/obstacles"]
         egress = {**tokens, "query": asks}
-    elif role == "recorder":  # lockstep: STATE and TAU in blocks; realtime: one message per step
-        inputs = [f"{root}/state/*", f"{root}/tau", f"{root}/block/state/*", f"{root}/block/tau",
-                  f"{root}/command", f"{root}/obstacles", events_all]
+    elif role == "recorder":  # lockstep: its data in blocks; realtime: one message per step
+        data = [f"{root}/state/*", f"{root}/tau", f"{root}/command", f"{root}/obstacles"]
+        inputs = [*data, *(f"{root}/block/{key[len(root) + 1:]}" for key in data), events_all]
         ingress = {**own, **watch}
         egress = dict(tokens)
     elif role == "bridge":  # the MAVLink bridge beside a run: it only follows TAU and STATE

@@ -3,9 +3,9 @@
 Every payload is one message: a fixed 40-byte little-endian header followed by
 ``count`` records of the message type's numpy structured dtype (little-endian,
 packed). Records of several vehicles travel in one message, so a node sends one
-payload per step however many vehicles it hosts. In lockstep the recorder takes STATE and
-TAU in blocks of steps instead: a block frame (`encode_block`) holds whole messages as they
-were sent one by one. See docs/protocol.md.
+payload per step however many vehicles it hosts. In lockstep the recorder takes every data
+message in blocks of steps instead: a block frame (`encode_block`) holds whole messages as
+they were sent one by one. See docs/protocol.md.
 
 Header (struct ``<2sBBIqqdq``):
 
@@ -31,7 +31,7 @@ from enum import IntEnum
 
 import numpy as np
 
-#: 2 (2026-12-24): in lockstep the recorder takes STATE and TAU in block frames (`encode_block`).
+#: 2 (2026-12-24): in lockstep the recorder takes its data in block frames (`encode_block`).
 PROTOCOL_VERSION = 2
 #: The step number of a probe: a message with no records that only proves a data path at start.
 PROBE_STEP = -1
@@ -247,10 +247,9 @@ class Keys:
         self.obstacles = f"{root}/obstacles"
         #: Liveliness tokens: <root>/alive/<role>/<name>.
         self.alive_all = f"{root}/alive/**"
-        #: Lockstep: every plant node's STATE in blocks, for the recorder (`block`).
+        #: Lockstep: every plant node's STATE in blocks, for the recorder (`block`); TAU,
+        #: COMMAND and OBSTACLES likewise on `block(tau)` etc.
         self.state_blocks_all = self.block(self.state_all)
-        #: Lockstep: the controller's TAU in blocks, for the recorder.
-        self.tau_blocks = self.block(self.tau)
         #: Human-readable events (JSON): <root>/event/<role>/<name>.
         self.events_all = f"{root}/event/**"
         #: Queryable on the operator: a person's COMMAND; the reply (JSON) acknowledges it.

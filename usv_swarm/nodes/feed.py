@@ -1,10 +1,11 @@
-"""Lockstep: a node's STATE or TAU for the recorder, sent in block frames of many steps.
+"""Lockstep: a node's messages for the recorder, sent in block frames of many steps.
 
 The messages of a step go to the node that waits for them (the controller, the plants) one
-by one, as before. The recorder trails the run: a message per step and sender cost it more
-CPU in Zenoh's receiving threads than in writing the files (sim 1: some 16,000 frames), and
-each put went to two links, one of them off the run's critical path. It now gets the same
-messages, byte for byte, in frames of up to `PROGRESS_EVERY` steps (`usv_swarm.wire.encode_block`).
+by one, as before. The recorder trails the run: a message per step and sender (STATE, TAU,
+COMMAND, OBSTACLES: 32,000 for sim 1) cost it more CPU in Zenoh's receiving threads than
+writing the files, and each put went to two links, one of them off the run's critical path.
+It now gets the same messages, byte for byte, in frames of up to `PROGRESS_EVERY` steps
+(`usv_swarm.wire.encode_block`).
 
 What a node held but had not sent when it is killed is lost to the record: at most one block
 (the steps before it are in the results); a node that ends otherwise sends what it holds first.

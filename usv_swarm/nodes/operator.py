@@ -29,6 +29,7 @@ from usv_swarm.nodes.errors import RunEnded, SafeStopAsked
 from usv_swarm.nodes.handshake import await_start
 from usv_swarm.scenario import Scenario
 from usv_swarm.validation import check_teleop_command
+from usv_swarm.nodes.feed import RecorderFeed
 from usv_swarm.wire import COMMAND_DTYPE, OBSTACLE_DTYPE, MsgType, WireError, decode, encode
 
 class Teleop:
@@ -85,6 +86,10 @@ class _Publisher:
         self._teleop = teleop
         self._cmd_pub = node.publisher(node.keys.command, MsgType.COMMAND, 1)
         self._obs_pub = node.publisher(node.keys.obstacles, MsgType.OBSTACLES, len(scenario.obstacles))
+        # Lockstep: the recorder takes the same messages in blocks (`usv_swarm.nodes.feed`).
+        self._feeds = ([RecorderFeed(node, node.keys.command, MsgType.COMMAND, 1),
+                        RecorderFeed(node, node.keys.obstacles, MsgType.OBSTACLES, len(scenario.obstacles))]
+                       if node.mode == "lockstep" else [])
         self._command = np.zeros(1, dtype=COMMAND_DTYPE)
         self._obstacles = np.zeros(len(scenario.obstacles), dtype=OBSTACLE_DTYPE)
         self._obstacles["obstacle"] = [ob.id for ob in scenario.obstacles]
@@ -109,8 +114,16 @@ class _Publisher:
         o["x"], o["y"], o["vx"], o["vy"] = pos[:, 0], pos[:, 1], vel[:, 0], vel[:, 1]
         o["radius_safe_m"], o["radius_avoid_m"] = r_safe, r_avoid
         header = dict(epoch_ns=plan.epoch_ns, step=k, t_s=t, wall_ns=time.time_ns())
-        self._cmd_pub.put(encode(MsgType.COMMAND, c, **header))
-        self._obs_pub.put(encode(MsgType.OBSTACLES, o, **header))
+        messages = encode(MsgType.COMMAND, c, **header), encode(MsgType.OBSTACLES, o, **header)
+        self._cmd_pub.put(messages[0])
+        self._obs_pub.put(messages[1])
+        for feed, message in zip(self._feeds, messages):
+            feed.add(message)
+
+    def flush(self):
+        """Send the recorder the messages it has not had yet."""
+        for feed in self._feeds:
+            feed.flush()
 
 
 def main(conf: zenoh.Config, node_args: dict) -> int:
@@ -151,6 +164,7 @@ def _run_lockstep(node: Node, publisher: _Publisher) -> dict:
         for k in range(node.step + 1, min(recorded + OPERATOR_LEAD, n_steps) + 1):
             publisher.publish(k)
             node.step = k
+        publisher.flush()
         if node.step == n_steps:
             return {}
         # Silence is no fault here: whoever waits for a stuck node says so, and the abort comes here.

@@ -6,8 +6,8 @@ in-process run records it (e_h = X_s(p) - X_h, Eq. 6). A run that ends early
 keeps every step written so far and is marked incomplete with the reason.
 
 The recorder is off the run's critical path and shares its cores: it takes its
-messages in batches (lockstep: every `_BATCH_PERIOD_S`, STATE and TAU sent to it in
-block frames of many steps, `usv_swarm.nodes.feed`), decodes those of one key at once
+messages in batches (lockstep: every `_BATCH_PERIOD_S`, sent to it in block frames of
+many steps, `usv_swarm.nodes.feed`), decodes those of one key at once
 and writes whole blocks of steps, so that its work per step is a few array operations
 rather than a few hundred Python calls.
 
@@ -140,12 +140,10 @@ def main(conf: zenoh.Config, node_args: dict, out_dir: str | Path, *, stale_peri
         node = Node(session, role="recorder", **node_args)
         for key, kind in ((node.keys.state_all, "state"), (node.keys.tau, "tau"),
                           (node.keys.command, "command"), (node.keys.obstacles, "obstacles")):
-            if node.mode == "realtime":  # it writes a step without its late pieces: it needs their order of arrival
-                node.subscribe(key, kind)
-            elif kind in ("state", "tau"):  # in blocks of steps (`usv_swarm.nodes.feed`)
+            if node.mode == "lockstep":  # in blocks of steps (`usv_swarm.nodes.feed`)
                 Queued(node, node.keys.block(key), kind, _QUEUE_MESSAGES, framed=True)
-            else:  # the operator runs ahead, and its messages come batched by Zenoh
-                Queued(node, key, kind, _QUEUE_MESSAGES)
+            else:  # realtime writes a step without its late pieces: it needs their order of arrival
+                node.subscribe(key, kind)
         warm_up()  # its e_h is the controller's compiled code, ready before the token
         node.declare_alive()
         try:
