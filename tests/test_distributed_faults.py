@@ -224,8 +224,9 @@ def test_garbage_and_other_versions_are_dropped_and_logged(tmp_path, mode):
     for name in ("plant/plant-1", "controller/controller", "recorder/recorder"):
         assert metrics["nodes"][name]["dropped"] > 0, name
     logs = {n.name: n.log_path.read_text() for n in cluster.nodes}
+    other = f"protocol version {PROTOCOL_VERSION + 1}, this node speaks {PROTOCOL_VERSION}"
     for name in ("plant-1", "controller", "recorder"):
-        assert "dropped a message" in logs[name] and f"protocol version {PROTOCOL_VERSION + 1}, this node speaks {PROTOCOL_VERSION}" in logs[name], name
+        assert "dropped a message" in logs[name] and other in logs[name], name
     assert "malformed" in logs["controller"] and "not a JSON event" in logs["recorder"]
     assert f"dropped a message on usv/{scenario.run.swarm}/{cluster.run_id}/teleop" in logs["operator"]
     if mode == "lockstep":

@@ -118,9 +118,11 @@ def test_certs_make_one_identity_per_node_and_a_default_deny_router(tmp_path):
     assert acl["enabled"] and acl["default_permission"] == "deny"
     subject = {s["id"]: s["cert_common_names"] for s in acl["subjects"]}
     rules = {r["id"]: r for r in acl["rules"]}
+
     def senders(key: str) -> set[str]:
-        return {cn for p in acl["policies"] for r in p["rules"] for s in p["subjects"] for cn in subject[s]
-                if rules[r]["flows"] == ["ingress"] and rules[r]["messages"] == ["put"] and key in rules[r]["key_exprs"]}
+        puts = [r for r in rules if rules[r]["flows"] == ["ingress"] and rules[r]["messages"] == ["put"]
+                and key in rules[r]["key_exprs"]]
+        return {cn for p in acl["policies"] for r in p["rules"] if r in puts for s in p["subjects"] for cn in subject[s]}
     assert senders("usv/s1/*/tau") == senders("usv/s1/*/block/tau") == {"controller/controller"}
     assert senders("usv/s1/*/block/state/plant-3") == {"plant/plant-3"}
     node = zenoh.Config.from_file(str(pki / "plant-3" / "zenoh.json5"))

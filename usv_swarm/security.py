@@ -9,7 +9,8 @@ address the node dialled. The certificate's Common Name is the node's identity,
 needs on the keys of `usv_swarm.wire.Keys`: only the controller publishes TAU (and its
 blocks) and run control, only plant nodes publish STATE, and only on their own
 ``state/<name>`` (and ``block/state/<name>``), only the operator publishes COMMAND and
-OBSTACLES (and their blocks), and every node publishes events and its liveliness token only under its own role and name.
+OBSTACLES (and their blocks), and every node publishes events and its liveliness token
+only under its own role and name.
 Clients open no listener, so every message passes the router and its rules.
 docs/security.md has the threat model, the recipe and how to check it.
 

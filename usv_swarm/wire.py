@@ -247,9 +247,6 @@ class Keys:
         self.obstacles = f"{root}/obstacles"
         #: Liveliness tokens: <root>/alive/<role>/<name>.
         self.alive_all = f"{root}/alive/**"
-        #: Lockstep: every plant node's STATE in blocks, for the recorder (`block`); TAU,
-        #: COMMAND and OBSTACLES likewise on `block(tau)` etc.
-        self.state_blocks_all = self.block(self.state_all)
         #: Human-readable events (JSON): <root>/event/<role>/<name>.
         self.events_all = f"{root}/event/**"
         #: Queryable on the operator: a person's COMMAND; the reply (JSON) acknowledges it.

@@ -146,7 +146,8 @@ class _TauPublisher:
     def __init__(self, node: Node, usv_ids: np.ndarray):
         self._node = node
         self._pub = node.publisher(node.keys.tau, MsgType.TAU, len(usv_ids))
-        self._feed = RecorderFeed(node, node.keys.tau, MsgType.TAU, len(usv_ids)) if node.mode == "lockstep" else None
+        lockstep = node.mode == "lockstep"
+        self._feed = RecorderFeed(node, node.keys.tau, MsgType.TAU, len(usv_ids)) if lockstep else None
         self._records = np.zeros(len(usv_ids), dtype=TAU_DTYPE)
         self._records["usv"] = usv_ids
 

@@ -16,8 +16,10 @@ from __future__ import annotations
 from usv_swarm.nodes.common import PROGRESS_EVERY, RECORDER_WINDOW, Node
 from usv_swarm.wire import HEADER_SIZE, RECORD_DTYPES, MsgType, encode_block
 
-#: Bytes of messages a block holds at most: with 1000 USVs a block is a few steps, not a hundred.
-BLOCK_BYTES = 1 << 18
+#: Bytes of messages a block holds at most. Large swarms gain little from blocks (a STATE of 500 USVs
+#: is 28 kB already), and a large frame, sent in one put on the critical path, waits for the niced
+#: recorder to read it: with 1000 USVs a block is 2 steps (64 kB), as much as a step's STATE and TAU.
+BLOCK_BYTES = 1 << 16
 if PROGRESS_EVERY + PROGRESS_EVERY >= RECORDER_WINDOW:
     # The controller waits for the recorder's progress, which waits for the blocks.
     raise ValueError("a block and a progress interval must fit in the recorder's window")

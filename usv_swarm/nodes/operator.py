@@ -26,10 +26,10 @@ import zenoh
 from usv_swarm.nodes.clocks import Clock
 from usv_swarm.nodes.common import OFF_CRITICAL_PATH_NICENESS, OPERATOR_LEAD, Node
 from usv_swarm.nodes.errors import RunEnded, SafeStopAsked
+from usv_swarm.nodes.feed import RecorderFeed
 from usv_swarm.nodes.handshake import await_start
 from usv_swarm.scenario import Scenario
 from usv_swarm.validation import check_teleop_command
-from usv_swarm.nodes.feed import RecorderFeed
 from usv_swarm.wire import COMMAND_DTYPE, OBSTACLE_DTYPE, MsgType, WireError, decode, encode
 
 class Teleop:

@@ -7,9 +7,9 @@ keeps every step written so far and is marked incomplete with the reason.
 
 The recorder is off the run's critical path and shares its cores: it takes its
 messages in batches (lockstep: every `_BATCH_PERIOD_S`, sent to it in block frames of
-many steps, `usv_swarm.nodes.feed`), decodes those of one key at once
-and writes whole blocks of steps, so that its work per step is a few array operations
-rather than a few hundred Python calls.
+many steps, `usv_swarm.nodes.feed`), decodes those of one key at once and writes whole
+blocks of steps, so that its work per step is a few array operations rather than a few
+hundred Python calls.
 
 In realtime a step whose pieces come late is written with what there is or
 skipped (`usv_swarm.nodes.assembly`); both are counted in metrics.json, with the
