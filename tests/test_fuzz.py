@@ -106,12 +106,12 @@ def mutated_blocks(draw) -> tuple[list[bytes], bytes]:
     if draw(st.booleans()):
         for _ in range(draw(st.integers(1, 3))):
             how = draw(st.sampled_from(["flip", "cut", "append"]))
-            if how == "flip":
+            if how == "flip" and frame:
                 i = draw(st.integers(0, len(frame) - 1))
                 frame[i] = draw(st.integers(0, 255))
             elif how == "cut":
                 del frame[draw(st.integers(0, len(frame))):]
-            else:
+            elif how == "append":
                 frame += draw(st.binary(min_size=1, max_size=16))
     return messages, bytes(frame)
 

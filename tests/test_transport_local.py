@@ -21,7 +21,7 @@ from usv_swarm.distributed import Cluster, run_distributed, start_run, supervise
 from usv_swarm.inprocess import run_inprocess
 from usv_swarm.localrun import LocalRun, RunAuth, find_run, LocalRunError
 from usv_swarm.scenario import load_scenario
-from usv_swarm.wire import STATE_DTYPE, TAU_DTYPE, MsgType, encode
+from usv_swarm.wire import STATE_DTYPE, TAU_DTYPE, MsgType, encode, encode_block
 from usv_swarm.zenoh_config import make_config
 
 pytestmark = [pytest.mark.timeout(180), pytest.mark.slow]
@@ -160,17 +160,24 @@ def test_teleop_steers_the_run_it_names_and_refuses_to_guess(tmp_path):
 
 
 def test_forged_steps_are_dropped_in_bounded_memory_lockstep(tmp_path):
-    """An insider floods future-step STATEs and TAUs: every node drops them, the run equals in-process."""
+    """An insider floods future-step STATEs and TAUs, one by one and in the recorder's block frames:
+    every node drops them, the run equals in-process."""
     scenario = load_scenario(write_scenario(tmp_path, 20.0))
     out = tmp_path / "out"
     with Cluster(scenario.source, "lockstep", out / "logs", out_dir=out) as cluster:
         recorder = start_run(cluster, scenario, out, progress=False)
         with Observer(cluster, scenario.run.swarm) as watch:
             epoch = watch.wait_progress(100)["epoch_ns"]
+            states = []
             for i in range(3000):
-                watch.put("state/plant-1", _state([1, 2, 3, 4], epoch, FAR_STEP + i))
+                states.append(_state([1, 2, 3, 4], epoch, FAR_STEP + i))
+                watch.put("state/plant-1", states[-1])
                 if i % 10 == 0:
-                    watch.put("tau", _tau(4, epoch, FAR_STEP + i, 5e5))
+                    tau = _tau(4, epoch, FAR_STEP + i, 5e5)
+                    watch.put("tau", tau)
+                    watch.put("block/tau", encode_block([tau]))
+                    watch.put("block/state/plant-1", encode_block(states))
+                    states = []
             failed = supervise(cluster, recorder, scenario.run.n_steps, progress=False)
     assert failed == []
     metrics = json.loads((out / "metrics.json").read_text())
