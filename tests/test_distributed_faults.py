@@ -25,6 +25,7 @@ import zenoh
 from test_distributed_lockstep import write_scenario
 from usv_swarm.distributed import Cluster, run_distributed, start_run, supervise
 from usv_swarm.inprocess import run_inprocess
+from usv_swarm.nodes.common import PROGRESS_EVERY
 from usv_swarm.scenario import load_scenario
 from usv_swarm.wire import (COMMAND_DTYPE, PROBE_STEP, PROTOCOL_VERSION, TAU_DTYPE, Keys, MsgType, StateFlag, decode,
                             decode_block, encode, encode_block)
@@ -48,7 +49,6 @@ class Observer:
                                               auth=cluster.local_run.auth))
         self.states: queue.SimpleQueue = queue.SimpleQueue()
         self.events: queue.SimpleQueue = queue.SimpleQueue()
-        self._progress = 0
         self.session.declare_subscriber(self.keys.state_all, self._on_state)
         self.session.declare_subscriber(self.keys.events_all, lambda s: self.events.put(
             json.loads(s.payload.to_bytes())))
@@ -66,21 +66,7 @@ class Observer:
                 return doc
 
     def wait_progress(self, steps: int, timeout_s: float = 30.0) -> dict:
-        doc = self.wait_event(lambda d: d["event"] == "progress" and d["step"] >= steps, timeout_s)
-        self._progress = max(self._progress, doc["step"])
-        return doc
-
-    def latest_progress(self) -> int:
-        """The most steps a progress event has reported so far (taking the events that came)."""
-        steps = self._progress
-        while True:
-            try:
-                doc = self.events.get_nowait()
-            except queue.Empty:
-                self._progress = steps
-                return steps
-            if doc["event"] == "progress":
-                steps = max(steps, doc["step"])
+        return self.wait_event(lambda d: d["event"] == "progress" and d["step"] >= steps, timeout_s)
 
     def put(self, key: str, payload: bytes):
         self.session.put(f"{self.keys.root}/{key}", payload)
@@ -315,6 +301,41 @@ def test_silent_controller_in_lockstep_times_out_naming_it(tmp_path):
     assert "from controller 'controller' within 1 s (connected but silent)" in metrics["incomplete_reason"]
 
 
+class _RecorderPauser:
+    """Stops the recorder twice for `pause_s`, each within the members' timeout, the two beyond it and the
+    grace: at its first progress after the operator finished, and two progress events after it resumed.
+
+    It acts in Zenoh's callback, at the event: a thread waiting on a queue reacted so late on a loaded
+    host that the recorder, fed blocks of steps, had written every step left. Two events on, the one
+    before has reached the controller too (the recorder's links to the watcher and to it are separate).
+    """
+
+    def __init__(self, proc: subprocess.Popen, pause_s: float):
+        self._proc, self._pause_s = proc, pause_s
+        self._lock = threading.Lock()
+        self._threshold: int | None = None  # the progress to pause at; None: not now
+        self._stopped = False
+        self.paused: list[float] = []
+
+    def on_event(self, sample: zenoh.Sample):
+        doc = json.loads(sample.payload.to_bytes())
+        with self._lock:
+            if doc["event"] == "finished" and doc["node"] == "operator" and not self.paused:
+                self._threshold = 0
+            elif (doc["event"] == "progress" and self._threshold is not None and not self._stopped
+                  and doc["step"] >= self._threshold):
+                self._proc.send_signal(signal.SIGSTOP)
+                self._stopped = True
+                self.paused.append(time.monotonic())
+                self._threshold = doc["step"] + 2 * PROGRESS_EVERY if len(self.paused) < 2 else None
+                threading.Timer(self._pause_s, self._resume).start()
+
+    def _resume(self):
+        with self._lock:
+            self._proc.send_signal(signal.SIGCONT)
+            self._stopped = False
+
+
 def test_lockstep_members_wait_for_a_recorder_that_trails_but_keeps_writing(tmp_path):
     """The operator finishes up to 1200 steps before the recorder (a lockstep run of 1000 USVs:
     40 s). Members wait while the recorder's progress comes, not a fixed --input-timeout from
@@ -326,24 +347,11 @@ def test_lockstep_members_wait_for_a_recorder_that_trails_but_keeps_writing(tmp_
                  options=["--input-timeout", str(input_timeout_s)]) as cluster:
         recorder = start_run(cluster, scenario, out, progress=False)
         with Observer(cluster, scenario.run.swarm) as watch:
-            def pause_the_recorder():
-                watch.wait_event(lambda d: d["event"] == "finished" and d["node"] == "operator", 60)
-                paused.append(time.monotonic())
-                for _ in range(2):  # each pause within the timeout; the two together beyond it and the grace
-                    written = watch.latest_progress()
-                    recorder.proc.send_signal(signal.SIGSTOP)
-                    time.sleep(pause_s)
-                    recorder.proc.send_signal(signal.SIGCONT)
-                    # Stopped again at its first progress: a fixed 0.5 s let a recorder fed blocks of steps
-                    # write all the ~1000 steps left, so that the second pause came after its last progress.
-                    watch.wait_progress(written + 1)
-
-            paused = []
-            pauser = threading.Thread(target=pause_the_recorder)
-            pauser.start()
+            pauser = _RecorderPauser(recorder.proc, pause_s)
+            watch.session.declare_subscriber(watch.keys.events_all, pauser.on_event)
             failed = supervise(cluster, recorder, scenario.run.n_steps, progress=False, grace_s=1.0)
-            tail_s = time.monotonic() - paused[0]
-            pauser.join()
+            tail_s = time.monotonic() - pauser.paused[0]
+    assert len(pauser.paused) == 2, "the recorder was not paused twice before it finished"
     assert tail_s > input_timeout_s + 1.0
     assert not failed, [(n.name, n.proc.returncode) for n in failed]
     metrics = json.loads((out / "metrics.json").read_text())
