@@ -25,7 +25,6 @@ import zenoh
 from test_distributed_lockstep import write_scenario
 from usv_swarm.distributed import Cluster, run_distributed, start_run, supervise
 from usv_swarm.inprocess import run_inprocess
-from usv_swarm.nodes.common import PROGRESS_EVERY
 from usv_swarm.scenario import load_scenario
 from usv_swarm.wire import (COMMAND_DTYPE, PROBE_STEP, PROTOCOL_VERSION, TAU_DTYPE, Keys, MsgType, StateFlag, decode,
                             decode_block, encode, encode_block)
@@ -303,12 +302,17 @@ def test_silent_controller_in_lockstep_times_out_naming_it(tmp_path):
 
 class _RecorderPauser:
     """Stops the recorder twice for `pause_s`, each within the members' timeout, the two beyond it and the
-    grace: at its first progress after the operator finished, and two progress events after it resumed.
+    grace: at its first progress after the operator finished, and `_SETTLE_S` after its first progress
+    once it resumed.
 
-    It acts in Zenoh's callback, at the event: a thread waiting on a queue reacted so late on a loaded
-    host that the recorder, fed blocks of steps, had written every step left. Two events on, the one
-    before has reached the controller too (the recorder's links to the watcher and to it are separate).
+    It acts from Zenoh's callback, at the event, not from a thread waiting on a queue: the recorder, fed
+    blocks of steps, catches up fast, and a late stop came after its last step. The second stop waits
+    `_SETTLE_S`: at the event itself the recorder's progress could still be on its way to the members
+    (its links to them and to this watcher are separate), which then timed out; in that time the
+    recorder writes the batch it has and sleeps (`_BATCH_PERIOD_S`), so steps are left for after the stop.
     """
+
+    _SETTLE_S = 0.03
 
     def __init__(self, proc: subprocess.Popen, pause_s: float):
         self._proc, self._pause_s = proc, pause_s
@@ -324,11 +328,17 @@ class _RecorderPauser:
                 self._threshold = 0
             elif (doc["event"] == "progress" and self._threshold is not None and not self._stopped
                   and doc["step"] >= self._threshold):
-                self._proc.send_signal(signal.SIGSTOP)
                 self._stopped = True
-                self.paused.append(time.monotonic())
-                self._threshold = doc["step"] + 2 * PROGRESS_EVERY if len(self.paused) < 2 else None
-                threading.Timer(self._pause_s, self._resume).start()
+                self._threshold = doc["step"] + 1 if not self.paused else None
+                if self.paused:
+                    threading.Timer(self._SETTLE_S, self._stop).start()
+                else:
+                    self._stop()
+
+    def _stop(self):
+        self._proc.send_signal(signal.SIGSTOP)
+        self.paused.append(time.monotonic())
+        threading.Timer(self._pause_s, self._resume).start()
 
     def _resume(self):
         with self._lock:
