@@ -16,6 +16,7 @@ from usv_swarm.nodes.checks import implausible_records
 from usv_swarm.nodes.clocks import Stats
 from usv_swarm.nodes.common import Node, RunPlan, parse_alive_key
 from usv_swarm.nodes.assembly import StepAssembler
+from usv_swarm.nodes.feed import BLOCK_BYTES, steps_per_block
 from usv_swarm.wire import (COMMAND_DTYPE, OBSTACLE_DTYPE, STATE_DTYPE, TAU_DTYPE, Keys, MsgType, TauFlag,
                             decode, encode)
 from usv_swarm.zenoh_config import make_config
@@ -339,3 +340,11 @@ def test_the_recorder_names_the_abort_at_the_root_of_a_cascade():
     assert _root_abort(a, [a, b]) in (a, b)
     assert vanished_node("operator node 'operator' vanished (its liveliness token k is gone)") == "operator"
     assert vanished_node("no TAU for step 3") is None
+
+
+def test_a_block_frame_holds_a_hundred_steps_of_a_small_swarm_and_a_few_of_a_large_one():
+    assert steps_per_block(MsgType.STATE, 6) == 100  # paper sim 1: 100 x 376 bytes
+    assert steps_per_block(MsgType.STATE, 100) == BLOCK_BYTES // (40 + 100 * 56) == 11
+    assert steps_per_block(MsgType.STATE, 500) == steps_per_block(MsgType.TAU, 1000) == 2  # 1000 USVs, 2 plants
+    assert steps_per_block(MsgType.STATE, 2000) == 1  # a message over BLOCK_BYTES still goes, alone
+

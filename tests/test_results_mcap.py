@@ -231,19 +231,22 @@ def _pose_class(channel: dict):
     return message_factory.GetMessageClass(pool.FindMessageTypeByName(channel["schemaName"]))
 
 
-async def _receive_poses(port: int, wanted: int, deadline: float) -> tuple[list, dict]:
-    """Connect (retrying until the server is up), subscribe to /usv/1/pose, take `wanted` messages."""
+async def _connect(port: int, deadline: float):
+    """A WebSocket client of the live server on `port`, retrying until it is up or `deadline` passes."""
     while True:
         try:
             # foxglove-sdk 0.30 speaks the Foxglove WebSocket protocol as "foxglove.sdk.v1" and refuses
             # the older name foxglove.websocket.v1 (HTTP 400).
-            ws = await websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"])
-            break
+            return await websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"])
         except OSError:
             if time.monotonic() > deadline:
                 raise
-            await asyncio.sleep(0.2)
-    async with ws:
+            await asyncio.sleep(0.1)
+
+
+async def _receive_poses(port: int, wanted: int, deadline: float) -> tuple[list, dict]:
+    """Connect, subscribe to /usv/1/pose, take `wanted` messages."""
+    async with await _connect(port, deadline) as ws:
         channel = None
         while channel is None:
             frame = json.loads(await asyncio.wait_for(ws.recv(), deadline - time.monotonic()))
@@ -287,15 +290,7 @@ def test_the_live_server_sends_the_poses_during_a_realtime_run(tmp_path):
 
 
 async def _first_advertisement(port: int, deadline: float) -> list[str]:
-    while True:
-        try:
-            ws = await websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"])
-            break
-        except OSError:
-            if time.monotonic() > deadline:
-                raise
-            await asyncio.sleep(0.1)
-    async with ws:
+    async with await _connect(port, deadline) as ws:
         while True:
             frame = json.loads(await asyncio.wait_for(ws.recv(), deadline - time.monotonic()))
             if frame["op"] == "advertise":

@@ -72,7 +72,7 @@ _KILLED_RUN = """
 import os, signal, sys
 import numpy as np
 sys.path.insert(0, sys.argv[2])
-from test_results_blocks import assert_same_results, feed, random_steps, without_wall_time
+from test_results_blocks import feed, random_steps
 from usv_swarm.results_process import ResultsProcess
 writer = ResultsProcess(sys.argv[1], {"run": {"name": "x"}}, 4.0)
 feed(writer, random_steps(np.random.default_rng(5), 7, 3, 500), tuple(range(1, 8)), (1, 2, 3),

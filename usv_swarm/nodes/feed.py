@@ -20,9 +20,15 @@ from usv_swarm.wire import HEADER_SIZE, RECORD_DTYPES, MsgType, encode_block
 #: is 28 kB already), and a large frame, sent in one put on the critical path, waits for the niced
 #: recorder to read it: with 1000 USVs a block is 2 steps (64 kB), as much as a step's STATE and TAU.
 BLOCK_BYTES = 1 << 16
-if PROGRESS_EVERY + PROGRESS_EVERY >= RECORDER_WINDOW:
+if 2 * PROGRESS_EVERY >= RECORDER_WINDOW:
     # The controller waits for the recorder's progress, which waits for the blocks.
     raise ValueError("a block and a progress interval must fit in the recorder's window")
+
+
+def steps_per_block(msg_type: MsgType, records: int) -> int:
+    """Messages of `records` records a block frame holds: up to `PROGRESS_EVERY`, within `BLOCK_BYTES`, at least one."""
+    size = HEADER_SIZE + records * RECORD_DTYPES[msg_type].itemsize
+    return max(1, min(PROGRESS_EVERY, BLOCK_BYTES // size))
 
 
 class RecorderFeed:
@@ -30,8 +36,7 @@ class RecorderFeed:
 
     def __init__(self, node: Node, key: str, msg_type: MsgType, records: int):
         self._pub = node.publisher(node.keys.block(key), msg_type, records, framed=True)
-        size = HEADER_SIZE + records * RECORD_DTYPES[msg_type].itemsize
-        self._steps = max(1, min(PROGRESS_EVERY, BLOCK_BYTES // size))
+        self._steps = steps_per_block(msg_type, records)
         self._held: list[bytes] = []
 
     def add(self, payload: bytes):
