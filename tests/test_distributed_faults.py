@@ -25,6 +25,7 @@ import zenoh
 from test_distributed_lockstep import write_scenario
 from usv_swarm.distributed import Cluster, run_distributed, start_run, supervise
 from usv_swarm.inprocess import run_inprocess
+from usv_swarm.nodes.common import OPERATOR_LEAD
 from usv_swarm.scenario import load_scenario
 from usv_swarm.wire import (COMMAND_DTYPE, PROBE_STEP, PROTOCOL_VERSION, TAU_DTYPE, Keys, MsgType, StateFlag, decode,
                             decode_block, encode, encode_block)
@@ -302,8 +303,10 @@ def test_silent_controller_in_lockstep_times_out_naming_it(tmp_path):
 
 class _RecorderPauser:
     """Stops the recorder twice for `pause_s`, each within the members' timeout, the two beyond it and the
-    grace: at its first progress after the operator finished, and `_SETTLE_S` after its first progress
-    once it resumed.
+    grace: at its first progress from `first_at` on (the step whose progress lets the operator finish:
+    its tail begins), and `_SETTLE_S` after its first progress once it resumed. A stop keyed to the
+    operator's ``finished`` event came late when that event did, after the controller had run to its
+    end, and the resumed recorder wrote every step left at once.
 
     It acts from Zenoh's callback, at the event, not from a thread waiting on a queue: the recorder, fed
     blocks of steps, catches up fast, and a late stop came after its last step. The second stop waits
@@ -314,19 +317,17 @@ class _RecorderPauser:
 
     _SETTLE_S = 0.03
 
-    def __init__(self, proc: subprocess.Popen, pause_s: float):
+    def __init__(self, proc: subprocess.Popen, pause_s: float, first_at: int):
         self._proc, self._pause_s = proc, pause_s
         self._lock = threading.Lock()
-        self._threshold: int | None = None  # the progress to pause at; None: not now
+        self._threshold: int | None = first_at  # the progress to pause at; None: no more
         self._stopped = False
         self.paused: list[float] = []
 
     def on_event(self, sample: zenoh.Sample):
         doc = json.loads(sample.payload.to_bytes())
         with self._lock:
-            if doc["event"] == "finished" and doc["node"] == "operator" and not self.paused:
-                self._threshold = 0
-            elif (doc["event"] == "progress" and self._threshold is not None and not self._stopped
+            if (doc["event"] == "progress" and self._threshold is not None and not self._stopped
                   and doc["step"] >= self._threshold):
                 self._stopped = True
                 self._threshold = doc["step"] + 1 if not self.paused else None
@@ -357,7 +358,7 @@ def test_lockstep_members_wait_for_a_recorder_that_trails_but_keeps_writing(tmp_
                  options=["--input-timeout", str(input_timeout_s)]) as cluster:
         recorder = start_run(cluster, scenario, out, progress=False)
         with Observer(cluster, scenario.run.swarm) as watch:
-            pauser = _RecorderPauser(recorder.proc, pause_s)
+            pauser = _RecorderPauser(recorder.proc, pause_s, first_at=scenario.run.n_steps + 1 - OPERATOR_LEAD)
             watch.session.declare_subscriber(watch.keys.events_all, pauser.on_event)
             failed = supervise(cluster, recorder, scenario.run.n_steps, progress=False, grace_s=1.0)
             tail_s = time.monotonic() - pauser.paused[0]
