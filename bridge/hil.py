@@ -32,7 +32,7 @@ from bridge.params import HullParams
 from bridge.stream import Bridge, Phase
 from plants import HULL_PARAMETER_ROLES
 from usv_swarm.nodes.clocks import Clock as TickClock
-from usv_swarm.nodes.common import Node
+from usv_swarm.nodes.common import START_TIMEOUT_S, Node
 from usv_swarm.nodes.errors import RunEnded, Terminated
 from usv_swarm.nodes.handshake import await_start
 from usv_swarm.scenario import Scenario
@@ -131,7 +131,7 @@ def state_records(bridge: Bridge, usv_ids, now_s: float) -> np.ndarray | None:
 
 def run_hil(session: zenoh.Session, keys: Keys, name: str, scenario: Scenario, bridge: Bridge,
             usv_ids, clock: Clock, stop: threading.Event, *, mode: str = "realtime",
-            start_timeout_s: float = 10.0, input_timeout_s: float = 5.0) -> dict:
+            start_timeout_s: float = START_TIMEOUT_S, input_timeout_s: float = 5.0) -> dict:
     """Take part in the run as the plant node of `usv_ids`; return the node's stats once the run is done.
 
     The links are open and started (mode, telemetry requested) before this is called,

@@ -41,6 +41,7 @@ from bridge.signing import SigningKeyError, load_signing_key
 from bridge.stream import Bridge, BridgeStartError, start_links
 from bridge.tlog import TlogWriter, tlog_path
 from usv_swarm.geo import GeoOrigin
+from usv_swarm.nodes.common import START_TIMEOUT_S
 from usv_swarm.wire import DEFAULT_RUN_ID, MsgType, WireError, Keys, decode, encode
 from usv_swarm.zenoh_config import make_config, run_auth_from_environment
 
@@ -96,7 +97,7 @@ def _stop_on_signals(stop: threading.Event):
 
 def main(zenoh_config: zenoh.Config, swarm: str, bridge_config: BridgeConfig, out_dir: Path | str, *,
          name: str = "bridge", stop: threading.Event | None = None, clock: Clock | None = None,
-         scenario=None, mode: str = "realtime", start_timeout_s: float = 10.0,
+         scenario=None, mode: str = "realtime", start_timeout_s: float = START_TIMEOUT_S,
          input_timeout_s: float = 5.0, run_id: str = DEFAULT_RUN_ID, origin: GeoOrigin | None = None) -> None:
     """Run the bridge node until `stop` is set (or, when `stop` is None, until SIGINT or SIGTERM).
 
@@ -274,7 +275,7 @@ def add_bridge_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPa
     parser.add_argument("--arm", action="store_true", help="arm every vehicle after the mode change")
     parser.add_argument("--mode", choices=("lockstep", "realtime"), default="realtime",
                         help="the run's mode, with mavlink plants; only realtime can serve them")
-    parser.add_argument("--start-timeout", type=float, default=10.0, metavar="S",
+    parser.add_argument("--start-timeout", type=float, default=START_TIMEOUT_S, metavar="S",
                         help="with mavlink plants: how long to wait for the run to start [s]")
     parser.add_argument("--input-timeout", type=float, default=5.0, metavar="S",
                         help="with mavlink plants: how long to wait for the recorder at the end [s]")

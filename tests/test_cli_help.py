@@ -99,7 +99,7 @@ def test_run_help_says_lockstep_is_the_default(capsys):
         main(["run", "--help"])
     out = " ".join(capsys.readouterr().out.split())
     assert "lockstep (the default): every node its own process over Zenoh" in out
-    assert "--start-timeout S how long to wait for the other nodes at the start [s] (default: 10.0)" in out
+    assert "--start-timeout S how long to wait for the other nodes at the start [s] (default: 60.0)" in out
 
 
 def test_build_fmu_list_names_every_buildable_model_with_its_description(capsys):

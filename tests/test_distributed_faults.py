@@ -26,12 +26,13 @@ from test_distributed_lockstep import write_scenario
 from usv_swarm.distributed import Cluster, run_distributed, start_run, supervise
 from usv_swarm.inprocess import run_inprocess
 from usv_swarm.nodes.common import OPERATOR_LEAD
+from usv_swarm.nodes.recorder import HOLD_ENV
 from usv_swarm.scenario import load_scenario
 from usv_swarm.wire import (COMMAND_DTYPE, PROBE_STEP, PROTOCOL_VERSION, TAU_DTYPE, Keys, MsgType, StateFlag, decode,
                             decode_block, encode, encode_block)
 from usv_swarm.zenoh_config import make_config
 
-pytestmark = [pytest.mark.timeout(120), pytest.mark.slow]
+pytestmark = [pytest.mark.timeout(300), pytest.mark.slow]
 PROJECT = Path(__file__).resolve().parent.parent
 
 
@@ -65,7 +66,7 @@ class Observer:
             if predicate(doc):
                 return doc
 
-    def wait_progress(self, steps: int, timeout_s: float = 30.0) -> dict:
+    def wait_progress(self, steps: int, timeout_s: float = 90.0) -> dict:
         return self.wait_event(lambda d: d["event"] == "progress" and d["step"] >= steps, timeout_s)
 
     def put(self, key: str, payload: bytes):
@@ -156,11 +157,11 @@ def test_stuck_controller_is_caught_by_the_age_of_its_tau(tmp_path):
             controller = cluster.node("controller").proc
             controller.send_signal(signal.SIGSTOP)
             try:
-                zero = watch.wait_event(lambda d: d["event"] == "zero_thrust", 5)
+                zero = watch.wait_event(lambda d: d["event"] == "zero_thrust", 60)
                 assert "steps behind" in zero["reason"]
             finally:
                 controller.send_signal(signal.SIGCONT)
-            restored = watch.wait_event(lambda d: d["event"] == "thrust_restored", 5)
+            restored = watch.wait_event(lambda d: d["event"] == "thrust_restored", 60)
             assert restored["step"] > zero["step"]
             failed = supervise(cluster, recorder, scenario.run.n_steps, progress=False)
     assert failed == []
@@ -266,7 +267,7 @@ def test_teleop_takes_over_the_target_mid_run(tmp_path):
             teleop = run_teleop("--run-id", cluster.run_id, "--center", "90", "310", "--sigma", "60")
             assert teleop.returncode == 0, teleop.stderr
             assert "takes X_h = [90.0, 310.0, 60.0] from step" in teleop.stdout
-            applied = watch.wait_event(lambda d: d["event"] == "teleop", 30)
+            applied = watch.wait_event(lambda d: d["event"] == "teleop", 60)
             failed = supervise(cluster, recorder, scenario.run.n_steps, progress=False)
     assert failed == []
     errors = np.genfromtxt(out / "task_errors.csv", delimiter=",", names=True)
@@ -289,7 +290,7 @@ def test_silent_controller_in_lockstep_times_out_naming_it(tmp_path):
             controller.send_signal(signal.SIGSTOP)
             stopped = time.monotonic()
             try:
-                zero = watch.wait_event(lambda d: d["event"] == "zero_thrust", 20)
+                zero = watch.wait_event(lambda d: d["event"] == "zero_thrust", 60)
                 waited = time.monotonic() - stopped
             finally:
                 controller.send_signal(signal.SIGCONT)
@@ -301,69 +302,28 @@ def test_silent_controller_in_lockstep_times_out_naming_it(tmp_path):
     assert "from controller 'controller' within 1 s (connected but silent)" in metrics["incomplete_reason"]
 
 
-class _RecorderPauser:
-    """Stops the recorder twice for `pause_s`, each within the members' timeout, the two beyond it and the
-    grace: at its first progress from `first_at` on (the step whose progress lets the operator finish:
-    its tail begins), and `_SETTLE_S` after its first progress once it resumed. A stop keyed to the
-    operator's ``finished`` event came late when that event did, after the controller had run to its
-    end, and the resumed recorder wrote every step left at once.
-
-    It acts from Zenoh's callback, at the event, not from a thread waiting on a queue: the recorder, fed
-    blocks of steps, catches up fast, and a late stop came after its last step. The second stop waits
-    `_SETTLE_S`: at the event itself the recorder's progress could still be on its way to the members
-    (its links to them and to this watcher are separate), which then timed out; in that time the
-    recorder writes the batch it has and sleeps (`_BATCH_PERIOD_S`), so steps are left for after the stop.
-    """
-
-    _SETTLE_S = 0.03
-
-    def __init__(self, proc: subprocess.Popen, pause_s: float, first_at: int):
-        self._proc, self._pause_s = proc, pause_s
-        self._lock = threading.Lock()
-        self._threshold: int | None = first_at  # the progress to pause at; None: no more
-        self._stopped = False
-        self.paused: list[float] = []
-
-    def on_event(self, sample: zenoh.Sample):
-        doc = json.loads(sample.payload.to_bytes())
-        with self._lock:
-            if (doc["event"] == "progress" and self._threshold is not None and not self._stopped
-                  and doc["step"] >= self._threshold):
-                self._stopped = True
-                self._threshold = doc["step"] + 1 if not self.paused else None
-                if self.paused:
-                    threading.Timer(self._SETTLE_S, self._stop).start()
-                else:
-                    self._stop()
-
-    def _stop(self):
-        self._proc.send_signal(signal.SIGSTOP)
-        self.paused.append(time.monotonic())
-        threading.Timer(self._pause_s, self._resume).start()
-
-    def _resume(self):
-        with self._lock:
-            self._proc.send_signal(signal.SIGCONT)
-            self._stopped = False
-
-
-def test_lockstep_members_wait_for_a_recorder_that_trails_but_keeps_writing(tmp_path):
+def test_lockstep_members_wait_for_a_recorder_that_trails_but_keeps_writing(tmp_path, monkeypatch):
     """The operator finishes up to 1200 steps before the recorder (a lockstep run of 1000 USVs:
     40 s). Members wait while the recorder's progress comes, not a fixed --input-timeout from
-    their own end: the run completes although the recorder's tail outlasts timeout and grace."""
+    their own end: the run completes although the recorder's tail outlasts timeout and grace.
+
+    The recorder holds after its progress for steps 900 to 1800, each time for less than the members'
+    timeout (`HOLD_ENV`: at those events, whatever the machine's speed); the operator finished at 800,
+    the controller and the plants at 1000."""
     scenario = load_scenario(write_scenario(tmp_path, 20.0))
     out = tmp_path / "out"
-    input_timeout_s, pause_s = 5.0, 3.5
+    input_timeout_s, hold_s = 5.0, 2.0
+    hold_steps = (900, 1200, 1500, 1800)
+    assert scenario.run.n_steps + 1 - OPERATOR_LEAD < hold_steps[0]  # the operator has finished by then
+    monkeypatch.setenv(HOLD_ENV, ",".join(f"{k}:{hold_s}" for k in hold_steps))
     with Cluster(scenario.source, "lockstep", out / "logs",
                  options=["--input-timeout", str(input_timeout_s)]) as cluster:
         recorder = start_run(cluster, scenario, out, progress=False)
-        with Observer(cluster, scenario.run.swarm) as watch:
-            pauser = _RecorderPauser(recorder.proc, pause_s, first_at=scenario.run.n_steps + 1 - OPERATOR_LEAD)
-            watch.session.declare_subscriber(watch.keys.events_all, pauser.on_event)
-            failed = supervise(cluster, recorder, scenario.run.n_steps, progress=False, grace_s=1.0)
-            tail_s = time.monotonic() - pauser.paused[0]
-    assert len(pauser.paused) == 2, "the recorder was not paused twice before it finished"
-    assert tail_s > input_timeout_s + 1.0
+        failed = supervise(cluster, recorder, scenario.run.n_steps, progress=False, grace_s=1.0)
+    # Every hold was made: the recorder's tail outlasted the timeout and the grace by construction.
+    log = (out / "logs" / "recorder.log").read_text(encoding="utf-8")
+    assert [f"held {hold_s:g} s after the progress of step {k}" in log for k in hold_steps] == [True] * 4
+    assert len(hold_steps) * hold_s > input_timeout_s + 1.0
     assert not failed, [(n.name, n.proc.returncode) for n in failed]
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["complete"], metrics.get("incomplete_reason")

@@ -348,3 +348,62 @@ def test_a_block_frame_holds_a_hundred_steps_of_a_small_swarm_and_a_few_of_a_lar
     assert steps_per_block(MsgType.STATE, 500) == steps_per_block(MsgType.TAU, 1000) == 2  # 1000 USVs, 2 plants
     assert steps_per_block(MsgType.STATE, 2000) == 1  # a message over BLOCK_BYTES still goes, alone
 
+
+
+def test_after_an_abort_the_recorder_takes_every_members_data_up_to_its_last_word(tmp_path):
+    """A plant fails at step 51 of a lockstep run: its block of states and its abort, then the controller's
+    block of TAU and its abort, come after the recorder met the first abort. The recorder keeps taking
+    its block inputs until each present member said its last word (a fixed wait lost all 51 steps on a
+    loaded host), and the aborts come back in order."""
+    import threading
+
+    import zenoh
+
+    from usv_swarm.nodes.inbox import Queued
+    from usv_swarm.scenario import load_scenario
+    from usv_swarm.wire import encode_block
+
+    keys = Keys("gather", "r1")
+    epoch = 7
+    scenario = load_scenario(PROJECT_ROOT / "scenarios" / "paper_sim1_static_obstacles.toml")
+    endpoint = f"unixsock-stream/{tmp_path / 'recorder.sock'}"
+    with zenoh.open(make_config([endpoint])) as recorder_session:
+        node = Node(session=recorder_session, keys=keys, role="recorder", name="recorder", mode="lockstep",
+                    scenario=scenario, log=logging.getLogger("test"))
+        Queued(node, keys.block(keys.state_all), "state", 1024, framed=True)
+        Queued(node, keys.block(keys.tau), "tau", 1024, framed=True)
+        node.declare_alive()
+        node.plan = RunPlan(epoch_ns=epoch, mode="lockstep", n_steps=200, step_s=0.01, controller="controller",
+                            members={"recorder": "recorder", "plant-1": "plant", "controller": "controller"},
+                            plants={"plant-1": [1, 2]})
+        with zenoh.open(make_config(connect=[endpoint])) as members:
+            tokens = [members.liveliness().declare_token(keys.alive(role, name))
+                      for role, name in (("plant", "plant-1"), ("controller", "controller"))]
+            while {"plant-1", "controller"} - set(node.present):
+                node.next(0.05)
+            node.watching = True
+
+            def speak(role, name, key, msg_type, dtype):
+                records = np.zeros(2, dtype=dtype)
+                records["usv"] = [1, 2]
+                block = [encode(msg_type, records, epoch_ns=epoch, step=k, t_s=k * 0.01, wall_ns=0)
+                         for k in range(51)]
+                members.put(keys.block(key), encode_block(block))
+                members.put(keys.event(role, name), json.dumps({"event": "abort", "node": name, "role": role,
+                                                                "epoch_ns": epoch, "reason": f"{name} stops"}))
+
+            speak("plant", "plant-1", keys.state("plant-1"), MsgType.STATE, STATE_DTYPE)
+            taken = []  # as the recorder's step loop takes them, up to the abort it raises
+            with pytest.raises(RunAborted, match="plant-1 stops"):
+                while True:
+                    taken += node.next_batch(1.0)
+            late = threading.Timer(1.0, speak, ("controller", "controller", keys.tau, MsgType.TAU, TAU_DTYPE))
+            late.start()
+            items, aborts = node.gather_last_words(60.0)
+            items += taken
+            late.join()
+            del tokens
+    steps = {kind: sorted(decode(p).step for item in items if item.kind == kind for p in item.payloads)
+             for kind in ("state", "tau")}
+    assert steps == {"state": list(range(51)), "tau": list(range(51))}
+    assert [a.source for a in aborts] == ["controller"] and "controller stops" in aborts[0].reason

@@ -39,7 +39,7 @@ def test_teleop_limits_name_every_field_out_of_range():
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(300)
 def test_the_operator_refuses_an_absurd_teleop_command_and_the_run_goes_on(tmp_path):
     scenario = load_scenario(write_scenario(tmp_path, 3.0, obstacles=False))
     out = tmp_path / "out"

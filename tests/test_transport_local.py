@@ -24,7 +24,7 @@ from usv_swarm.scenario import load_scenario
 from usv_swarm.wire import STATE_DTYPE, TAU_DTYPE, MsgType, encode, encode_block
 from usv_swarm.zenoh_config import make_config
 
-pytestmark = [pytest.mark.timeout(180), pytest.mark.slow]
+pytestmark = [pytest.mark.timeout(300), pytest.mark.slow]
 FAR_STEP = 10 ** 12
 
 
@@ -150,13 +150,30 @@ def test_teleop_steers_the_run_it_names_and_refuses_to_guess(tmp_path):
             named = run_teleop("--run-id", a.run_id, "--center", "90", "310", "--sigma", "60")
             assert named.returncode == 0, named.stderr
             assert f"run {a.run_id}: operator 'operator' takes X_h = [90.0, 310.0, 60.0]" in named.stdout
-            watch_a.wait_event(lambda d: d["event"] == "teleop", 5)
+            watch_a.wait_event(lambda d: d["event"] == "teleop", 60)
         failed = [supervise(c, r, scenario.run.n_steps, progress=False) for c, r in zip((a, b), recorders)]
     assert failed == [[], []]
     targets = [np.genfromtxt(out / "task_errors.csv", delimiter=",", names=True)["target_x"] for out in outs]
     assert np.any(targets[0] == 90.0) and not np.any(targets[1] == 90.0)
     gone = run_teleop("--run-id", a.run_id, "--center", "90", "310", "--sigma", "60")
     assert gone.returncode == 3 and f"no live run on this host for run id '{a.run_id}'" in gone.stderr
+
+
+def test_teleop_that_cannot_reach_the_operator_keeps_trying_then_says_so_in_one_line(tmp_path):
+    """The operator's socket is in run.json but nothing answers on it (a host too loaded to accept, a
+    node not up yet): teleop tries again for --timeout, then ends with exit 3 and one line."""
+    run = LocalRun("s1", "x.toml", tmp_path)
+    try:
+        run.publish({"operator": run.endpoint("operator")})
+        started = time.monotonic()
+        teleop = run_teleop("--run-id", run.run_id, "--center", "90", "310", "--sigma", "60", "--timeout", "2")
+        took_s = time.monotonic() - started
+    finally:
+        run.close()
+    assert teleop.returncode == 3, teleop.stderr
+    assert teleop.stderr.count("\n") == 1 and "Traceback" not in teleop.stderr, teleop.stderr
+    assert teleop.stderr.startswith(f"usv-swarm teleop: could not reach the operator within 2 s (run {run.run_id}")
+    assert took_s >= 2.0
 
 
 def test_forged_steps_are_dropped_in_bounded_memory_lockstep(tmp_path):

@@ -17,10 +17,14 @@ import queue
 import signal
 import sys
 import threading
+import time
 
 from usv_swarm.exit_codes import EXIT_BAD_INPUT, EXIT_RUN_FAILED
 
 _PR_SET_PDEATHSIG = 1
+#: How long `usv-swarm teleop` keeps trying to reach the operator and get its answer [s]. A loaded
+#: host (an ArduPilot build beside the run) took more than Zenoh's 10 s client connect to open a link.
+TELEOP_TIMEOUT_S = 20.0
 
 
 def add_timing_arguments(parser: argparse.ArgumentParser) -> None:
@@ -28,9 +32,10 @@ def add_timing_arguments(parser: argparse.ArgumentParser) -> None:
 
     Each must be finite and > 0 (a whole number >= 1 for --stale-periods): argparse refuses others.
     """
+    from usv_swarm.nodes.common import START_TIMEOUT_S
     from usv_swarm.validation import fifo_priority, positive_count, positive_seconds
 
-    parser.add_argument("--start-timeout", type=positive_seconds, default=10.0, metavar="S",
+    parser.add_argument("--start-timeout", type=positive_seconds, default=START_TIMEOUT_S, metavar="S",
                         help="how long to wait for the other nodes at the start [s]")
     parser.add_argument("--input-timeout", type=positive_seconds, default=5.0, metavar="S",
                         help="a connected member silent this long ends the run [s]")
@@ -72,6 +77,7 @@ def register_commands(subparsers):
     bridge) can add their node roles beside the four of the co-simulation.
     """
     from usv_swarm.cli_help import command_text
+    from usv_swarm.validation import positive_seconds
     from usv_swarm.zenoh_config import add_zenoh_arguments
 
     common = argparse.ArgumentParser(add_help=False)
@@ -113,8 +119,9 @@ def register_commands(subparsers):
     p.add_argument("--scenario", help="take the swarm name from this scenario (or give --swarm); "
                                       "without --connect/--zenoh-config: steer this user's one live local run "
                                       "(of this swarm, or --run-id)")
-    p.add_argument("--timeout", type=float, default=5.0, metavar="S",
-                   help="how long to wait for the operator [s]")
+    p.add_argument("--timeout", type=positive_seconds, default=TELEOP_TIMEOUT_S, metavar="S",
+                   help="how long to keep trying to reach the operator and get its answer, in all "
+                        f"(default {TELEOP_TIMEOUT_S:g}) [s]")
     add_zenoh_arguments(p)
     p.set_defaults(func=_cmd_teleop)
 
@@ -153,6 +160,21 @@ def _raise_terminated(signum, _frame):
 
 
 def _cmd_node(args) -> int:
+    """Run one node, then end its process at once with the node's exit code.
+
+    The interpreter's own shutdown after a node is done (its session and files are closed by then)
+    took seconds on a loaded host, niced nodes most, and during it SIGTERM has its default action
+    again: the run's teardown then found a node that had finished its part dead by signal, a crash
+    to anyone reading the exit codes.
+    """
+    code = _node(args)
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
+def _node(args) -> int:
     from plants import PlantError
     from usv_swarm.nodes.clocks import REALTIME_PATH_ROLES, use_fifo_scheduling
     from usv_swarm.nodes.common import node_runtime
@@ -286,21 +308,28 @@ def _cmd_teleop(args) -> int:
     record = np.zeros(1, dtype=COMMAND_DTYPE)
     record["x"], record["y"], record["sigma"] = args.center[0], args.center[1], args.sigma
     payload = encode(MsgType.COMMAND, record, epoch_ns=0, step=-1, t_s=0.0, wall_ns=0)
-    with zenoh.open(conf) as session:
+    deadline = time.monotonic() + args.timeout
+    session = _open_until(conf, deadline)
+    if isinstance(session, str):
+        print(f"usv-swarm teleop: could not reach the operator within {args.timeout:g} s ({where}): {session}",
+              file=sys.stderr)
+        return EXIT_RUN_FAILED
+    with session:
         seen = threading.Event()
         session.liveliness().declare_subscriber(
             keys.alive("operator", "*"), lambda s: seen.set() if s.kind == zenoh.SampleKind.PUT else None,
             history=True)
-        if not seen.wait(args.timeout):
+        if not seen.wait(max(0.0, deadline - time.monotonic())):
             print(f"usv-swarm teleop: no operator node within {args.timeout:g} s "
                   f"(no token on {keys.alive('operator', '*')}; {where})", file=sys.stderr)
             return EXIT_RUN_FAILED
         replies = queue.SimpleQueue()
-        session.get(keys.teleop, replies.put, payload=payload, timeout=args.timeout)
+        answer_s = max(0.1, deadline - time.monotonic())
+        session.get(keys.teleop, replies.put, payload=payload, timeout=answer_s)
         try:
-            reply = replies.get(timeout=args.timeout + 1.0)
+            reply = replies.get(timeout=answer_s + 1.0)
         except queue.Empty:
-            print("usv-swarm teleop: the operator did not answer", file=sys.stderr)
+            print(f"usv-swarm teleop: the operator did not answer within {args.timeout:g} s", file=sys.stderr)
             return EXIT_RUN_FAILED
         if reply.ok is None:
             print(f"usv-swarm teleop: refused: {reply.err.payload.to_string()}", file=sys.stderr)
@@ -308,6 +337,26 @@ def _cmd_teleop(args) -> int:
         ack = json.loads(reply.ok.payload.to_bytes())
         print(f"run {keys.run_id}: operator '{ack['node']}' takes X_h = {ack['X_h']} from step {ack['step']}")
     return 0
+
+
+def _open_until(conf, deadline: float):
+    """A Zenoh session on `conf`, tried again until `deadline` (monotonic); else Zenoh's last reason.
+
+    Zenoh's client gives up after its own connect timeout, which a loaded host can exceed: each try
+    gets the time that is left, and a try refused early is made again.
+    """
+    import zenoh
+
+    while True:
+        remaining_ms = max(1, int((deadline - time.monotonic()) * 1000))
+        if json.loads(conf.get_json("mode")) == "client":
+            conf.insert_json5("connect/timeout_ms", str(remaining_ms))
+        try:
+            return zenoh.open(conf)
+        except zenoh.ZError as exc:
+            if time.monotonic() >= deadline:
+                return str(exc).strip() or type(exc).__name__
+            time.sleep(min(0.2, max(0.0, deadline - time.monotonic())))
 
 
 def _cmd_router(args) -> int:

@@ -13,6 +13,8 @@ import logging
 import os
 import queue
 import resource
+import signal
+import threading
 import time
 from dataclasses import dataclass, field
 
@@ -28,6 +30,10 @@ from usv_swarm.wire import PROBE_STEP, RECORD_DTYPES, Keys, MsgType, encode, enc
 ROLES = ("plant", "controller", "operator", "recorder")
 MODES = ("lockstep", "realtime")
 
+#: Default --start-timeout [s]: how long the controller waits for every node at the start. A node
+#: that is up but not there yet is no fault (10 s was too short for a niced recorder's imports on a
+#: loaded host); one that died is seen at once by whoever launched it.
+START_TIMEOUT_S = 60.0
 #: Recorded-step interval of the recorder's ``progress`` event.
 PROGRESS_EVERY = 100
 #: Lockstep: steps the controller may run ahead of the recorder's last ``progress``, so a slow
@@ -51,6 +57,14 @@ ZENOH_RUNTIME = "(rx: (handover: app), acc: (handover: app), net: (handover: app
 def node_runtime():
     """Make this process's Zenoh runtime the nodes' (`ZENOH_RUNTIME`); a user's own setting stays."""
     os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)
+
+
+def exit_at_once_on_termination():
+    """From now on SIGTERM ends this process at once with exit code 0: its part of the run is done and
+    announced, and the run's teardown (`usv_swarm.distributed.Cluster.stop`) that stops a node slow to
+    exit on a loaded host must not make it look like a crash."""
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, lambda *_: os._exit(0))
 
 
 def scenario_digest(scenario: Scenario) -> str:
@@ -113,7 +127,7 @@ class Node(Inbox):
     mode: str
     scenario: Scenario
     log: logging.Logger
-    start_timeout_s: float = 10.0
+    start_timeout_s: float = START_TIMEOUT_S
     input_timeout_s: float = 5.0
     inbox: queue.SimpleQueue = field(default_factory=queue.SimpleQueue)
     #: Liveliness view: name -> role of every token present.
@@ -121,6 +135,8 @@ class Node(Inbox):
     plan: RunPlan | None = None
     #: Members that announced ``finished``: their later disappearance is the normal end.
     finished: dict[str, dict] = field(default_factory=dict)
+    #: Members whose ``abort`` came: like `finished`, nothing more of theirs is on its way.
+    last_word: set = field(default_factory=set)
     #: While True a member's vanishing raises `PeerLost`; cleared once this node's part is done.
     watching: bool = False
     drops: dict[str, int] = field(default_factory=dict)
@@ -208,6 +224,7 @@ class Node(Inbox):
     def announce_finished(self, stats: dict):
         """Tell the others this node's part is done (its disappearance is then no failure)."""
         self.event("finished", stats={**stats, **self.own_stats()})
+        exit_at_once_on_termination()
 
     def finish_run(self, stats: dict):
         """End a member's part of a run that went through: announce it, let the recorder finish, close.
@@ -273,6 +290,7 @@ class Node(Inbox):
         if kind == "finished":
             self.finished[source] = doc
         elif kind == "abort":
+            self.last_word.add(source)
             cause = doc.get("reason", "(no reason given)")
             raise RunAborted(f"{role} node '{source}' ended the run: {cause}", source=source, cause=str(cause))
         return Item("event", source, key=key, data=doc, role=role)

@@ -176,24 +176,40 @@ class Inbox:
             self._decode(kind, key, payloads[i])
         return headers["step"][ok], records[ok], headers["wall_ns"][ok]
 
-    def drain(self) -> tuple[list[Item], list[RunAborted]]:
-        """Items already in the inbox, without waiting and without raising for lost peers or aborts.
+    def gather_last_words(self, timeout_s: float) -> tuple[list[Item], list[RunAborted]]:
+        """Once the run has ended for this node: every item still coming, until each other member has
+        said its last word (``abort`` or ``finished``) or vanished, or `timeout_s` passed; with the
+        ``abort`` events met, in order (they name the cause: when one node fails, the others can
+        vanish before its abort arrives, as events and liveliness travel separately).
 
-        Also returns the ``abort`` events met, in order: when one node fails, the others can vanish
-        before its abort arrives (events and liveliness travel separately), and the aborts name the cause.
+        Every node sends what it holds before its last word, and one sender's messages arrive in the
+        order sent: once a member's last word is here, so is its data. No fixed wait can promise that
+        on a loaded host (a lockstep run whose plant failed lost all 51 steps it had made so).
         """
-        items, aborts, self.watching = [], [], False
+        self.watching = False
+        items, aborts = [], []
+        deadline = time.monotonic() + timeout_s
         while True:
+            pending = self._yet_to_speak()
+            remaining = deadline - time.monotonic()
             try:
-                item = self.next(0.0)
+                # After the last word: one more pass without waiting, for what came with it.
+                items += self.next_batch(min(_QUEUED_POLL_S, remaining) if pending and remaining > 0 else 0.0)
             except RunAborted as exc:
                 aborts.append(exc)
+                self.last_word.add(exc.source)
                 continue
             except RunEnded:
                 continue
-            if item is None:
+            if not pending or remaining <= 0:
                 return items, aborts
-            items.append(item)
+
+    def _yet_to_speak(self) -> list[str]:
+        """The other members still present that have not said their last word."""
+        if self.plan is None:
+            return []
+        return [n for n in self.plan.members
+                if n != self.name and n in self.present and n not in self.finished and n not in self.last_word]
 
     def _decode(self, kind: str, key: str, payload: bytes) -> Item | None:
         try:

@@ -128,8 +128,6 @@ class _Publisher:
 
 def main(conf: zenoh.Config, node_args: dict) -> int:
     scenario = node_args["scenario"]
-    if node_args["mode"] == "lockstep":
-        os.nice(OFF_CRITICAL_PATH_NICENESS)
     with zenoh.open(conf) as session:
         node = Node(session, role="operator", **node_args)
         teleop = Teleop(node)
@@ -137,6 +135,8 @@ def main(conf: zenoh.Config, node_args: dict) -> int:
         node.declare_alive()
         try:
             await_start(node, lambda plan: set())
+            if node.mode == "lockstep":  # after the start, which waits for every node (`recorder.main`)
+                os.nice(OFF_CRITICAL_PATH_NICENESS)
             if node.mode == "lockstep":
                 stats = _run_lockstep(node, publisher)
             else:
@@ -144,6 +144,7 @@ def main(conf: zenoh.Config, node_args: dict) -> int:
         except RunEnded as exc:
             node.log.error("%s", exc.reason)
             if node.plan is not None:
+                publisher.flush()
                 node.event("abort", reason=exc.reason)
                 if isinstance(exc, SafeStopAsked):
                     # This node ends the run: it stays until the others have gone, so that each learns

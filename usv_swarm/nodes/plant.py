@@ -111,10 +111,11 @@ def main(conf: zenoh.Config, node_args: dict, plant: Plant, *, stale_periods: in
             node.close()
             raise
         except PlantError as exc:
-            # The model cannot step any more: say why, and that this is the last state.
-            node.event("abort", reason=f"plant '{node.name}' failed: {exc}")
+            # The model cannot step any more: this is the last state, and the abort says why (after
+            # the data: a node's abort is its last word, `Inbox.gather_last_words`).
             states.publish(node.step, StateFlag.ZERO_THRUST | StateFlag.STOPPED)
             states.flush()
+            node.event("abort", reason=f"plant '{node.name}' failed: {exc}")
             # Links stay open until the recorder, which leaves once it has the abort, is gone:
             # closing at once can lose the event, and the result would blame a vanished node.
             if node.plan is not None:

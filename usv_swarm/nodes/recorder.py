@@ -31,7 +31,7 @@ from usv_swarm.exit_codes import EXIT_RUN_FAILED
 from usv_swarm.nodes.assembly import ReadySteps, StepAssembler
 from usv_swarm.nodes.checks import DATA_KINDS
 from usv_swarm.nodes.clocks import Clock, Stats
-from usv_swarm.nodes.common import OFF_CRITICAL_PATH_NICENESS, PROGRESS_EVERY, Node
+from usv_swarm.nodes.common import OFF_CRITICAL_PATH_NICENESS, PROGRESS_EVERY, Node, exit_at_once_on_termination
 from usv_swarm.nodes.errors import InputTimeout, PeerLost, RunAborted, RunEnded, Terminated, vanished_node
 from usv_swarm.nodes.inbox import Item, Queued
 from usv_swarm.nodes.handshake import await_start
@@ -42,6 +42,12 @@ from usv_swarm.results_parquet import wants_parquet
 from usv_swarm.scenario import scenario_to_dict
 from usv_swarm.wire import TauFlag
 
+#: How much longer than the members' --input-timeout the recorder waits on silence [s]: the node
+#: waiting on a silent producer times out first and names it, and its abort says so.
+_SILENCE_MARGIN_S = 0.5
+#: Fault injection for tests of a recorder that trails: "STEP:SECONDS,..." makes the recorder hold
+#: its main thread SECONDS after its ``progress`` for STEP, as a slow disk would (`_ProgressHolds`).
+HOLD_ENV = "USV_SWARM_RECORDER_HOLDS"
 #: Realtime: how long after the producers' ``finished`` their last messages may still come in.
 _LAST_CALL_S = 0.5
 #: Lockstep: how long messages gather between two batches [s]. A batch is decoded, assembled
@@ -133,7 +139,6 @@ def main(conf: zenoh.Config, node_args: dict, out_dir: str | Path, *, stale_peri
          progress_lines: bool = False, parquet: str = "auto", mcap: str = "auto",
          foxglove_ws: str | None = None) -> int:
     scenario = node_args["scenario"]
-    os.nice(OFF_CRITICAL_PATH_NICENESS)
     if json.loads(conf.get_json("transport/link/tx/batch_size")) > _LINK_BATCH_BYTES:
         conf.insert_json5("transport/link/tx/batch_size", str(_LINK_BATCH_BYTES))
     with zenoh.open(conf) as session:
@@ -152,6 +157,9 @@ def main(conf: zenoh.Config, node_args: dict, out_dir: str | Path, *, stale_peri
             node.log.error("%s", exc.reason)
             node.close()
             raise
+        # Only now: niced from its start, a loaded host kept the recorder's imports and warm-up
+        # beyond the controller's --start-timeout.
+        os.nice(OFF_CRITICAL_PATH_NICENESS)
         strict = plan.mode == "lockstep"
         assembler = StepAssembler(scenario.usv_ids, plan.plants, plan.n_steps, strict=strict, grace=stale_periods,
                                   clock=None if strict else Clock(plan.t0_wall_ns, plan.step_s))
@@ -164,11 +172,10 @@ def main(conf: zenoh.Config, node_args: dict, out_dir: str | Path, *, stale_peri
                 try:
                     extra = _run(node, assembler, writer, progress_lines)
                 except RunEnded as exc:
-                    if not isinstance(exc, Terminated):
-                        # The cause, the other nodes' departures and the data sent just before travel
-                        # separately from the event that ended the run: gather them before closing.
-                        time.sleep(_END_GATHER_S)
-                    items, aborts = node.drain()
+                    # The cause, the other nodes' departures and the data sent just before travel
+                    # separately from the event that ended the run: gather them before closing.
+                    items, aborts = node.gather_last_words(0.0 if isinstance(exc, Terminated)
+                                                           else node.input_timeout_s)
                     _store(node, assembler, items, lambda: None)
                     aborted = _root_abort(aborts[0], aborts) if aborts else None
                     reason = exc.reason
@@ -189,6 +196,7 @@ def main(conf: zenoh.Config, node_args: dict, out_dir: str | Path, *, stale_peri
                     raise
                 metrics = writer.finish(**extra)
             node.event("finished", stats={"steps": metrics["steps"]})
+            exit_at_once_on_termination()
             node.close()
         except ResultsWriteError as exc:
             # A full disk or a lost folder: the writer kept what it could; the others must stop.
@@ -197,10 +205,6 @@ def main(conf: zenoh.Config, node_args: dict, out_dir: str | Path, *, stale_peri
             node.close()
             return EXIT_RUN_FAILED
     return 0
-
-
-#: After an abort or a lost member, how long the recorder gathers what was still in flight [s].
-_END_GATHER_S = 0.5
 
 
 def _root_abort(first: RunAborted, aborts: list[RunAborted]) -> RunAborted:
@@ -241,11 +245,13 @@ def _run(node: Node, assembler: StepAssembler, writer: ResultsWriter, progress_l
     # Only realtime reports them; lockstep's step spacing is the run's speed, not a clock's.
     jitter = None if assembler.strict else _Jitters(plan.step_s)
 
+    holds = _ProgressHolds(os.environ.get(HOLD_ENV, ""), node.log)
+
     def write():
-        _write_ready(node, assembler, writer, jitter, progress_lines)
+        _write_ready(node, assembler, writer, jitter, progress_lines, holds)
 
     # Downstream of every producer: the node waiting on a silent one times out first and names it.
-    silence_limit = node.input_timeout_s + _END_GATHER_S
+    silence_limit = node.input_timeout_s + _SILENCE_MARGIN_S
     last_call = None
     started = cpu_started = None
     while assembler.next_step <= plan.n_steps:
@@ -314,8 +320,27 @@ def degradation(metrics: dict) -> dict:
     return {k: metrics[k] for k in DEGRADATIONS if metrics.get(k)}
 
 
+class _ProgressHolds:
+    """The holds `HOLD_ENV` asks for: after the ``progress`` of each listed step, the recorder stops for
+    its seconds. Members see exactly the progress before the hold and none during it, whatever the
+    machine's speed and however the steps came in batches."""
+
+    def __init__(self, text: str, log):
+        self._log = log
+        self._holds: dict[int, float] = {}
+        for part in filter(None, (p.strip() for p in text.split(","))):
+            step, _, seconds = part.partition(":")
+            self._holds[int(step)] = float(seconds)
+
+    def after_progress(self, step: int):
+        seconds = self._holds.pop(step, 0.0)
+        if seconds > 0:
+            time.sleep(seconds)
+            self._log.warning("held %g s after the progress of step %d (%s)", seconds, step, HOLD_ENV)
+
+
 def _write_ready(node: Node, assembler: StepAssembler, writer: ResultsWriter, jitter: _Jitters | None,
-                 progress_lines: bool):
+                 progress_lines: bool, holds: _ProgressHolds | None = None):
     for block in assembler.ready():
         _record(writer, assembler.usv_ids, node.plan.step_s, block, node.scenario.controller.sigma_normalisation)
         if jitter is not None:
@@ -325,5 +350,7 @@ def _write_ready(node: Node, assembler: StepAssembler, writer: ResultsWriter, ji
             node.event("progress", step=step)
             if progress_lines:
                 print(f"progress {step}", flush=True)
+            if holds is not None:
+                holds.after_progress(step)
     if progress_lines and assembler.next_step > assembler.n_steps:
         print(f"progress {assembler.next_step}", flush=True)
