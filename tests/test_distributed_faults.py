@@ -11,6 +11,7 @@ import argparse
 import json
 import os
 import queue
+import re
 import signal
 import subprocess
 import sys
@@ -103,9 +104,8 @@ def test_realtime_run_keeps_invariants_and_records_jitter(tmp_path):
         scheduling = metrics["nodes"][name]["scheduling"]
         assert scheduling == "SCHED_FIFO 10" or scheduling.startswith("normal (SCHED_FIFO 10 refused"), name
     assert metrics["nodes"]["recorder/recorder"]["scheduling"] == "normal"  # nothing waits for it
-    # Paced by the clock: the loop takes the scenario's duration, not less.
-    # Paced by the wall clock, never ahead of it; a loaded host can only make it end late.
-    assert scenario.run.duration_s - 0.1 <= metrics["loop_wall_time_s"] <= scenario.run.duration_s + 3.0
+    # Paced by the wall clock, never ahead of it (a loaded host can only make it end late: no upper bound).
+    assert scenario.run.duration_s - 0.1 <= metrics["loop_wall_time_s"]
 
 
 @pytest.mark.parametrize("mode", ["lockstep", "realtime"])
@@ -117,8 +117,9 @@ def test_killing_the_controller_holds_zero_thrust_and_keeps_results(tmp_path, mo
         recorder = start_run(cluster, scenario, out, plant_nodes=2, progress=False)
         with Observer(cluster, scenario.run.swarm) as watch:
             progress = watch.wait_progress(100)["step"]
+            while not watch.events.empty():  # what came before the kill (a start on a loaded host)
+                watch.events.get()
             cluster.node("controller").proc.send_signal(signal.SIGKILL)
-            killed = time.monotonic()
             first_zero, last_flags = {}, {}  # by plant node, named by its first USV
             while len(first_zero) < 2 or not all(f & StateFlag.STOPPED for f in last_flags.values()):
                 arrived, msg = watch.states.get(timeout=10)
@@ -129,10 +130,19 @@ def test_killing_the_controller_holds_zero_thrust_and_keeps_results(tmp_path, mo
                     first_zero[plant] = arrived
                 last_flags[plant] = flags
             assert cluster.wait(20)
-    reaction = max(first_zero.values()) - killed
-    # The plants zero their thrust once TAU is --stale-periods (5) steps old; the margin is for a
-    # loaded host (measured reaction times: docs/reliability.md, bench/bench_faults.py).
-    assert reaction < 10 * scenario.run.step_s + 1.0, f"zero thrust only {reaction:.3f} s after the kill"
+    # Each plant zeroed its thrust because the controller vanished, or (realtime) once its TAU was more
+    # than --stale-periods (5) steps old by the plant's own clock, never later: judged by the steps, not by
+    # the wall clock, which a loaded host stretches (reaction times: docs/reliability.md, bench/bench_faults.py).
+    zero_events = []
+    while not watch.events.empty():
+        event = watch.events.get()
+        if event["event"] == "zero_thrust":
+            zero_events.append(event)
+    assert {e["node"] for e in zero_events} == {"plant-1", "plant-3"}
+    for event in zero_events:
+        behind = re.search(r"(\d+) steps behind", event["reason"])
+        assert ("controller node 'controller' vanished" in event["reason"]
+                or (mode == "realtime" and behind and int(behind.group(1)) == 6)), event
     assert recorder.proc.returncode == 3
     assert all(n.proc.returncode == 3 for n in cluster.nodes if n.role != "controller")
     metrics = json.loads((out / "metrics.json").read_text())
