@@ -36,8 +36,8 @@ sys.path.insert(0, str(ROOT))
 
 from usv_swarm.distributed import Cluster, DistributedRunError, collect_results, start_run, supervise  # noqa: E402
 from usv_swarm.scenario import load_scenario  # noqa: E402
-from usv_swarm.wire import PROBE_STEP, Keys, StateFlag, decode  # noqa: E402
-from usv_swarm.zenoh_config import make_config  # noqa: E402
+from runtime.wire import PROBE_STEP, Keys, StateFlag, decode  # noqa: E402
+from runtime.zenoh_config import make_config  # noqa: E402
 
 
 def write_scenario(folder: Path, duration_s: float) -> Path:

@@ -27,7 +27,7 @@ from bridge.profiles import PROFILES
 from bridge.signing import SignatureGuard
 from bridge.stream import Bridge
 from bridge.tlog import TlogWriter
-from usv_swarm.wire import TAU_DTYPE, Message, MsgType
+from runtime.wire import TAU_DTYPE, Message, MsgType
 
 AUTOPILOT = AutopilotParams(wp_speed_m_s=4.0, thruster_spacing_m=4.0, thruster_max_force_n=5e4)
 STATE = VesselState(u=1.5, v=0.1, r=0.02)

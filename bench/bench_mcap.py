@@ -30,7 +30,7 @@ sys.path.insert(0, str(ROOT))
 
 from usv_swarm.inprocess import run_inprocess  # noqa: E402
 from usv_swarm.results import ResultsWriter  # noqa: E402
-from usv_swarm.results_mcap import foxglove_output  # noqa: E402
+from usv_swarm.results.mcap import foxglove_output  # noqa: E402
 from usv_swarm.scenario import load_scenario, scenario_to_dict  # noqa: E402
 
 SIM1 = ROOT / "scenarios" / "paper_sim1_static_obstacles.toml"

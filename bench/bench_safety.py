@@ -5,11 +5,11 @@
     python3 bench/bench_safety.py --write-scenarios  # (re)write scenarios/stress_*.toml and exit
 
 Stress cases (scenario files in scenarios/, written by `--write-scenarios` from the paper's with
-`usv_swarm.study_families`):
+`usv_swarm.study.families`):
 
 - stress_sim1_jitter_seed<K>.toml: sim 1 with every start moved by U(-15, 15) m in x and y and a
   heading U(-pi, pi), numpy default_rng(K); the bench runs seeds 1..N through `jittered` (the study's
-  `jittered_starts` family, usv_swarm/study_families.py);
+  `jittered_starts` family, usv_swarm/study/families.py);
 - stress_sim2_ship_crossing_seed<K>.toml: sim 2 with its ships' tracks turned and shifted (the
   study's `ship_crossings` family), seeds 1, 3, 5: the ones whose ships ran USVs down before the
   layer steered out of their way;
@@ -39,7 +39,7 @@ from usv_swarm.inprocess import run_inprocess  # noqa: E402
 from usv_swarm.scenario import load_scenario, scenario_to_dict  # noqa: E402
 
 from usv_swarm.scenario import parse_scenario  # noqa: E402
-from usv_swarm.study_families import (SCENARIOS, family_document, target_position,  # noqa: E402
+from usv_swarm.study.families import (SCENARIOS, family_document, target_position,  # noqa: E402
                                       with_faster_target, with_obstacle_on_path)
 
 FAST = 1.5

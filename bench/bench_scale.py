@@ -3,7 +3,7 @@
     python bench/bench_scale.py                        # n = 6, 30, 100, 300, 1000, then realtime n = 200
     python bench/bench_scale.py --n 6 100 --realtime 0 --plot /tmp/scale.png
 
-Scenes: paper simulation 1's course flown by n USVs (`usv_swarm.scenario_spread`), their start
+Scenes: paper simulation 1's course flown by n USVs (`usv_swarm.study.spread`), their start
 cells inside an obstacle's avoidance radius left out; lockstep puts the hulls on two plant
 nodes (one for n < 2). Each run is its own fresh processes; the in-process run and the
 lockstep run of one n follow each other, so their ratio is measured under the same load.
@@ -45,7 +45,7 @@ import tomli_w
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from usv_swarm.scenario_spread import paper_rms_radius_m, sim1_course_document  # noqa: E402
+from usv_swarm.study.spread import paper_rms_radius_m, sim1_course_document  # noqa: E402
 
 _INPROCESS = """
 import json, resource, sys, time

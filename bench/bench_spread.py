@@ -5,7 +5,7 @@
     python bench/bench_spread.py --centre-feedback pseudo_inverse transpose
 
 For each n the commanded RMS radius is sqrt(80 n) m, what the paper's sigma_d = 80 m^2 asks of
-n USVs (Eq. 5: RMS radius = sqrt(n sigma)). Each run is `usv_swarm.scenario_spread.sim1_course_with_n`
+n USVs (Eq. 5: RMS radius = sqrt(n sigma)). Each run is `usv_swarm.study.spread.sim1_course_with_n`
 in process on the hull FMU. "achieved" is the mean RMS distance from the centre over the second
 half of the run; "predicted" is where the sigma loop settles with no barrier acting: the squared
 RMS radius R^2 + k3 n^4 / 2 (printed) or R^2 + k3 n^2 / 2 (mean_square). The separation and
@@ -28,7 +28,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from controller import CentreFeedback, ControllerParams  # noqa: E402
-from usv_swarm.scenario_spread import paper_rms_radius_m, settled_rms_radius, sim1_course_with_n  # noqa: E402
+from usv_swarm.study.spread import paper_rms_radius_m, settled_rms_radius, sim1_course_with_n  # noqa: E402
 
 #: The squared RMS radius the dispersion field adds at rest, k3 times this power of n (docs/paper-reproduction.md).
 _OFFSET_POWER = {"printed": 4, "mean_square": 2}

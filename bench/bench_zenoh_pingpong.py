@@ -10,7 +10,7 @@ socket, a 200-byte payload, the first 100 round trips not counted); the ways alt
 within each round, so that the machine's load falls on all alike. Ways:
 
 - ``callback``: a Python callback puts each sample into a `queue.Queue` the main thread waits
-  on with a timeout, as the nodes do (`usv_swarm.nodes.inbox`);
+  on with a timeout, as the nodes do (`runtime.inbox`);
 - ``block``: the main thread blocks on the subscriber's `FifoChannel` (`recv`);
 - ``spin``: the main thread polls the channel (`try_recv`) without sleeping.
 
@@ -32,7 +32,7 @@ import time
 
 import zenoh
 
-from usv_swarm.nodes.common import ZENOH_RUNTIME
+from runtime.node import ZENOH_RUNTIME
 
 WAYS = ("callback", "block", "spin")
 _WARM_UP_TRIPS = 100

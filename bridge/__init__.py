@@ -1,8 +1,7 @@
 """The MAVLink bridge: the swarm's tau as setpoints an autopilot accepts, telemetry back, tlog export.
 
-See docs/mavlink.md. The CLI entry points are in `bridge.node`: `add_bridge_arguments`
-and `run_from_args` (``usv-swarm node bridge``), `add_export_arguments` and
-`run_export_from_args` (``usv-swarm export-mavlink``).
+See docs/mavlink.md. It imports only the layers below it (`plants`, `runtime`); its command
+line (``usv-swarm node bridge``, ``usv-swarm export-mavlink``) is `usv_swarm.cli.bridge`.
 """
 
 from bridge.config import BridgeConfig, BridgeConfigError, LinkConfig, parse_bridge_config

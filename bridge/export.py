@@ -32,8 +32,7 @@ from bridge.params import PAPER_HULL_13M, RoverMode, VesselState
 from bridge.profiles import Profile, get_profile
 from bridge.telemetry import telemetry_messages, vehicle_heartbeat
 from bridge.tlog import TlogWriter, tlog_path
-from usv_swarm.geo import GeoOrigin
-from usv_swarm.scenario import ScenarioError, load_geo_origin
+from runtime.geo import GeoOrigin
 
 logger = logging.getLogger(__name__)
 
@@ -85,17 +84,6 @@ def read_trajectory(path: Path) -> dict[int, np.ndarray]:
         rows = table[table[:, 1] == usv]
         rows_by_usv[int(usv)] = rows[np.argsort(rows[:, 0], kind="stable")]
     return rows_by_usv
-
-
-def results_origin(results_dir: Path) -> GeoOrigin | None:
-    """The `[geo] origin` of a results folder's scenario.toml, None without one (or without the file)."""
-    path = results_dir / "scenario.toml"
-    if not path.is_file():
-        return None
-    try:
-        return load_geo_origin(path)
-    except ScenarioError as exc:
-        raise ExportError(str(exc)) from None
 
 
 def _default_link(usv: int) -> LinkConfig:
@@ -156,13 +144,11 @@ def export_tlogs(results_dir: Path | str, profile: str, config: BridgeConfig | N
 
     `profile` overrides the config's. Without a config each USV n gets the defaults of
     `LinkConfig` (bridge system 255, stream 10 Hz, ArduPilot's default autopilot
-    parameters) with vehicle system id n + 1, and the paper's 13 m hull. `origin` defaults
-    to the `[geo] origin` of the run's scenario.toml. Returns the files written; raises
+    parameters) with vehicle system id n + 1, and the paper's 13 m hull. `origin` is the run's
+    `[geo] origin` (`usv_swarm.cli.bridge.results_origin`), None for none. Returns the files written; raises
     `ExportError` (or `UnknownProfileError`) naming what is wrong.
     """
     results_dir = Path(results_dir)
-    if origin is None:
-        origin = results_origin(results_dir)
     if origin is None:
         logger.info("%s: no [geo] origin in the run's scenario.toml: the tlogs carry no GLOBAL_POSITION_INT",
                     results_dir)

@@ -2,7 +2,7 @@
 
 A USV with ``[[usv]] plant = "mavlink"`` is served by the bridge instead of an FMU
 plant node. In a realtime distributed run the bridge then takes that node's part in
-the start handshake (`usv_swarm.nodes.handshake`): it declares a plant token
+the start handshake (`runtime.handshake`): it declares a plant token
 ``keys.alive("plant", name)``, answers the hull queryable ``keys.hull(name)`` with
 the `[bridge.hull]` parameters, probes its STATE key and listens to the TAU key.
 After ``go`` it publishes, at each tick of the run's clock, one STATE message of
@@ -31,12 +31,11 @@ from bridge.config import BridgeConfig
 from bridge.params import HullParams
 from bridge.stream import Bridge, Phase
 from plants import HULL_PARAMETER_ROLES
-from usv_swarm.nodes.clocks import Clock as TickClock
-from usv_swarm.nodes.common import START_TIMEOUT_S, Node
-from usv_swarm.nodes.errors import RunEnded, Terminated
-from usv_swarm.nodes.handshake import await_start
-from usv_swarm.scenario import Scenario
-from usv_swarm.wire import STATE_DTYPE, Keys, MsgType, StateFlag, encode
+from runtime.clocks import Clock as TickClock
+from runtime.node import START_TIMEOUT_S, Node, RunScenario
+from runtime.errors import RunEnded, Terminated
+from runtime.handshake import await_start
+from runtime.wire import STATE_DTYPE, Keys, MsgType, StateFlag, encode
 
 logger = logging.getLogger(__name__)
 
@@ -52,7 +51,7 @@ class BoatsNotAtStart(HilConfigError):
     """Some boats are farther from their `[[usv]]` start than `[bridge] start_tolerance_m`."""
 
 
-def start_offsets(bridge: Bridge, scenario: Scenario, usv_ids, timeout_s: float) -> dict[int, float]:
+def start_offsets(bridge: Bridge, scenario: RunScenario, usv_ids, timeout_s: float) -> dict[int, float]:
     """How far [m] each boat of `usv_ids` is from its scenario start, from its first telemetry.
 
     `HilConfigError` naming the silent boats if some send no telemetry within `timeout_s`.
@@ -74,7 +73,7 @@ def start_offsets(bridge: Bridge, scenario: Scenario, usv_ids, timeout_s: float)
         time.sleep(_MAX_WAIT_S)
 
 
-def check_start_positions(bridge: Bridge, scenario: Scenario, usv_ids, timeout_s: float) -> None:
+def check_start_positions(bridge: Bridge, scenario: RunScenario, usv_ids, timeout_s: float) -> None:
     """Refuse to start (`BoatsNotAtStart`) unless every boat is within `start_tolerance_m` of its start.
 
     The controller's first command depends on where it believes the boats are; a boat far
@@ -96,7 +95,7 @@ def check_start_positions(bridge: Bridge, scenario: Scenario, usv_ids, timeout_s
     logger.info("every boat within %g m of its start: %s", config.start_tolerance_m, report)
 
 
-def hil_usv_ids(scenario: Scenario | None, config: BridgeConfig) -> tuple[int, ...]:
+def hil_usv_ids(scenario: RunScenario | None, config: BridgeConfig) -> tuple[int, ...]:
     """The USVs this bridge serves as their plant: the scenario's mavlink USVs; `HilConfigError` if unlinked."""
     if scenario is None:
         return ()
@@ -129,9 +128,10 @@ def state_records(bridge: Bridge, usv_ids, now_s: float) -> np.ndarray | None:
     return records
 
 
-def run_hil(session: zenoh.Session, keys: Keys, name: str, scenario: Scenario, bridge: Bridge,
+def run_hil(session: zenoh.Session, keys: Keys, name: str, scenario: RunScenario, bridge: Bridge,
             usv_ids, clock: Clock, stop: threading.Event, *, mode: str = "realtime",
-            start_timeout_s: float = START_TIMEOUT_S, input_timeout_s: float = 5.0) -> dict:
+            start_timeout_s: float = START_TIMEOUT_S, input_timeout_s: float = 5.0,
+            scenario_digest: str = "") -> dict:
     """Take part in the run as the plant node of `usv_ids`; return the node's stats once the run is done.
 
     The links are open and started (mode, telemetry requested) before this is called,
@@ -142,7 +142,7 @@ def run_hil(session: zenoh.Session, keys: Keys, name: str, scenario: Scenario, b
         raise HilConfigError(f"mavlink plants need --mode realtime, got {mode!r} "
                              "(lockstep cannot wait on a real boat)")
     check_start_positions(bridge, scenario, usv_ids, bridge.config.heartbeat_timeout_s)
-    node = Node(session, keys=keys, role="plant", name=name, mode=mode, scenario=scenario,
+    node = Node(session, keys=keys, role="plant", name=name, mode=mode, scenario=scenario, digest=scenario_digest,
                 log=logging.getLogger(f"bridge.hil.{name}"), start_timeout_s=start_timeout_s,
                 input_timeout_s=input_timeout_s)
     reply = hull_reply(name, usv_ids, bridge.config.hull)

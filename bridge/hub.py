@@ -10,12 +10,22 @@ from __future__ import annotations
 import selectors
 import socket
 import threading
-from typing import TYPE_CHECKING, Iterable
+from typing import Iterable, Protocol
 
 from bridge.clock import Clock, PeriodicTimer
 
-if TYPE_CHECKING:
-    from bridge.link import MavlinkLink
+
+class Link(Protocol):
+    """What the hub uses of a link (`bridge.link.MavlinkLink`, which imports this module): its socket's
+    descriptor, why it was lost (None while it is up), and its receive and heartbeat calls."""
+
+    fd: int
+    lost: str | None
+
+    def receive_available(self) -> None: ...
+
+    def send_heartbeat(self) -> None: ...
+
 
 HEARTBEAT_PERIOD_S = 1.0
 
@@ -42,11 +52,11 @@ class ReceiveHub:
         self._thread.start()
         return self
 
-    def add(self, link: MavlinkLink) -> None:
+    def add(self, link: Link) -> None:
         with self._lock:
             self._selector.register(link.fd, selectors.EVENT_READ, link)
 
-    def remove(self, link: MavlinkLink) -> None:
+    def remove(self, link: Link) -> None:
         """Stop receiving on `link`; returns once the hub is no longer handling it."""
         with self._lock:
             try:
@@ -88,7 +98,7 @@ class HeartbeatPump:
     calls it, so the schedule can be driven by hand with any clock.
     """
 
-    def __init__(self, links: Iterable[MavlinkLink], clock: Clock, period_s: float = HEARTBEAT_PERIOD_S):
+    def __init__(self, links: Iterable[Link], clock: Clock, period_s: float = HEARTBEAT_PERIOD_S):
         self._links = tuple(links)
         self._clock = clock
         self._timer = PeriodicTimer(period_s, clock.now_s())

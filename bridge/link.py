@@ -36,7 +36,7 @@ from bridge.params import RoverMode, VesselState
 from bridge.signing import SignatureGuard, SigningCounts
 from bridge.telemetry import mode_name, state_from_global_position, state_from_telemetry
 from bridge.tlog import TlogWriter
-from usv_swarm.geo import GeoOrigin
+from runtime.geo import GeoOrigin
 
 logger = logging.getLogger(__name__)
 

@@ -40,10 +40,10 @@ from bridge.profiles import PROFILES, UnknownProfileError
 from bridge.signing import SigningKeyError, load_signing_key
 from bridge.stream import Bridge, BridgeStartError, start_links
 from bridge.tlog import TlogWriter, tlog_path
-from usv_swarm.geo import GeoOrigin
-from usv_swarm.nodes.common import START_TIMEOUT_S
-from usv_swarm.wire import DEFAULT_RUN_ID, MsgType, WireError, Keys, decode, encode
-from usv_swarm.zenoh_config import make_config, run_auth_from_environment
+from runtime.geo import GeoOrigin
+from runtime.node import START_TIMEOUT_S
+from runtime.wire import DEFAULT_RUN_ID, MsgType, WireError, Keys, decode, encode
+from runtime.zenoh_config import make_config, run_auth_from_environment
 
 logger = logging.getLogger(__name__)
 
@@ -98,7 +98,8 @@ def _stop_on_signals(stop: threading.Event):
 def main(zenoh_config: zenoh.Config, swarm: str, bridge_config: BridgeConfig, out_dir: Path | str, *,
          name: str = "bridge", stop: threading.Event | None = None, clock: Clock | None = None,
          scenario=None, mode: str = "realtime", start_timeout_s: float = START_TIMEOUT_S,
-         input_timeout_s: float = 5.0, run_id: str = DEFAULT_RUN_ID, origin: GeoOrigin | None = None) -> None:
+         input_timeout_s: float = 5.0, run_id: str = DEFAULT_RUN_ID, origin: GeoOrigin | None = None,
+         scenario_digest: str = "") -> None:
     """Run the bridge node until `stop` is set (or, when `stop` is None, until SIGINT or SIGTERM).
 
     Opens every link and waits for its vehicle (`BridgeStartError` if any fails),
@@ -156,7 +157,8 @@ def main(zenoh_config: zenoh.Config, swarm: str, bridge_config: BridgeConfig, ou
                         ", ".join(map(str, hil_ids)), len(links), bridge_config.profile)
             try:
                 run_hil(session, keys, name, scenario, bridge, hil_ids, clock, stop, mode=mode,
-                        start_timeout_s=start_timeout_s, input_timeout_s=input_timeout_s)
+                        start_timeout_s=start_timeout_s, input_timeout_s=input_timeout_s,
+                        scenario_digest=scenario_digest)
             finally:
                 errors = bridge.shutdown()
                 if errors:
@@ -218,168 +220,3 @@ def _run(bridge: Bridge, session: zenoh.Session, keys: Keys, name: str, tau_inbo
                 telemetry_step += 1
             next_due_s = min(next_due_s, telemetry_timer.next_due_s)
         stop.wait(max(0.0, next_due_s - clock.now_s()))
-
-
-# -- command line ------------------------------------------------------------------------------
-
-
-def read_bridge_table(path: Path | str) -> dict:
-    """The raw `[bridge]` table of a TOML file (a scenario); `BridgeConfigError` if there is none."""
-    try:
-        with open(path, "rb") as f:
-            document = tomllib.load(f)
-    except OSError as exc:
-        raise BridgeConfigError(str(path), [f"cannot read the file: {exc.strerror}"]) from None
-    except tomllib.TOMLDecodeError as exc:
-        raise BridgeConfigError(str(path), [f"not valid TOML: {exc}"]) from None
-    except UnicodeDecodeError as exc:
-        raise BridgeConfigError(str(path), [f"not UTF-8 text (byte {exc.start}): TOML files are UTF-8"]) from None
-    if "bridge" not in document:
-        raise BridgeConfigError(str(path), ["bridge: section missing"])
-    return document["bridge"]
-
-
-def has_mavlink_plants(path: Path | str) -> bool:
-    """Whether the TOML file is a scenario with a `[[usv]]` whose ``plant = "mavlink"``."""
-    try:
-        with open(path, "rb") as f:
-            document = tomllib.load(f)
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
-        return False  # read_bridge_table says why
-    usvs = document.get("usv", [])
-    return isinstance(usvs, list) and any(isinstance(u, dict) and u.get("plant") == "mavlink" for u in usvs)
-
-
-def load_bridge_config(path: Path | str) -> BridgeConfig:
-    """The validated `[bridge]` section of a TOML file."""
-    return parse_bridge_config(read_bridge_table(path), str(path))
-
-
-def zenoh_config(*, connect: list[str], listen: list[str], config_file: str | None) -> zenoh.Config:
-    """The node's Zenoh config, as every node makes it: multicast scouting off unless a config file turns
-    it on, and the local run's secret when `usv-swarm run` started this node."""
-    return make_config(listen, connect, config_file, auth=run_auth_from_environment())
-
-
-def add_bridge_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """Arguments of ``usv-swarm node bridge``."""
-    parser.add_argument("config", type=Path, help="TOML file (the scenario) with the [bridge] section")
-    parser.add_argument("--swarm", help="swarm name of the Zenoh keys (default: the scenario's [run] swarm "
-                                         "with mavlink plants, else 'default')")
-    parser.add_argument("--name", default="bridge", help="node name (default: %(default)s)")
-    parser.add_argument("--out", type=Path, default=Path("results"),
-                        help="directory for mavlink/usv<N>.tlog (default: %(default)s)")
-    parser.add_argument("--profile", choices=sorted(PROFILES), help="override [bridge] profile")
-    parser.add_argument("--signing-key", type=Path, metavar="FILE",
-                        help="32-byte MAVLink 2 signing key; overrides [bridge] signing_key_file")
-    parser.add_argument("--arm", action="store_true", help="arm every vehicle after the mode change")
-    parser.add_argument("--mode", choices=("lockstep", "realtime"), default="realtime",
-                        help="the run's mode, with mavlink plants; only realtime can serve them")
-    parser.add_argument("--start-timeout", type=float, default=START_TIMEOUT_S, metavar="S",
-                        help="with mavlink plants: how long to wait for the run to start [s]")
-    parser.add_argument("--input-timeout", type=float, default=5.0, metavar="S",
-                        help="with mavlink plants: how long to wait for the recorder at the end [s]")
-    parser.add_argument("--exit-with-parent", type=int, metavar="PID", help=argparse.SUPPRESS)
-    _add_zenoh_arguments(parser)
-    parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
-    return parser
-
-
-def _add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                        help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
-    parser.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
-                        help="Zenoh endpoint to listen on (repeatable)")
-    parser.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 config file")
-    parser.add_argument("--run-id", default=DEFAULT_RUN_ID, metavar="ID",
-                        help="run id, the third chunk of every key (default: %(default)s)")
-
-
-def _config_from_args(args: argparse.Namespace, scenario=None) -> BridgeConfig:
-    table = read_bridge_table(args.config)
-    if args.profile:
-        table = dict(table, profile=args.profile)
-    if args.arm:
-        table = dict(table, arm=True)
-    config = parse_bridge_config(table, str(args.config))
-    if scenario is not None:  # a mavlink plant's link always has telemetry (as in the scenario)
-        ids = set(scenario.mavlink_usv_ids)
-        config = replace(config, links=tuple(replace(link, telemetry=True) if link.usv in ids else link
-                                             for link in config.links))
-    # A key given on the command line is relative to the working directory, not to the scenario.
-    return config.with_signing_key(args.signing_key) if args.signing_key else config
-
-
-def run_from_args(args: argparse.Namespace) -> int:
-    """Run ``usv-swarm node bridge`` with parsed `args`; return the exit code."""
-    from usv_swarm.nodes.errors import RunEnded, StartRefused
-    from usv_swarm.scenario import ScenarioError, load_geo_origin, load_scenario
-
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
-                        format=f"%(asctime)s bridge '{args.name}' %(levelname)s: %(message)s")
-    if getattr(args, "exit_with_parent", None):
-        from usv_swarm.nodes import _exit_with_parent
-
-        _exit_with_parent(args.exit_with_parent)
-    try:
-        scenario = load_scenario(args.config) if has_mavlink_plants(args.config) else None
-        # A file with a [geo] origin puts every boat's telemetry in its frame, HIL or not.
-        origin = scenario.geo if scenario is not None else load_geo_origin(args.config)
-        config = _config_from_args(args, scenario)
-        swarm = args.swarm or (scenario.run.swarm if scenario is not None else "default")
-        main(zenoh_config(connect=args.connect, listen=args.listen, config_file=args.zenoh_config),
-             swarm, config, args.out, name=args.name, scenario=scenario, mode=args.mode,
-             start_timeout_s=args.start_timeout, input_timeout_s=args.input_timeout, run_id=args.run_id,
-             origin=origin)
-    except (BridgeConfigError, SigningKeyError, UnknownProfileError, ScenarioError, HilConfigError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return EXIT_CONFIG
-    except StartRefused as exc:
-        print(f"error: {exc.reason}", file=sys.stderr)
-        return EXIT_CONFIG
-    except RunEnded as exc:
-        print(f"error: {exc.reason}", file=sys.stderr)
-        return EXIT_RUN
-    except BridgeStartError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        if exc.open_failed:
-            return EXIT_LINK
-        if exc.no_heartbeat:
-            return EXIT_NO_HEARTBEAT
-        return EXIT_CONFIG if exc.misconfigured else EXIT_COMMAND
-    except LinkOpenError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return EXIT_LINK
-    except LinkError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return EXIT_COMMAND
-    return EXIT_OK
-
-
-def add_export_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """Arguments of ``usv-swarm export-mavlink DIR --profile P``."""
-    parser.add_argument("results_dir", type=Path, help="a finished run's directory (with trajectory.csv)")
-    parser.add_argument("--profile", required=True, choices=sorted(PROFILES), help="mapping profile")
-    parser.add_argument("--config", type=Path,
-                        help="TOML file with a [bridge] section for system ids, rates and autopilot parameters "
-                             "(default: vehicle system id = USV + 1, ArduPilot defaults)")
-    return parser
-
-
-def run_export_from_args(args: argparse.Namespace) -> int:
-    """Run ``usv-swarm export-mavlink`` with parsed `args`; return the exit code."""
-    try:
-        config = load_bridge_config(args.config) if args.config else None
-        written = export_tlogs(args.results_dir, args.profile, config)
-    except (BridgeConfigError, ExportError, UnknownProfileError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return EXIT_CONFIG
-    for path in written:
-        print(path)
-    return EXIT_OK
-
-
-if __name__ == "__main__":
-    from usv_swarm.cli_help import HelpfulParser
-
-    sys.exit(run_from_args(add_bridge_arguments(HelpfulParser(prog="python -m bridge.node")).parse_args()))

@@ -23,7 +23,7 @@ from bridge.connection import connect
 from bridge.params import RoverMode, VesselState
 from bridge.signing import SignatureGuard
 from bridge.telemetry import telemetry_messages, vehicle_heartbeat
-from usv_swarm.geo import GeoOrigin
+from runtime.geo import GeoOrigin
 
 _POLL_S = 0.01
 

@@ -32,7 +32,7 @@ from bridge.link import HeartbeatTimeout, MavlinkLink
 from bridge.params import AT_REST, RoverMode, VesselState
 from bridge.profiles import Profile, get_profile
 from bridge.vehicle_params import VehicleParamsError, vehicle_autopilot
-from usv_swarm.wire import STATE_DTYPE, Message, StateFlag, TauFlag
+from runtime.wire import STATE_DTYPE, Message, StateFlag, TauFlag
 
 logger = logging.getLogger(__name__)
 

@@ -2,7 +2,7 @@
 
 Position and velocity come from GLOBAL_POSITION_INT when the scenario is geo-referenced
 (`[geo] origin`): WGS-84 latitude and longitude, projected into the scenario's frame
-(`usv_swarm.geo`), and the ground velocity (vx north, vy east) in the vehicle's local NED,
+(`runtime.geo`), and the ground velocity (vx north, vy east) in the vehicle's local NED,
 rotated into that frame. Every boat is then in one frame, whatever its own EKF origin.
 Without an origin they come from LOCAL_POSITION_NED, which is relative to each autopilot's
 EKF origin (where it got its first GPS fix): boats booted at different places disagree.
@@ -20,7 +20,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from bridge.params import VesselState
-from usv_swarm.geo import GeoOrigin
+from runtime.geo import GeoOrigin
 
 #: GLOBAL_POSITION_INT units: degrees x 1e7, millimetres, centimetres per second, centidegrees.
 DEG_E7 = 1e7

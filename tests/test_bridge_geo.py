@@ -18,12 +18,13 @@ import numpy as np
 import pytest
 
 from bridge.export import ExportError, export_tlogs
+from usv_swarm.cli.bridge import results_origin
 from bridge.params import VesselState
 from bridge.sim_autopilot import FakeAutopilot
 from bridge.telemetry import state_from_global_position, state_from_telemetry, telemetry_messages
 from bridge.tlog import read_tlog
 from usv_swarm.distributed import DistributedRunError, run_distributed
-from usv_swarm.geo import GeoOrigin
+from runtime.geo import GeoOrigin
 from usv_swarm.scenario import load_scenario
 
 ORIGIN = GeoOrigin(43.0, 5.0)
@@ -126,7 +127,7 @@ def test_export_puts_the_boats_on_the_map(tmp_path):
     (tmp_path / "trajectory.csv").write_text("t,usv,x,y,psi,u,v,r,tau_u,tau_r\n"
                                             "0,1,1200.0,-800.0,0.5,1.0,0.0,0.0,0,0\n"
                                             "0.2,1,1200.2,-799.9,0.5,1.0,0.0,0.0,0,0\n")
-    (written,) = export_tlogs(tmp_path, "ardupilot-guided")
+    (written,) = export_tlogs(tmp_path, "ardupilot-guided", origin=results_origin(tmp_path))
     fixes = [m for _, m in read_tlog(written) if m.get_type() == "GLOBAL_POSITION_INT"]
     assert fixes
     north_east = ORIGIN.north_east(fixes[0].lat / 1e7, fixes[0].lon / 1e7)
@@ -139,5 +140,5 @@ def test_export_names_a_bad_origin_in_the_results(tmp_path):
         f"origin = [{ORIGIN.lat_deg}, {ORIGIN.lon_deg}]", "origin = [95.0, 5.0]"))
     (tmp_path / "trajectory.csv").write_text("t,usv,x,y,psi,u,v,r,tau_u,tau_r\n0,1,0,0,0,0,0,0,0,0\n")
     with pytest.raises(ExportError, match=r"(?s)scenario\.toml.*geo\.origin = \[95\.0, 5\.0\]: latitude"):
-        export_tlogs(tmp_path, "ardupilot-guided")
+        export_tlogs(tmp_path, "ardupilot-guided", origin=results_origin(tmp_path))
     assert not (tmp_path / "mavlink" / "usv1.tlog").exists()

@@ -18,7 +18,7 @@ from bridge.params import PAPER_HULL_13M, RoverMode, VesselState
 from bridge.sim_autopilot import FakeAutopilot
 from bridge.tlog import read_tlog
 from usv_swarm.distributed import Cluster, DistributedRunError, run_distributed, start_run
-from usv_swarm.geo import GeoOrigin
+from runtime.geo import GeoOrigin
 from usv_swarm.scenario import ScenarioError, load_scenario
 
 pytestmark = [pytest.mark.timeout(90), pytest.mark.slow]

@@ -19,7 +19,7 @@ from bridge.profiles import PROFILES
 from bridge.sim_autopilot import FakeAutopilot
 from bridge.stream import Bridge, BridgeStartError, Phase, start_links
 from bridge.tlog import TlogWriter, read_tlog
-from usv_swarm.wire import TAU_DTYPE, Message, MsgType, TauFlag
+from runtime.wire import TAU_DTYPE, Message, MsgType, TauFlag
 
 CLOCK = MonotonicClock()
 AUTOPILOT = AutopilotParams(wp_speed_m_s=4.0, thruster_spacing_m=4.0, thruster_max_force_n=5e4)

@@ -13,12 +13,13 @@ import zenoh
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from bridge.config import parse_bridge_config
-from bridge.node import (EXIT_CONFIG, EXIT_NO_HEARTBEAT, EXIT_OK, add_bridge_arguments, add_export_arguments, main,
-                         run_export_from_args, run_from_args, zenoh_config)
+from bridge.node import EXIT_CONFIG, EXIT_NO_HEARTBEAT, EXIT_OK, main
+from usv_swarm.cli.bridge import (add_bridge_arguments, add_export_arguments, run_export_from_args, run_from_args,
+                                  zenoh_config)
 from bridge.params import RoverMode, VesselState
 from bridge.sim_autopilot import FakeAutopilot
 from bridge.tlog import read_tlog
-from usv_swarm.wire import TAU_DTYPE, Keys, MsgType, decode, encode
+from runtime.wire import TAU_DTYPE, Keys, MsgType, decode, encode
 
 SWARM = "bridgetest"
 KEYS = Keys(SWARM)

@@ -70,7 +70,7 @@ def test_an_unwritable_results_folder_is_refused_before_the_run(tmp_path):
 
 
 def test_an_absurdly_long_run_is_refused_with_its_estimate_unless_confirmed(tmp_path):
-    from usv_swarm.preflight import check_run_length
+    from usv_swarm.scenario.preflight import check_run_length
     from usv_swarm.scenario import load_scenario
 
     path = write_scenario(tmp_path, 2.0, step_s=1e-9)

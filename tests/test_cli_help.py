@@ -12,7 +12,7 @@ import pytest
 from conftest import PROJECT_ROOT
 from fmu_build import list_models
 from usv_swarm.cli import build_parser, main
-from usv_swarm.cli_help import HelpfulParser
+from usv_swarm.cli.help import HelpfulParser
 
 
 def _parsers(parser: argparse.ArgumentParser, path: tuple[str, ...] = ()):

@@ -27,9 +27,9 @@ import pytest
 
 from conftest import PROJECT_ROOT
 from test_distributed_lockstep import write_scenario
-from usv_swarm.localrun import LocalRunError, find_run
+from runtime.localrun import LocalRunError, find_run
 from usv_swarm.scenario import load_scenario
-from usv_swarm.security import _node_rules
+from runtime.security import _node_rules
 
 CHROMIUM = Path("/usr/bin/chromium")
 pytestmark = [pytest.mark.timeout(400), pytest.mark.slow]

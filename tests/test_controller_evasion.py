@@ -242,7 +242,7 @@ def test_evasion_flags_travel_in_tau_flags():
     from types import SimpleNamespace
 
     from usv_swarm.nodes.controller import tau_flags
-    from usv_swarm.wire import TauFlag
+    from runtime.wire import TauFlag
     no = np.zeros(3, dtype=bool)
     evading, late = np.array([True, True, False]), np.array([False, True, False])
     out = SimpleNamespace(saturated_u=no, saturated_r=no, safety_active=no, safety_unavoidable_usv=no,

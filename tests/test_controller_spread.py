@@ -20,7 +20,7 @@ from controller import (
     task_jacobian_pinv,
     virtual_control,
 )
-from usv_swarm.scenario_spread import paper_rms_radius_m, settled_rms_radius, sim1_course_with_n
+from usv_swarm.study.spread import paper_rms_radius_m, settled_rms_radius, sim1_course_with_n
 
 MS = SigmaNormalisation.MEAN_SQUARE
 NO_OBSTACLES = (np.empty((0, 2)), np.empty(0), np.empty(0))

@@ -26,12 +26,12 @@ import zenoh
 from test_distributed_lockstep import write_scenario
 from usv_swarm.distributed import Cluster, run_distributed, start_run, supervise
 from usv_swarm.inprocess import run_inprocess
-from usv_swarm.nodes.common import OPERATOR_LEAD
+from runtime.node import OPERATOR_LEAD
 from usv_swarm.nodes.recorder import HOLD_ENV
 from usv_swarm.scenario import load_scenario
-from usv_swarm.wire import (COMMAND_DTYPE, PROBE_STEP, PROTOCOL_VERSION, TAU_DTYPE, Keys, MsgType, StateFlag, decode,
+from runtime.wire import (COMMAND_DTYPE, PROBE_STEP, PROTOCOL_VERSION, TAU_DTYPE, Keys, MsgType, StateFlag, decode,
                             decode_block, encode, encode_block)
-from usv_swarm.zenoh_config import make_config
+from runtime.zenoh_config import make_config
 
 pytestmark = [pytest.mark.timeout(300), pytest.mark.slow]
 PROJECT = Path(__file__).resolve().parent.parent
@@ -82,7 +82,7 @@ class Observer:
 
 def run_teleop(*args: str) -> subprocess.CompletedProcess:
     """``usv-swarm teleop ARGS`` as a person runs it, in a process of its own."""
-    return subprocess.run([sys.executable, "-m", "usv_swarm.nodes", "teleop", *args], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "usv_swarm.cli.nodes", "teleop", *args], capture_output=True,
                           text=True, timeout=60, cwd=PROJECT, env={**os.environ, "PYTHONPATH": str(PROJECT)})
 
 

@@ -93,7 +93,7 @@ def test_eighty_usvs_over_two_plant_nodes_equal_inprocess_bit_for_bit(tmp_path):
     # per step: the large-swarm paths, with STATE from two nodes interleaved into one swarm.
     import tomli_w
 
-    from usv_swarm.scenario_spread import paper_rms_radius_m, sim1_course_document
+    from usv_swarm.study.spread import paper_rms_radius_m, sim1_course_document
 
     doc = sim1_course_document(80, paper_rms_radius_m(80), duration_s=1.0)
     doc["run"]["swarm"] = f"t{uuid.uuid4().hex[:10]}"

@@ -12,15 +12,15 @@ import pytest
 
 from conftest import PROJECT_ROOT
 from usv_swarm.distributed import split_usvs
-from usv_swarm.nodes.checks import implausible_records
-from usv_swarm.nodes.clocks import Stats
-from usv_swarm.nodes.common import Node, RunPlan, parse_alive_key
+from runtime.checks import implausible_records
+from runtime.clocks import Stats
+from runtime.node import Node, RunPlan, parse_alive_key
 from usv_swarm.nodes.assembly import StepAssembler
-from usv_swarm.nodes.feed import BLOCK_BYTES, steps_per_block
-from usv_swarm.wire import (COMMAND_DTYPE, OBSTACLE_DTYPE, STATE_DTYPE, TAU_DTYPE, Keys, MsgType, TauFlag,
+from runtime.feed import BLOCK_BYTES, steps_per_block
+from runtime.wire import (COMMAND_DTYPE, OBSTACLE_DTYPE, STATE_DTYPE, TAU_DTYPE, Keys, MsgType, TauFlag,
                             decode, encode)
-from usv_swarm.zenoh_config import make_config
-from usv_swarm.nodes.errors import RunAborted, vanished_node, vanished_reason
+from runtime.zenoh_config import make_config
+from runtime.errors import RunAborted, vanished_node, vanished_reason
 from usv_swarm.nodes.recorder import _root_abort
 
 
@@ -240,7 +240,7 @@ def test_decode_many_takes_exactly_what_decode_takes(kind, msg_type, dtype, coun
 def _scheduling_in_a_process(priority: int, unprivileged: bool) -> list[str]:
     """use_fifo_scheduling in a fresh process; `unprivileged`: in a user namespace, without CAP_SYS_NICE."""
     code = ("import os\n"
-            "from usv_swarm.nodes import clocks\n"
+            "from runtime import clocks\n"
             f"print(clocks.use_fifo_scheduling({priority}))\n"
             "print(clocks.scheduling)\n"
             "print(os.sched_getscheduler(0) == os.SCHED_FIFO)\n")
@@ -274,7 +274,7 @@ def test_a_client_node_waits_for_a_router_that_starts_after_it(tmp_path):
 
     import zenoh
 
-    from usv_swarm.zenoh_config import make_config
+    from runtime.zenoh_config import make_config
 
     with socket.socket() as probe:
         probe.bind(("127.0.0.1", 0))
@@ -305,7 +305,7 @@ def test_probes_have_their_publishers_real_size_and_are_ignored_as_data():
     counts one as heard and takes no data from it."""
     import zenoh
 
-    from usv_swarm.wire import PROBE_STEP, decode
+    from runtime.wire import PROBE_STEP, decode
 
     with zenoh.open(make_config()) as session:
         key = "usv/s/r/state/plant-1"
@@ -359,9 +359,9 @@ def test_after_an_abort_the_recorder_takes_every_members_data_up_to_its_last_wor
 
     import zenoh
 
-    from usv_swarm.nodes.inbox import Queued
+    from runtime.inbox import Queued
     from usv_swarm.scenario import load_scenario
-    from usv_swarm.wire import encode_block
+    from runtime.wire import encode_block
 
     keys = Keys("gather", "r1")
     epoch = 7
@@ -369,7 +369,7 @@ def test_after_an_abort_the_recorder_takes_every_members_data_up_to_its_last_wor
     endpoint = f"unixsock-stream/{tmp_path / 'recorder.sock'}"
     with zenoh.open(make_config([endpoint])) as recorder_session:
         node = Node(session=recorder_session, keys=keys, role="recorder", name="recorder", mode="lockstep",
-                    scenario=scenario, log=logging.getLogger("test"))
+                    scenario=scenario, digest="gather", log=logging.getLogger("test"))
         Queued(node, keys.block(keys.state_all), "state", 1024, framed=True)
         Queued(node, keys.block(keys.tau), "tau", 1024, framed=True)
         node.declare_alive()

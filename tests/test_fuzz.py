@@ -1,8 +1,8 @@
 """Property-based fuzzing (hypothesis) of every decoder of outside input.
 
-- `usv_swarm.wire.decode`: arbitrary bytes and mutated valid messages give a
+- `runtime.wire.decode`: arbitrary bytes and mutated valid messages give a
   `Message` or a `WireError`, and `implausible_records` judges any decoded one;
-- `usv_swarm.wire.decode_block`: arbitrary bytes and mutated valid block frames give
+- `runtime.wire.decode_block`: arbitrary bytes and mutated valid block frames give
   their messages or a `WireError`;
 - JSON events, through `Node.next` (the public path to `Node._on_event`): arbitrary
   bytes, arbitrary JSON and event-shaped documents give an item, None (dropped) or a
@@ -28,13 +28,13 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from conftest import SCENARIOS
-from usv_swarm.nodes.checks import implausible_records
-from usv_swarm.nodes.common import Node
-from usv_swarm.nodes.errors import RunEnded
+from runtime.checks import implausible_records
+from runtime.node import Node
+from runtime.errors import RunEnded
 from usv_swarm.scenario import Scenario, ScenarioError, load_scenario
-from usv_swarm.wire import (BLOCK_MAGIC, HEADER_SIZE, MAGIC, PROTOCOL_VERSION, RECORD_DTYPES, Keys, Message, MsgType,
+from runtime.wire import (BLOCK_MAGIC, HEADER_SIZE, MAGIC, PROTOCOL_VERSION, RECORD_DTYPES, Keys, Message, MsgType,
                             WireError, decode, decode_block, encode, encode_block)
-from usv_swarm.zenoh_config import make_config
+from runtime.zenoh_config import make_config
 
 FUZZ = settings(max_examples=150, deadline=None, derandomize=True, database=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
@@ -157,7 +157,7 @@ def node():
     scenario = load_scenario(SCENARIOS / "paper_sim1_static_obstacles.toml")
     with zenoh.open(make_config(["tcp/127.0.0.1:0"], [])) as session:
         n = Node(session=session, keys=Keys(f"fuzz{uuid.uuid4().hex[:8]}"), role="recorder", name="recorder",
-                 mode="lockstep", scenario=scenario, log=logging.getLogger("fuzz"))
+                 mode="lockstep", scenario=scenario, digest="fuzz", log=logging.getLogger("fuzz"))
         yield n
         n.close()
 
@@ -334,7 +334,7 @@ def test_bridge_tables_are_refused_or_valid(tmp_path_factory, table):
 @given(st.text(max_size=256).map(lambda s: s.encode("utf-8")))
 def test_bridge_files_of_arbitrary_text_are_refused_or_read(tmp_path_factory, data):
     from bridge.config import BridgeConfigError
-    from bridge.node import read_bridge_table
+    from usv_swarm.cli.bridge import read_bridge_table
 
     path = tmp_path_factory.mktemp("bridge") / "s.toml"
     path.write_bytes(data)
@@ -347,7 +347,7 @@ def test_bridge_files_of_arbitrary_text_are_refused_or_read(tmp_path_factory, da
 def test_a_bridge_file_that_is_not_utf8_is_refused(tmp_path):
     """read_bridge_table raised UnicodeDecodeError, a traceback at the bridge node's start."""
     from bridge.config import BridgeConfigError
-    from bridge.node import has_mavlink_plants, read_bridge_table
+    from usv_swarm.cli.bridge import has_mavlink_plants, read_bridge_table
 
     path = tmp_path / "s.toml"
     path.write_bytes(b"\xff\xfe[bridge]\n")

@@ -10,7 +10,7 @@ from test_distributed_faults import Observer, run_teleop
 from test_distributed_lockstep import write_scenario
 from usv_swarm.distributed import Cluster, start_run, supervise
 from usv_swarm.scenario import load_scenario
-from usv_swarm.validation import check_teleop_command
+from usv_swarm.nodes.teleop_limits import check_teleop_command
 
 
 @pytest.mark.parametrize("option, value, says", [

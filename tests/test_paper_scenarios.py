@@ -14,7 +14,7 @@ import pytest
 
 from conftest import PROJECT_ROOT, SCENARIOS
 from usv_swarm.inprocess import run_inprocess
-from usv_swarm.results_block import TRAJECTORY_COLUMNS
+from usv_swarm.results.block import TRAJECTORY_COLUMNS
 from usv_swarm.scenario import load_scenario
 
 PAPER = ["paper_sim1_static_obstacles", "paper_sim2_moving_obstacles"]

@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from usv_swarm import results_block
+from usv_swarm.results import block as results_block
 from usv_swarm.results import ResultsWriter
-from usv_swarm.results_steps import MetricsOnly
-from usv_swarm.run_metrics import ALL_PAIRS_MAX_USVS, SETTLED_AFTER_S, nearest_separation_m
+from usv_swarm.results.steps import MetricsOnly
+from usv_swarm.results.metrics import ALL_PAIRS_MAX_USVS, SETTLED_AFTER_S, nearest_separation_m
 
 
 def reference_metrics(steps, r_safe) -> dict:
@@ -312,7 +312,7 @@ def assert_same_results(a_dir, b_dir) -> list[str]:
 
 
 def test_background_work_keeps_order_and_stops_at_the_first_failure():
-    from usv_swarm.results_background import BackgroundWork
+    from usv_swarm.results.background import BackgroundWork
 
     done = []
     work = BackgroundWork("test")

@@ -8,11 +8,11 @@ import pytest
 
 from test_cli import run_cli
 from test_distributed_lockstep import write_scenario
-from usv_swarm import results_parquet
+from usv_swarm.results import parquet as results_parquet
 from usv_swarm.inprocess import run_inprocess
-from usv_swarm.plots import plot_results
-from usv_swarm.results_block import CSV_COLUMNS
-from usv_swarm.results_parquet import AUTO_MIN_TRAJECTORY_ROWS, wants_parquet
+from usv_swarm.results.plots import plot_results
+from usv_swarm.results.block import CSV_COLUMNS
+from usv_swarm.results.parquet import AUTO_MIN_TRAJECTORY_ROWS, wants_parquet
 from usv_swarm.scenario import load_scenario
 
 PLOTS = {"paths.png", "task_errors.png", "yaw_error_usv1.png", "thrust_usv1.png", "yaw_moment_usv1.png"}

@@ -13,8 +13,8 @@ import pytest
 from conftest import PROJECT_ROOT
 from test_results_blocks import assert_same_results, feed, random_steps, without_wall_time
 from usv_swarm.results import ResultsWriteError, ResultsWriter
-from usv_swarm.results_mcap import foxglove_output
-from usv_swarm.results_process import ResultsProcess, can_fork
+from usv_swarm.results.mcap import foxglove_output
+from usv_swarm.results.process import ResultsProcess, can_fork
 
 pytestmark = pytest.mark.skipif(not can_fork(), reason="the writer process needs fork (Linux)")
 
@@ -73,7 +73,7 @@ import os, signal, sys
 import numpy as np
 sys.path.insert(0, sys.argv[2])
 from test_results_blocks import feed, random_steps
-from usv_swarm.results_process import ResultsProcess
+from usv_swarm.results.process import ResultsProcess
 writer = ResultsProcess(sys.argv[1], {"run": {"name": "x"}}, 4.0)
 feed(writer, random_steps(np.random.default_rng(5), 7, 3, 500), tuple(range(1, 8)), (1, 2, 3),
      np.random.default_rng(9))

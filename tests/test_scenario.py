@@ -8,7 +8,7 @@ import pytest
 
 from conftest import PROJECT_ROOT, SCENARIOS
 from usv_swarm.scenario import ScenarioError, load_scenario, scenario_to_dict
-from usv_swarm.scenario_model import Track
+from usv_swarm.scenario.model import Track
 
 MINIMAL = """
 [run]

@@ -1,7 +1,7 @@
 """`[geo] origin` and lat/lon positions in scenario files.
 
 The projection is checked against Karney's geodesics (geographiclib), an implementation
-independent of usv_swarm.geo: a point's distance and bearing in the tangent plane are
+independent of runtime.geo: a point's distance and bearing in the tangent plane are
 its geodesic distance and initial azimuth, to the plane's own small departure.
 """
 
@@ -18,7 +18,7 @@ import tomli_w
 from geographiclib.geodesic import Geodesic
 
 from conftest import PROJECT_ROOT
-from usv_swarm.geo import WGS84_A_M, WGS84_F, GeoOrigin
+from runtime.geo import WGS84_A_M, WGS84_F, GeoOrigin
 from usv_swarm.inprocess import run_inprocess
 from usv_swarm.scenario import ScenarioError, load_scenario, scenario_to_dict
 

@@ -33,9 +33,9 @@ from bridge.params import RoverMode
 from bridge.signing import signing_timestamp_now
 from bridge.tlog import read_tlog
 from sitl import Home, Namespace, Observer, SitlBoat, ardurover_or_skip
-from usv_swarm.geo import GeoOrigin
-from usv_swarm.wire import TAU_DTYPE, Keys, MsgType, encode
-from usv_swarm.zenoh_config import make_config
+from runtime.geo import GeoOrigin
+from runtime.wire import TAU_DTYPE, Keys, MsgType, encode
+from runtime.zenoh_config import make_config
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
 
@@ -135,7 +135,7 @@ def bridge_node(namespace, config: Path, out: Path):
     socket_path = out / "zenoh.sock"
     out.mkdir(parents=True, exist_ok=True)
     stderr = open(out / "bridge.stderr", "w+")
-    proc = subprocess.Popen(namespace.prefix + [sys.executable, "-m", "bridge.node", str(config), "--out", str(out),
+    proc = subprocess.Popen(namespace.prefix + [sys.executable, "-m", "usv_swarm.cli.bridge", str(config), "--out", str(out),
                                                 "--listen", f"unixsock-stream/{socket_path}"],
                             stdout=subprocess.DEVNULL, stderr=stderr)
     deadline = time.monotonic() + 30.0

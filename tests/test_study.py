@@ -10,7 +10,7 @@ import tomli_w
 
 from conftest import PROJECT_ROOT
 from usv_swarm.scenario import load_scenario, scenario_to_dict
-from usv_swarm.study_families import FAMILIES, SCENARIOS, family_document, family_scenario
+from usv_swarm.study.families import FAMILIES, SCENARIOS, family_document, family_scenario
 
 TINY = """\
 [study]

@@ -19,10 +19,10 @@ from test_distributed_faults import Observer, run_teleop
 from test_distributed_lockstep import assert_same_results, write_scenario
 from usv_swarm.distributed import Cluster, run_distributed, start_run, supervise
 from usv_swarm.inprocess import run_inprocess
-from usv_swarm.localrun import LocalRun, RunAuth, find_run, LocalRunError
+from runtime.localrun import LocalRun, RunAuth, find_run, LocalRunError
 from usv_swarm.scenario import load_scenario
-from usv_swarm.wire import STATE_DTYPE, TAU_DTYPE, MsgType, encode, encode_block
-from usv_swarm.zenoh_config import make_config
+from runtime.wire import STATE_DTYPE, TAU_DTYPE, MsgType, encode, encode_block
+from runtime.zenoh_config import make_config
 
 pytestmark = [pytest.mark.timeout(300), pytest.mark.slow]
 FAR_STEP = 10 ** 12

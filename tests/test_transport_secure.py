@@ -27,7 +27,7 @@ from test_distributed_lockstep import assert_same_results, wait_for, write_scena
 from usv_swarm.distributed import Cluster, supervise
 from usv_swarm.inprocess import run_inprocess
 from usv_swarm.scenario import load_scenario
-from usv_swarm.wire import STATE_DTYPE, TAU_DTYPE, MsgType, encode, encode_block
+from runtime.wire import STATE_DTYPE, TAU_DTYPE, MsgType, encode, encode_block
 
 PROJECT = Path(__file__).resolve().parent.parent
 NODES = ("controller/controller", "operator/operator", "recorder/recorder", "plant/plant-1", "plant/plant-3",

@@ -1,6 +1,6 @@
 """`usv-swarm run --mode lockstep|realtime`: every node as its own OS process on this host, over Zenoh.
 
-By default the run is closed to every other process (`usv_swarm.localrun`): each node
+By default the run is closed to every other process (`runtime.localrun`): each node
 listens only on a Unix socket in the run's private folder, connects to the nodes started
 before it (a full mesh without a router or multicast), and authenticates with the run's
 secret; every key carries the run's fresh id. `usv-swarm teleop` finds the run in this
@@ -10,7 +10,7 @@ All nodes share one process group,
 which is terminated, then killed, when the run ends, fails or is interrupted;
 the nodes also die with this process (PR_SET_PDEATHSIG) if it is killed.
 Each node's log goes to ``<out>/logs/<node>.log``. USVs with ``[[usv]] plant = "mavlink"``
-are served by a MAVLink bridge node (``python -m bridge.node``, realtime only) instead of a
+are served by a MAVLink bridge node (``python -m usv_swarm.cli.bridge``, realtime only) instead of a
 plant node; see docs/mavlink.md.
 """
 
@@ -30,7 +30,7 @@ from typing import IO, Sequence
 import numpy as np
 
 import controller
-from usv_swarm.localrun import RUN_DIR_ENV, LocalRun
+from runtime.localrun import RUN_DIR_ENV, LocalRun
 from usv_swarm.results import close_abandoned
 from usv_swarm.scenario import Scenario, load_scenario
 
@@ -107,7 +107,7 @@ class Cluster:
         `zenoh_config` replaces the cluster's file for this node (each node of the secure
         set-up has its own certificate, docs/security.md).
         """
-        argv = [sys.executable, "-m", "usv_swarm.nodes", "node", role, "--scenario", self.scenario_path,
+        argv = [sys.executable, "-m", "usv_swarm.cli.nodes", "node", role, "--scenario", self.scenario_path,
                 "--name", name, "--mode", self.mode, "--exit-with-parent", str(os.getpid()), *self.options,
                 *role_args]
         endpoint, links = self._links(name, listen, connect, zenoh_config)
@@ -117,7 +117,7 @@ class Cluster:
         """Start the MAVLink bridge node on the scenario (the plant node of its mavlink USVs), as `add` does."""
         options = [a for flag, value in zip(self.options[::2], self.options[1::2])
                    if flag in ("--start-timeout", "--input-timeout") for a in (flag, value)]
-        argv = [sys.executable, "-m", "bridge.node", self.scenario_path, "--name", name, "--mode", self.mode,
+        argv = [sys.executable, "-m", "usv_swarm.cli.bridge", self.scenario_path, "--name", name, "--mode", self.mode,
                 "--exit-with-parent", str(os.getpid()), *options, *role_args]
         endpoint, links = self._links(name, None, None)
         return self._spawn("bridge", name, argv + links, endpoint, stdout)
@@ -125,7 +125,7 @@ class Cluster:
     def add_router(self, name: str, listen: str | None = None, prefix: Sequence[str] = (),
                    zenoh_config: str | Path | None = None) -> NodeProcess:
         """Start `usv-swarm router` listening on `listen` or on its `zenoh_config`'s endpoints."""
-        argv = [sys.executable, "-m", "usv_swarm.nodes", "router", *(["--listen", listen] if listen else []),
+        argv = [sys.executable, "-m", "usv_swarm.cli.nodes", "router", *(["--listen", listen] if listen else []),
                 *(["--zenoh-config", str(zenoh_config)] if zenoh_config else [])]
         return self._spawn("router", name, [*prefix, *argv], listen or "", subprocess.DEVNULL)
 

@@ -14,10 +14,10 @@ from plants.fmu_exporters import embedded_python
 from plants.process import ProcessPlant
 from usv_swarm.loop import SwarmController
 from usv_swarm.results import ResultsWriter
-from usv_swarm.results_mcap import FoxgloveOutput, foxglove_output
-from usv_swarm.results_process import ResultsProcess, can_fork
-from usv_swarm.results_steps import MetricsOnly
-from usv_swarm.results_parquet import wants_parquet
+from usv_swarm.results.mcap import FoxgloveOutput, foxglove_output
+from usv_swarm.results.process import ResultsProcess, can_fork
+from usv_swarm.results.steps import MetricsOnly
+from usv_swarm.results.parquet import wants_parquet
 from usv_swarm.scenario import HullSpec, Scenario, scenario_to_dict
 
 
@@ -34,7 +34,7 @@ def _fmu_plant(hull: HullSpec, ids: tuple[int, ...]) -> Plant:
 
 def _results_writer(out_dir, scenario_document: dict, usv_safe_radius_m: float, *, parquet: bool,
                     foxglove: FoxgloveOutput | None):
-    """The run's results writer: in a process of its own where this process may fork one (`usv_swarm.results_process`;
+    """The run's results writer: in a process of its own where this process may fork one (`usv_swarm.results.process`;
     not in a study's worker), else on a thread; in the loop's own thread with a live server, which shows each step
     as it is recorded."""
     if foxglove is not None and foxglove.ws is not None:
@@ -76,9 +76,9 @@ def run_inprocess(scenario: Scenario, out_dir: str | Path | None, *, progress: b
     """Run `scenario` in this process, write its results folder, return the metrics document.
 
     With `out_dir` None nothing is written: only the metrics are computed. `parquet`
-    (auto, on, off) says whether the Parquet files are written too (`usv_swarm.results_parquet`), `mcap`
+    (auto, on, off) says whether the Parquet files are written too (`usv_swarm.results.parquet`), `mcap`
     (auto, on, off) whether run.mcap is, `foxglove_ws` ([HOST:]PORT) where a live Foxglove server
-    listens (`usv_swarm.results_mcap`).
+    listens (`usv_swarm.results.mcap`).
 
     Step k: read the plant state at t_k, compute tau from it, record, then hold
     tau over [t_k, t_k+1). The final state t_N is recorded with the control it would get.

@@ -22,10 +22,10 @@ import numpy as np
 import zenoh
 
 from controller import sigma_divisor
-from usv_swarm.run_metrics import nearest_separation_m
+from usv_swarm.results.metrics import nearest_separation_m
 from usv_swarm.scenario import Scenario
-from usv_swarm.validation import check_teleop_command
-from usv_swarm.wire import (COMMAND_DTYPE, PROBE_STEP, Keys, MsgType, TauFlag, WireError, decode, encode)
+from usv_swarm.nodes.teleop_limits import check_teleop_command
+from runtime.wire import (COMMAND_DTYPE, PROBE_STEP, Keys, MsgType, TauFlag, WireError, decode, encode)
 
 #: The real-time factor is measured over the STATE messages of this last stretch of wall time [s].
 RTF_WINDOW_S = 2.0

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from usv_swarm.plots import ResultsFolderError, read_results_table
+from usv_swarm.results.plots import ResultsFolderError, read_results_table
 
 #: Frames sent to the page at most: about 20 MB of JSON for 6 USVs and a few obstacles.
 MAX_FRAMES = 20_000

@@ -13,10 +13,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from usv_swarm.nodes.checks import float_view
-from usv_swarm.nodes.clocks import Clock
-from usv_swarm.nodes.common import OPERATOR_LEAD, PROGRESS_EVERY
-from usv_swarm.wire import MsgType, TauFlag
+from runtime.checks import float_view
+from runtime.clocks import Clock
+from runtime.node import OPERATOR_LEAD, PROGRESS_EVERY
+from runtime.wire import MsgType, TauFlag
 
 
 @dataclass

@@ -1,6 +1,6 @@
 """Controller node: the paper's controller (`usv_swarm.loop.SwarmController`, as in the in-process run).
 
-It coordinates the start (see `usv_swarm.nodes.handshake`) and builds its hull model
+It coordinates the start (see `runtime.handshake`) and builds its hull model
 from the hull parameters the plant nodes report, never from constants.
 
 lockstep: for step k wait for STATE k of every plant node and the operator's
@@ -23,14 +23,14 @@ import zenoh
 from controller import warm_up
 from plants import HULL_PARAMETER_ROLES
 from usv_swarm.loop import SwarmController
-from usv_swarm.nodes.checks import float_view
-from usv_swarm.nodes.clocks import Clock, Stats
-from usv_swarm.nodes.common import OPERATOR_LEAD, RECORDER_WINDOW, Node, RunPlan
-from usv_swarm.nodes.inbox import Queued
-from usv_swarm.nodes.errors import InputTimeout, RunEnded, StartRefused
-from usv_swarm.nodes.feed import RecorderFeed
-from usv_swarm.nodes.handshake import coordinate_start
-from usv_swarm.wire import TAU_DTYPE, Message, MsgType, TauFlag, encode
+from runtime.checks import float_view
+from runtime.clocks import Clock, Stats
+from runtime.node import OPERATOR_LEAD, RECORDER_WINDOW, Node, RunPlan
+from runtime.inbox import Queued
+from runtime.errors import InputTimeout, RunEnded, StartRefused
+from runtime.feed import RecorderFeed
+from runtime.handshake import coordinate_start
+from runtime.wire import TAU_DTYPE, Message, MsgType, TauFlag, encode
 
 
 

@@ -23,14 +23,14 @@ import time
 import numpy as np
 import zenoh
 
-from usv_swarm.nodes.clocks import Clock
-from usv_swarm.nodes.common import OFF_CRITICAL_PATH_NICENESS, OPERATOR_LEAD, Node
-from usv_swarm.nodes.errors import RunEnded, SafeStopAsked
-from usv_swarm.nodes.feed import RecorderFeed
-from usv_swarm.nodes.handshake import await_start
+from runtime.clocks import Clock
+from runtime.node import OFF_CRITICAL_PATH_NICENESS, OPERATOR_LEAD, Node
+from runtime.errors import RunEnded, SafeStopAsked
+from runtime.feed import RecorderFeed
+from runtime.handshake import await_start
 from usv_swarm.scenario import Scenario
-from usv_swarm.validation import check_teleop_command
-from usv_swarm.wire import COMMAND_DTYPE, OBSTACLE_DTYPE, MsgType, WireError, decode, encode
+from usv_swarm.nodes.teleop_limits import check_teleop_command
+from runtime.wire import COMMAND_DTYPE, OBSTACLE_DTYPE, MsgType, WireError, decode, encode
 
 class Teleop:
     """The latest command a person sent, set from the queryable's callback and read by the step loop."""
@@ -86,7 +86,7 @@ class _Publisher:
         self._teleop = teleop
         self._cmd_pub = node.publisher(node.keys.command, MsgType.COMMAND, 1)
         self._obs_pub = node.publisher(node.keys.obstacles, MsgType.OBSTACLES, len(scenario.obstacles))
-        # Lockstep: the recorder takes the same messages in blocks (`usv_swarm.nodes.feed`).
+        # Lockstep: the recorder takes the same messages in blocks (`runtime.feed`).
         self._feeds = ([RecorderFeed(node, node.keys.command, MsgType.COMMAND, 1),
                         RecorderFeed(node, node.keys.obstacles, MsgType.OBSTACLES, len(scenario.obstacles))]
                        if node.mode == "lockstep" else [])

@@ -19,13 +19,13 @@ import numpy as np
 import zenoh
 
 from plants import Plant, PlantError
-from usv_swarm.nodes.checks import float_view
-from usv_swarm.nodes.clocks import Clock, Stats
-from usv_swarm.nodes.common import Node
-from usv_swarm.nodes.errors import InputTimeout, RunAborted, RunEnded, Terminated
-from usv_swarm.nodes.feed import RecorderFeed
-from usv_swarm.nodes.handshake import await_start
-from usv_swarm.wire import STATE_DTYPE, MsgType, StateFlag, TauFlag, encode
+from runtime.checks import float_view
+from runtime.clocks import Clock, Stats
+from runtime.node import Node
+from runtime.errors import InputTimeout, RunAborted, RunEnded, Terminated
+from runtime.feed import RecorderFeed
+from runtime.handshake import await_start
+from runtime.wire import STATE_DTYPE, MsgType, StateFlag, TauFlag, encode
 
 
 

@@ -7,7 +7,7 @@ keeps every step written so far and is marked incomplete with the reason.
 
 The recorder is off the run's critical path and shares its cores: it takes its
 messages in batches (lockstep: every `_BATCH_PERIOD_S`, sent to it in block frames of
-many steps, `usv_swarm.nodes.feed`), decodes those of one key at once and writes whole
+many steps, `runtime.feed`), decodes those of one key at once and writes whole
 blocks of steps, so that its work per step is a few array operations rather than a few
 hundred Python calls.
 
@@ -27,20 +27,19 @@ import numpy as np
 import zenoh
 
 from controller import SigmaNormalisation, swarm_task_state, task_error, warm_up
-from usv_swarm.exit_codes import EXIT_RUN_FAILED
 from usv_swarm.nodes.assembly import ReadySteps, StepAssembler
-from usv_swarm.nodes.checks import DATA_KINDS
-from usv_swarm.nodes.clocks import Clock, Stats
-from usv_swarm.nodes.common import OFF_CRITICAL_PATH_NICENESS, PROGRESS_EVERY, Node, exit_at_once_on_termination
-from usv_swarm.nodes.errors import InputTimeout, PeerLost, RunAborted, RunEnded, Terminated, vanished_node
-from usv_swarm.nodes.inbox import Item, Queued
-from usv_swarm.nodes.handshake import await_start
+from runtime.checks import DATA_KINDS
+from runtime.clocks import Clock, Stats
+from runtime.node import OFF_CRITICAL_PATH_NICENESS, PROGRESS_EVERY, Node, exit_at_once_on_termination
+from runtime.errors import InputTimeout, PeerLost, RunAborted, RunEnded, Terminated, vanished_node
+from runtime.inbox import Item, Queued
+from runtime.handshake import await_start
 from usv_swarm.nodes.controller import expected_inputs
 from usv_swarm.results import ResultsWriteError, ResultsWriter
-from usv_swarm.results_mcap import foxglove_output
-from usv_swarm.results_parquet import wants_parquet
+from usv_swarm.results.mcap import foxglove_output
+from usv_swarm.results.parquet import wants_parquet
 from usv_swarm.scenario import scenario_to_dict
-from usv_swarm.wire import TauFlag
+from runtime.wire import TauFlag
 
 #: How much longer than the members' --input-timeout the recorder waits on silence [s]: the node
 #: waiting on a silent producer times out first and names it, and its abort says so.
@@ -145,7 +144,7 @@ def main(conf: zenoh.Config, node_args: dict, out_dir: str | Path, *, stale_peri
         node = Node(session, role="recorder", **node_args)
         for key, kind in ((node.keys.state_all, "state"), (node.keys.tau, "tau"),
                           (node.keys.command, "command"), (node.keys.obstacles, "obstacles")):
-            if node.mode == "lockstep":  # in blocks of steps (`usv_swarm.nodes.feed`)
+            if node.mode == "lockstep":  # in blocks of steps (`runtime.feed`)
                 Queued(node, node.keys.block(key), kind, _QUEUE_MESSAGES, framed=True)
             else:  # realtime writes a step without its late pieces: it needs their order of arrival
                 node.subscribe(key, kind)
@@ -203,7 +202,7 @@ def main(conf: zenoh.Config, node_args: dict, out_dir: str | Path, *, stale_peri
             node.log.error("%s", exc)
             node.event("abort", reason=str(exc))
             node.close()
-            return EXIT_RUN_FAILED
+            raise
     return 0
 
 

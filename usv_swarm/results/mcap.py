@@ -51,8 +51,8 @@ from foxglove.messages import (Color, CylinderPrimitive, FrameTransform, Pose, P
                                SceneEntityDeletion, SceneEntityDeletionType, SceneUpdate, SpherePrimitive, Vector3)
 
 from controller import SigmaNormalisation, sigma_divisor
-from usv_swarm.foxglove_encoding import Template, markers, timestamp_field
-from usv_swarm.results_block import StepBlock, repr_texts
+from usv_swarm.results.foxglove_encoding import Template, markers, timestamp_field
+from usv_swarm.results.block import StepBlock, repr_texts
 
 MCAP_NAME = "run.mcap"
 MCAP_TMP_NAME = MCAP_NAME + ".tmp"
@@ -270,12 +270,12 @@ class _FileOfTheWriter:
 
 
 def _protobuf_channel(topic: str, message_type, context: foxglove.Context) -> foxglove.Channel:
-    """A channel of a Foxglove well-known type, logged as bytes `usv_swarm.foxglove_encoding` makes."""
+    """A channel of a Foxglove well-known type, logged as bytes `usv_swarm.results.foxglove_encoding` makes."""
     return foxglove.Channel(topic, schema=message_type.get_schema(), message_encoding="protobuf", context=context)
 
 
 class FoxgloveLog:
-    """The channels of `usv_swarm.results_mcap` on run.mcap in `out_dir` and/or a live server.
+    """The channels of `usv_swarm.results.mcap` on run.mcap in `out_dir` and/or a live server.
 
     `add` logs steps of a `StepBlock`; `close` finishes the file (renamed run.mcap) and stops
     the server; `discard` stops both and removes the file. Raises OSError when the file

@@ -6,7 +6,7 @@ accepts the router only if its certificate (signed by the same CA) names the
 address the node dialled. The certificate's Common Name is the node's identity,
 ``<role>/<name>``; the router's access control (default deny) matches it
 (`cert_common_names`) and lets each node send and receive only what its role
-needs on the keys of `usv_swarm.wire.Keys`: only the controller publishes TAU (and its
+needs on the keys of `runtime.wire.Keys`: only the controller publishes TAU (and its
 blocks) and run control, only plant nodes publish STATE, and only on their own
 ``state/<name>`` (and ``block/state/<name>``), only the operator publishes COMMAND and
 OBSTACLES (and their blocks), and every node publishes events and its liveliness token
@@ -30,7 +30,6 @@ import datetime
 import ipaddress
 import json
 import os
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -40,7 +39,7 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-from usv_swarm.wire import check_key_chunk
+from runtime.wire import check_key_chunk
 
 #: The port `usv-swarm router` listens on unless told otherwise (Zenoh's usual one).
 DEFAULT_PORT = 7447
@@ -289,39 +288,3 @@ def make_pki(out_dir: str | Path, swarm: str, router_hosts: Sequence[str], nodes
             "listen": {"endpoints": []}, "scouting": scouting, "transport": {"link": {**link, "tls": tls}}},
             f"{node.role} node {node.name!r} of swarm {swarm!r}")
     return out
-
-
-def add_certs_command(subparsers):
-    from usv_swarm.cli_help import command_text
-
-    p = subparsers.add_parser("certs", help="make a CA, per-node certificates and the Zenoh configs "
-                                            "of a secure multi-host run (docs/security.md)",
-                              **command_text("certs"))
-    p.add_argument("out", help="new folder for the CA, the router's and each node's files")
-    p.add_argument("--swarm", required=True, help="swarm name: the access rules cover usv/<swarm>/<any run id>/**")
-    p.add_argument("--router", action="append", required=True, metavar="HOST",
-                   help="router address as the nodes reach it, IP or DNS name (repeatable: every one goes "
-                        "into the router's certificate, the first is what the nodes connect to)")
-    p.add_argument("--port", type=int, default=DEFAULT_PORT, help="router's TLS port")
-    p.add_argument("--listen-host", default="0.0.0.0",
-                   help="address the router listens on (default 0.0.0.0: every interface)")
-    p.add_argument("--node", action="append", metavar="ROLE/NAME",
-                   help=f"a node to certify, ROLE one of {', '.join(ROLES)} (repeatable; default: "
-                        f"{' '.join(DEFAULT_NODES)}); a MAVLink bridge serving mavlink USVs is plant/<its name>")
-    p.add_argument("--days", type=int, default=DEFAULT_DAYS, help="validity [days]")
-    p.set_defaults(func=_cmd_certs)
-
-
-def _cmd_certs(args) -> int:
-    try:
-        nodes = [NodeId.parse(t) for t in (args.node or DEFAULT_NODES)]
-        out = make_pki(args.out, args.swarm, args.router, nodes, port=args.port, listen_host=args.listen_host,
-                       days=args.days)
-    except (CertsError, ValueError, OSError) as exc:
-        print(f"usv-swarm certs: {exc}", file=sys.stderr)
-        return 2
-    print(f"CA {out / 'ca.pem'} (keep {out / 'ca.key'} off the hosts)")
-    print(f"router: usv-swarm router --zenoh-config {out / 'router' / 'zenoh.json5'}")
-    for node in nodes:
-        print(f"{node.role} {node.name}: --zenoh-config {out / node.name / 'zenoh.json5'}")
-    return 0

@@ -12,8 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from usv_swarm.results_block import CSV_COLUMNS
-from usv_swarm.results_parquet import parquet_name, read_table
+from usv_swarm.results.block import CSV_COLUMNS
+from usv_swarm.results.parquet import parquet_name, read_table
 
 
 class ResultsFolderError(ValueError):

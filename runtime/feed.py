@@ -5,7 +5,7 @@ by one, as before. The recorder trails the run: a message per step and sender (S
 COMMAND, OBSTACLES: 32,000 for sim 1) cost it more CPU in Zenoh's receiving threads than
 writing the files, and each put went to two links, one of them off the run's critical path.
 It now gets the same messages, byte for byte, in frames of up to `PROGRESS_EVERY` steps
-(`usv_swarm.wire.encode_block`).
+(`runtime.wire.encode_block`).
 
 What a node held but had not sent when it is killed is lost to the record: at most one block
 (the steps before it are in the results); a node that ends otherwise sends what it holds first.
@@ -13,8 +13,8 @@ What a node held but had not sent when it is killed is lost to the record: at mo
 
 from __future__ import annotations
 
-from usv_swarm.nodes.common import PROGRESS_EVERY, RECORDER_WINDOW, Node
-from usv_swarm.wire import HEADER_SIZE, RECORD_DTYPES, MsgType, encode_block
+from runtime.node import PROGRESS_EVERY, RECORDER_WINDOW, Node
+from runtime.wire import HEADER_SIZE, RECORD_DTYPES, MsgType, encode_block
 
 #: Bytes of messages a block holds at most. Large swarms gain little from blocks (a STATE of 500 USVs
 #: is 28 kB already), and a large frame, sent in one put on the critical path, waits for the niced

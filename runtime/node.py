@@ -1,33 +1,44 @@
 """What every node shares: its identity, the liveliness view, events, step windows and the run's plan.
 
-Its inbox is `usv_swarm.nodes.inbox`, its clocks `usv_swarm.nodes.clocks`, the start
-handshake `usv_swarm.nodes.handshake`.
+Its inbox is `runtime.inbox`, its clocks `runtime.clocks`, the start
+handshake `runtime.handshake`.
 """
 
 from __future__ import annotations
 
 import collections
-import hashlib
+import ctypes
 import json
 import logging
 import os
 import queue
 import resource
 import signal
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 import zenoh
 
-from usv_swarm.nodes import clocks
-from usv_swarm.nodes.errors import PeerLost, RunAborted, RunEnded, vanished_reason
-from usv_swarm.nodes.inbox import Inbox, Item, Latest
-from usv_swarm.scenario import Scenario, scenario_to_dict
-from usv_swarm.wire import PROBE_STEP, RECORD_DTYPES, Keys, MsgType, encode, encode_block
+from runtime import clocks
+from runtime.errors import PeerLost, RunAborted, RunEnded, vanished_reason
+from runtime.inbox import Inbox, Item, Latest
+from runtime.wire import PROBE_STEP, RECORD_DTYPES, Keys, MsgType, encode, encode_block
 
 ROLES = ("plant", "controller", "operator", "recorder")
+#: prctl(2)'s option: a signal for this process when its parent dies.
+_PR_SET_PDEATHSIG = 1
+
+
+class RunScenario(Protocol):
+    """What the runtime and the bridge read of a run's scenario (`usv_swarm.scenario.Scenario` is one):
+    its USVs (`usv_ids`, `usvs`, `mavlink_usv_ids`) and `run` (`n_steps`, `step_s`, `swarm`)."""
+
+    usv_ids: tuple[int, ...]
+    run: object
 MODES = ("lockstep", "realtime")
 
 #: Default --start-timeout [s]: how long the controller waits for every node at the start. A node
@@ -59,21 +70,21 @@ def node_runtime():
     os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)
 
 
+def exit_with_parent(pid: int, code: int):
+    """Die (SIGTERM) with the launching process `pid`, even one killed without a chance to clean up;
+    exit with `code` at once if it is gone already."""
+    libc = ctypes.CDLL(None, use_errno=True)
+    libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+    if os.getppid() != pid:
+        sys.exit(code)
+
+
 def exit_at_once_on_termination():
     """From now on SIGTERM ends this process at once with exit code 0: its part of the run is done and
     announced, and the run's teardown (`usv_swarm.distributed.Cluster.stop`) that stops a node slow to
     exit on a loaded host must not make it look like a crash."""
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, lambda *_: os._exit(0))
-
-
-def scenario_digest(scenario: Scenario) -> str:
-    """A short hash of the resolved scenario; FMU paths are left out as they differ between hosts."""
-    doc = scenario_to_dict(scenario)
-    hulls = [doc["hull"], *doc.get("hulls", {}).values()]
-    for hull in hulls:
-        hull.pop("fmu", None)
-    return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
 def parse_alive_key(keys: Keys, key: str) -> tuple[str, str] | None:
@@ -125,7 +136,9 @@ class Node(Inbox):
     role: str
     name: str
     mode: str
-    scenario: Scenario
+    scenario: RunScenario
+    #: The scenario's digest (`usv_swarm.nodes.scenario_digest`): every member must run the same one.
+    digest: str
     log: logging.Logger
     start_timeout_s: float = START_TIMEOUT_S
     input_timeout_s: float = 5.0
@@ -157,7 +170,6 @@ class Node(Inbox):
     _decl: list = field(default_factory=list)
 
     def __post_init__(self):
-        self.digest = scenario_digest(self.scenario)
         congestion = zenoh.CongestionControl.BLOCK if self.mode == "lockstep" else zenoh.CongestionControl.DROP
         self._congestion = congestion
         self._event_pub = self.session.declare_publisher(
@@ -177,7 +189,7 @@ class Node(Inbox):
 
     def publisher(self, key: str, msg_type: MsgType, records: int, *, framed: bool = False) -> zenoh.Publisher:
         """A data publisher of messages of `records` records, probed during the handshake; `framed`:
-        of block frames of them (`usv_swarm.nodes.feed`), probed with a frame of one probe.
+        of block frames of them (`runtime.feed`), probed with a frame of one probe.
 
         Lockstep data must never be dropped (block); realtime data is the latest or nothing (drop).
         """

@@ -18,9 +18,9 @@ from dataclasses import dataclass
 import numpy as np
 import zenoh
 
-from usv_swarm.nodes.checks import DATA_KINDS, implausible_records, plausible
-from usv_swarm.nodes.errors import RunAborted, RunEnded, SafeStopAsked
-from usv_swarm.wire import (MAGIC, PROBE_STEP, PROTOCOL_VERSION, RECORD_DTYPES, Message, MsgType, WireError,
+from runtime.checks import DATA_KINDS, implausible_records, plausible
+from runtime.errors import RunAborted, RunEnded, SafeStopAsked
+from runtime.wire import (MAGIC, PROBE_STEP, PROTOCOL_VERSION, RECORD_DTYPES, Message, MsgType, WireError,
                             WireVersionError, decode, decode_block, decode_many)
 
 #: Drops of one key logged individually before they are only counted (and logged at powers of ten).
@@ -51,7 +51,7 @@ class Item:
 
 
 class Inbox:
-    """The reading side of `usv_swarm.nodes.common.Node`, which holds the fields used here.
+    """The reading side of `runtime.node.Node`, which holds the fields used here.
 
     Only the node's main thread calls these. Liveliness and events are handled by the
     node's `_on_alive` and `_on_event`.
@@ -246,7 +246,7 @@ class Queued:
     each time). A full channel holds Zenoh's link back, and so its senders: only for lockstep,
     whose windows keep the senders within `capacity` messages of the taker.
 
-    `framed`: the key carries block frames (`usv_swarm.wire.encode_block`); their messages are
+    `framed`: the key carries block frames (`runtime.wire.encode_block`); their messages are
     taken as if they had come one by one, and a frame that is not one is dropped.
     """
 

@@ -22,9 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
-from usv_swarm.run_metrics import SETTLED_AFTER_S
+from usv_swarm.results.metrics import SETTLED_AFTER_S
 from usv_swarm.scenario import ScenarioError
-from usv_swarm.study_families import FAMILIES, family_scenario
+from usv_swarm.study.families import FAMILIES, family_scenario
 
 SPEC_KEYS = {"study", "controller"}
 STUDY_KEYS = {"families", "runs", "seed_base", "duration_s"}

@@ -19,7 +19,7 @@ import numpy as np
 
 from controller import ControllerParams
 from plants import HullInterface
-from usv_swarm.geo import GeoOrigin
+from runtime.geo import GeoOrigin
 
 if TYPE_CHECKING:
     from bridge.config import BridgeConfig

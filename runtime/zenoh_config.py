@@ -7,7 +7,7 @@ so nothing leaves the hosts and links the user did not name. A config file
 and `--connect` given on the command line still override its endpoints.
 
 A node started by `usv-swarm run` finds its run's folder in the environment
-(`usv_swarm.localrun.RUN_DIR_ENV`) and authenticates with the run's secret
+(`runtime.localrun.RUN_DIR_ENV`) and authenticates with the run's secret
 (Zenoh user/password): it then accepts links only from the nodes of its run.
 """
 
@@ -21,8 +21,8 @@ from typing import Sequence
 
 import zenoh
 
-from usv_swarm.localrun import RUN_DIR_ENV, RunAuth
-from usv_swarm.wire import DEFAULT_RUN_ID
+from runtime.localrun import RUN_DIR_ENV, RunAuth
+from runtime.wire import DEFAULT_RUN_ID
 
 #: Zenoh modes a session can open in; nodes are peers, `usv-swarm router` is a router.
 MODES = ("peer", "router", "client")

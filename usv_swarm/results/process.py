@@ -1,7 +1,7 @@
 """A results writer in a process of its own, for the in-process run: the GIL stays the loop's.
 
 The CSV text, run.mcap, Parquet and metrics of a run are Python work as much as Arrow's and the
-SDK's. On a thread (`usv_swarm.results_background`) they still take the GIL for milliseconds at
+SDK's. On a thread (`usv_swarm.results.background`) they still take the GIL for milliseconds at
 a time: paper simulation 1's loop took 2.1-2.3 s with them, 1.0 s with metrics only
 (docs/performance.md). Here the loop only copies each step into a block (`BlockRecorder`) and
 sends whole blocks down a pipe, at least once a second; a child process forked for the run
@@ -25,8 +25,8 @@ import time
 from pathlib import Path
 
 from usv_swarm.results import ResultsWriteError, ResultsWriter, close_abandoned
-from usv_swarm.results_mcap import FoxgloveOutput
-from usv_swarm.results_steps import BlockRecorder
+from usv_swarm.results.mcap import FoxgloveOutput
+from usv_swarm.results.steps import BlockRecorder
 
 __all__ = ["ResultsProcess", "can_fork"]
 

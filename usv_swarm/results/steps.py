@@ -1,7 +1,7 @@
 """Steps taken one at a time or several at once, gathered into blocks and measured a block at a time.
 
 `BlockRecorder` is what the results writer (`usv_swarm.results`) and `MetricsOnly` share: the blocks
-of `usv_swarm.results_block` and the figures of `usv_swarm.run_metrics`.
+of `usv_swarm.results.block` and the figures of `usv_swarm.results.metrics`.
 """
 
 from __future__ import annotations
@@ -10,8 +10,8 @@ import time
 
 import numpy as np
 
-from usv_swarm.results_block import StepBlock
-from usv_swarm.run_metrics import RunMetrics
+from usv_swarm.results.block import StepBlock
+from usv_swarm.results.metrics import RunMetrics
 
 __all__ = ["BlockRecorder", "MetricsOnly"]
 

@@ -18,12 +18,12 @@ from typing import Any
 import numpy as np
 
 from controller import PRESETS, ControllerParams, ControllerParamsError, sigma_divisor
-from usv_swarm.geo import GeoOrigin
-from usv_swarm.scenario_hulls import check_fmu, hull_to_dict, hulls_from
-from usv_swarm.scenario_model import (BUILTIN_FMU_PREFIX, DEFAULT_HULL, PLANT_KINDS, HullSpec, ObstacleSpec,
+from runtime.geo import GeoOrigin
+from usv_swarm.scenario.hulls import check_fmu, hull_to_dict, hulls_from
+from usv_swarm.scenario.model import (BUILTIN_FMU_PREFIX, DEFAULT_HULL, PLANT_KINDS, HullSpec, ObstacleSpec,
                                       OperatorSpec, RunSpec, Scenario, ScenarioError, Track, UsvSpec)
-from usv_swarm.scenario_reader import Reader
-from usv_swarm.wire import check_key_chunk
+from usv_swarm.scenario.reader import Reader
+from runtime.wire import check_key_chunk
 
 __all__ = ["BUILTIN_FMU_PREFIX", "DEFAULT_HULL", "PLANT_KINDS", "HullSpec", "ObstacleSpec", "OperatorSpec",
            "RunSpec", "Scenario", "ScenarioError", "Track", "UsvSpec", "load_scenario", "parse_scenario",

@@ -7,7 +7,7 @@ import sys
 import warnings
 from pathlib import Path
 
-from usv_swarm.exit_codes import EXIT_BAD_INPUT, EXIT_DEGRADED, EXIT_RUN_FAILED
+from usv_swarm.cli.exit_codes import EXIT_BAD_INPUT, EXIT_DEGRADED, EXIT_RUN_FAILED
 
 _python_format_warning = warnings.formatwarning
 
@@ -35,7 +35,7 @@ def _cmd_build_fmu(args) -> int:
 
 
 def _cmd_run(args) -> int:
-    from usv_swarm.preflight import OutputFolder, check_plant_nodes, check_run_length
+    from usv_swarm.scenario.preflight import OutputFolder, check_plant_nodes, check_run_length
     from usv_swarm.scenario import load_scenario
 
     scenario = load_scenario(args.scenario)
@@ -47,7 +47,7 @@ def _cmd_run(args) -> int:
     try:
         metrics = _run(args, scenario, folder.path)
         if not args.no_plots:
-            from usv_swarm.plots import plot_results
+            from usv_swarm.results.plots import plot_results
 
             try:
                 plot_results(folder.path)
@@ -88,7 +88,7 @@ def _print_summary(out: Path, metrics: dict):
 
 
 def _cmd_plot(args) -> int:
-    from usv_swarm.plots import plot_results
+    from usv_swarm.results.plots import plot_results
 
     for path in plot_results(args.results):
         print(path)
@@ -113,11 +113,11 @@ def _cmd_study(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from usv_swarm.cli_help import TOOL_DESCRIPTION, TOOL_EPILOG, HelpfulParser, command_text
-    from usv_swarm.preflight import MAX_RESULT_BYTES, MAX_STEPS
-    from bridge.node import add_bridge_arguments, add_export_arguments, run_export_from_args, run_from_args
-    from usv_swarm.nodes import add_foxglove_arguments, add_parquet_argument, add_timing_arguments, register_commands
-    from usv_swarm.zenoh_config import add_zenoh_arguments
+    from usv_swarm.cli.help import TOOL_DESCRIPTION, TOOL_EPILOG, HelpfulParser, command_text
+    from usv_swarm.scenario.preflight import MAX_RESULT_BYTES, MAX_STEPS
+    from usv_swarm.cli.bridge import add_export_arguments, run_export_from_args
+    from usv_swarm.cli.nodes import add_foxglove_arguments, add_parquet_argument, add_timing_arguments, register_commands
+    from runtime.zenoh_config import add_zenoh_arguments
 
     parser = HelpfulParser(prog="usv-swarm", description=TOOL_DESCRIPTION, epilog=TOOL_EPILOG)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND",
@@ -168,15 +168,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar, no status line")
     p.set_defaults(func=_cmd_study)
 
-    node_roles = register_commands(sub)
-    bridge_parser = node_roles.add_parser("bridge", help="MAVLink bridge: tau to a boat's autopilot, one link per USV",
-                                          description="The MAVLink bridge: each USV's tau to its boat's "
-                                                      "autopilot as setpoints, its telemetry back "
-                                                      "(docs/mavlink.md, docs/hil.md).")
-    add_bridge_arguments(bridge_parser)
-    bridge_parser.set_defaults(func=run_from_args)
+    register_commands(sub)
 
-    from usv_swarm.console import add_console_command
+    from usv_swarm.cli.console import add_console_command
 
     add_console_command(sub)
 
@@ -199,8 +193,8 @@ def _format_warning(message, category, filename, lineno, line=None) -> str:
 def main(argv: list[str] | None = None) -> int:
     from plants import PlantError
     from usv_swarm.distributed import DistributedRunError
-    from usv_swarm.plots import ResultsFolderError
-    from usv_swarm.preflight import RunRefused
+    from usv_swarm.results.plots import ResultsFolderError
+    from usv_swarm.scenario.preflight import RunRefused
     from usv_swarm.results import ResultsWriteError
     from usv_swarm.scenario import ScenarioError
     from usv_swarm.study import StudySpecError

@@ -12,8 +12,8 @@ from plants import (HULL_PARAMETER_ROLES, INITIAL_STATE_ROLES, STATE_ROLES, Hull
                     check_hull_fmu)
 from plants.fmu_units import hull_fmu_units
 from plants.hull import ANGLE_UNITS, FRAMES, SCALED_ROLES
-from usv_swarm.scenario_model import BUILTIN_FMU_PREFIX, DEFAULT_HULL, HullSpec
-from usv_swarm.scenario_reader import Reader
+from usv_swarm.scenario.model import BUILTIN_FMU_PREFIX, DEFAULT_HULL, HullSpec
+from usv_swarm.scenario.reader import Reader
 
 #: Roles every variable map must name; tau_v and the hull parameters are optional.
 REQUIRED_ROLES = ("tau_u", "tau_r", *STATE_ROLES, *INITIAL_STATE_ROLES)

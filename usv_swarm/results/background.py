@@ -1,7 +1,7 @@
 """A results writer's file work on a thread of its own, in order, off the run loop's thread.
 
 The in-process run formats CSV text, Parquet and run.mcap a block at a time. Where the platform
-forks, a process of its own does it (`usv_swarm.results_process`); elsewhere this thread does.
+forks, a process of its own does it (`usv_swarm.results.process`); elsewhere this thread does.
 Arrow, the Parquet writer and the MCAP SDK release the GIL while they work, so on a second core
 part of that work overlaps the stepping; the Python around them still holds it (sim 1: a loop of
 2.1-2.3 s against 1.1 s with the process, docs/performance.md).

@@ -7,8 +7,8 @@ from typing import Any
 
 import numpy as np
 
-from usv_swarm.geo import GeoOrigin
-from usv_swarm.scenario_model import Track
+from runtime.geo import GeoOrigin
+from usv_swarm.scenario.model import Track
 
 #: How far from the `[geo] origin` a lat/lon point may be [m] (straight line). The tangent plane is
 #: a local frame: at 50 km a point's distance in the plane is 0.5 m short of its geodesic distance,

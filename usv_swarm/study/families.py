@@ -27,7 +27,7 @@ from typing import Callable
 import numpy as np
 
 from usv_swarm.scenario import Scenario, parse_scenario
-from usv_swarm.scenario_spread import paper_rms_radius_m, sim1_course_document
+from usv_swarm.study.spread import paper_rms_radius_m, sim1_course_document
 
 __all__ = ["FAMILIES", "SCENARIOS", "family_document", "family_scenario", "jitter_starts",
            "target_position", "with_faster_target", "with_obstacle_on_path"]

@@ -1,21 +1,13 @@
-"""Pure checks of values a person types: command-line timings and teleop commands.
+"""Argument types of the command line: timings, counts, priorities and ports a person types.
 
-Each either returns the value or raises with a message naming the option or field
-and the value; argparse turns `argparse.ArgumentTypeError` into its usage error
-(exit code 2), the operator node replies with the `ValueError`'s message.
+Each either returns the value or raises `argparse.ArgumentTypeError` with a message naming
+the value; argparse turns it into its usage error (exit code 2).
 """
 
 from __future__ import annotations
 
 import argparse
 import math
-
-#: A teleop centre farther than this from the scenario's origin is refused [m]: 1000 km is
-#: beyond any USV mission, and keeps squared errors and their sums far from overflow.
-MAX_COMMAND_DISTANCE_M = 1e6
-#: The largest distance variance sigma_d a teleop command may ask for [m^2]: a spread of 10 km.
-MAX_SIGMA_M2 = 1e8
-
 
 def _whole_number(text: str, low: int, high: float, expected: str, allowed: str) -> int:
     try:
@@ -51,16 +43,3 @@ def positive_count(text: str) -> int:
 def fifo_priority(text: str) -> int:
     """An argparse type: a SCHED_FIFO priority 1-99, or 0 for the normal scheduler."""
     return _whole_number(text, 0, 99, "a whole number 0-99", "0 (normal scheduling) or a priority 1-99")
-
-
-def check_teleop_command(x_m: float, y_m: float, sigma_m2: float) -> tuple[float, float, float]:
-    """X_h = (x, y, sigma_d) of a teleop command, or `ValueError` naming every field out of range."""
-    problems = []
-    for name, value in (("x", x_m), ("y", y_m)):
-        if not (math.isfinite(value) and abs(value) <= MAX_COMMAND_DISTANCE_M):
-            problems.append(f"{name} = {value!r} m: must be finite and within +-{MAX_COMMAND_DISTANCE_M:g} m")
-    if not (math.isfinite(sigma_m2) and 0 < sigma_m2 <= MAX_SIGMA_M2):
-        problems.append(f"sigma = {sigma_m2!r} m^2: must be finite, > 0 and <= {MAX_SIGMA_M2:g} m^2")
-    if problems:
-        raise ValueError("; ".join(problems))
-    return float(x_m), float(y_m), float(sigma_m2)

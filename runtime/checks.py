@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from plants import STATE_FIELDS
-from usv_swarm.wire import RECORD_DTYPES, STATE_DTYPE, Message, MsgType
+from runtime.wire import RECORD_DTYPES, STATE_DTYPE, Message, MsgType
 
 #: Inbox kinds of data subscriptions and the message type each key must carry.
 DATA_KINDS = {"state": MsgType.STATE, "tau": MsgType.TAU, "command": MsgType.COMMAND,

@@ -18,9 +18,9 @@ import time
 
 import zenoh
 
-from usv_swarm.nodes.common import Node, RunPlan
-from usv_swarm.nodes.errors import PeerLost, StartRefused, StartTimeout
-from usv_swarm.nodes.inbox import Item
+from runtime.node import Node, RunPlan
+from runtime.errors import PeerLost, StartRefused, StartTimeout
+from runtime.inbox import Item
 
 #: How often the controller repeats ``start`` while it waits for the members' ``ready``.
 _START_REPEAT_S = 0.5

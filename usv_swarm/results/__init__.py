@@ -2,7 +2,7 @@
 
 One recorder serves the in-process run and the recorder node, so both write the
 same files. Steps are gathered in blocks of about `BLOCK_ROWS` rows
-(`usv_swarm.results_block`; memory stays flat over a run's length) and each block
+(`usv_swarm.results.block`; memory stays flat over a run's length) and each block
 is written and flushed whole, at least once a second. `metrics.json` is written
 first with ``"complete": false, "incomplete_reason": "running"`` and rewritten
 about once a second with ``file_bytes``, the size of each CSV file at the last
@@ -25,12 +25,12 @@ Files (SI units, NED, rad):
   over the following step;
 - ``obstacles.csv``: ``t, obstacle, x, y, radius_safe_m, radius_avoid_m``;
 - ``task_errors.csv``: ``t, e1, e2, e3`` (Eq. 6) plus the target ``target_x, target_y``;
-- ``metrics.json`` (`usv_swarm.run_metrics`; `MetricsOnly`, `usv_swarm.results_steps`, computes it
+- ``metrics.json`` (`usv_swarm.results.metrics`; `MetricsOnly`, `usv_swarm.results.steps`, computes it
   without files), ``scenario.toml``; ``plots/`` is drawn from these files;
 - with ``parquet``, ``trajectory.parquet``, ``obstacles.parquet``, ``task_errors.parquet``:
-  the same rows, columnar (`usv_swarm.results_parquet`);
+  the same rows, columnar (`usv_swarm.results.parquet`);
 - with ``foxglove``, ``run.mcap`` for Foxglove and/or a live Foxglove WebSocket server, fed the
-  same blocks (`usv_swarm.results_mcap`).
+  same blocks (`usv_swarm.results.mcap`).
 """
 
 from __future__ import annotations
@@ -43,11 +43,11 @@ from pathlib import Path
 
 import tomli_w
 
-from usv_swarm.results_background import BackgroundWork
-from usv_swarm.results_block import CSV_COLUMNS, StepBlock, csv_text
-from usv_swarm.results_mcap import MCAP_TMP_NAME, FoxgloveLog, FoxgloveOutput, LiveServerError
-from usv_swarm.results_parquet import ParquetTables, parquet_name
-from usv_swarm.results_steps import BlockRecorder
+from usv_swarm.results.background import BackgroundWork
+from usv_swarm.results.block import CSV_COLUMNS, StepBlock, csv_text
+from usv_swarm.results.mcap import MCAP_TMP_NAME, FoxgloveLog, FoxgloveOutput, LiveServerError
+from usv_swarm.results.parquet import ParquetTables, parquet_name
+from usv_swarm.results.steps import BlockRecorder
 
 #: Room kept free in the results folder during a run, so that a full disk still leaves
 #: space for the final metrics.json (which, with the nodes' statistics, stays below 16 KiB).
@@ -131,7 +131,7 @@ class ResultsWriter(BlockRecorder):
     not even start leaves nothing. With `parquet`, the Parquet files are written too; with
     `foxglove`, run.mcap and/or the live server (with a server, each call's steps go out at once).
     With `background` (not with a live server), the files are written on a thread of their own
-    (`usv_swarm.results_background`), in the same order, to the same bytes; a failed write is
+    (`usv_swarm.results.background`), in the same order, to the same bytes; a failed write is
     raised by the next call that hands on a block, or by `finish`.
     """
 
