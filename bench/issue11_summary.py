@@ -2,9 +2,9 @@
 
     python bench/issue11_summary.py DEFAULT_STUDY [--safety-off STUDY] [--printed STUDY]
 
-DEFAULT_STUDY is the `--out` folder of `bench/studies/issue11_default.toml` (or a copy of
-`bench/studies/issue11_default_runs`); the others those of the two 20-seed samples. Each run's
-metrics.json is read (docs/scenarios.md for the keys). Printed as Markdown for docs/study.md and
+DEFAULT_STUDY is the `--out` folder of `bench/studies/issue11_default.toml` or the study packed as one
+table (`bench/studies/issue11_default.parquet`, `bench/study_table.py`); the others those of the two
+20-seed samples. Each run's metrics.json is read (docs/scenarios.md for the keys). Printed as Markdown for docs/study.md and
 docs/paper-reproduction.md:
 - over the default study: runs inside r_r and r_o, escapes flagged late, each run inside r_o
   named, and the median centre RMS after 20 s pooled over the families whose target is within
@@ -30,7 +30,12 @@ OUT_OF_REACH = {"faster_target"}
 
 
 def load_runs(folder: Path) -> dict[tuple[str, int], dict]:
-    """(family, seed) -> metrics of every finished run under `folder`, with its r_r as "usv_safe_radius_m"."""
+    """(family, seed) -> metrics of every finished run under `folder` (or in a packed study's table), with
+    its r_r as "usv_safe_radius_m"."""
+    if folder.suffix == ".parquet":
+        from study_table import read_runs
+
+        return read_runs(folder)
     runs = {}
     for run in sorted(path.parent for path in folder.glob("*/seed*/metrics.json")):
         metrics = finished_metrics(run)
