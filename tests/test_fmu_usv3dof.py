@@ -42,6 +42,14 @@ UNITS = {"tau_u": "N", "tau_v": "N", "tau_r": "N.m", "x": "m", "y": "m", "psi": 
          "v": "m/s", "r": "rad/s", "m11": "kg", "m22": "kg", "m33": "kg.m2", "du": "kg/s", "dv": "kg/s",
          "dr": "kg.m2/s", "x0": "m", "y0": "m", "psi0": "rad", "u0": "m/s", "v0": "m/s", "r0": "rad/s",
          "h_max": "s"}
+#: The sea and the air (current over ground in NED, true wind), inputs after the table of Eq. 1's.
+SEA_INPUTS = ("current_north", "current_east", "wind_speed", "wind_from")
+#: The hull's wind load parameters and their defaults (fmu_build/usv3dof/README.md).
+WIND = {"wind_area_front": 10.0, "wind_area_side": 30.0, "length_overall": 13.0, "wind_cx": 0.7, "wind_cy": 0.825,
+        "wind_cn": 0.125, "air_density": 1.226}
+SEA_UNITS = {"current_north": "m/s", "current_east": "m/s", "wind_speed": "m/s", "wind_from": "rad",
+             "wind_area_front": "m2", "wind_area_side": "m2", "length_overall": "m", "wind_cx": "1", "wind_cy": "1",
+             "wind_cn": "1", "air_density": "kg/m3"}
 TAU_U_MAX, TAU_R_MAX = 1e6, 1e9  # the paper's saturation limits [N], [N.m]
 HOLD = 0.1  # [s] inputs are held constant over each interval of this length
 FMI2_CS_FUNCTIONS = (
@@ -296,12 +304,12 @@ def test_header_and_model_description_agree(fmu_unzipdir):
 
 def test_variables_are_the_specified_ones(model_description):
     variables = {v.name: v for v in model_description.modelVariables}
-    assert list(variables) == [*INPUTS, *STATES, *HULL, *INITIAL, "h_max"]
-    assert {n: v.unit for n, v in variables.items()} == UNITS
-    assert all(variables[n].causality == "input" and float(variables[n].start) == 0.0 for n in INPUTS)
+    assert list(variables) == [*INPUTS, *STATES, *HULL, *INITIAL, "h_max", *SEA_INPUTS, *WIND]
+    assert {n: v.unit for n, v in variables.items()} == {**UNITS, **SEA_UNITS}
+    assert all(variables[n].causality == "input" and float(variables[n].start) == 0.0 for n in INPUTS + SEA_INPUTS)
     assert all(variables[n].causality == "output" and variables[n].start is None for n in STATES)
     parameters = {n: float(v.start) for n, v in variables.items() if v.causality == "parameter"}
-    assert parameters == {**HULL, **dict.fromkeys(INITIAL, 0.0), "h_max": 0.01}
+    assert parameters == {**HULL, **dict.fromkeys(INITIAL, 0.0), "h_max": 0.01, **WIND}
     assert all(variables[n].variability == "fixed" for n in parameters)
 
 
