@@ -135,7 +135,8 @@ def test_otter_parameters_are_the_documented_ones():
              "t_min": "prop_thrust_min_N"}
     for key, name in names.items():
         assert start[name] == pytest.approx(OTTER[key], rel=1e-6), name
-    assert {v.name for v in md.modelVariables if v.causality == "input"} == {"thrust_surge_N", "moment_yaw_Nm"}
+    assert {v.name for v in md.modelVariables if v.causality == "input"} == {
+        "thrust_surge_N", "moment_yaw_Nm", "current_north", "current_east", "wind_speed", "wind_from"}
 
 
 def test_otter_matches_a_dop853_solution_of_its_readme_equations():
@@ -169,6 +170,27 @@ def test_otter_matches_a_dop853_solution_of_its_readme_equations():
         slave.freeLibrary()
     finally:
         shutil.rmtree(unzip, ignore_errors=True)
+
+
+@pytest.mark.parametrize("model", ["otter", "usv3dof_fmi3"])
+def test_every_hull_at_rest_in_the_water_drifts_with_the_current(model):
+    """The same four sea inputs in every hull of fmu_build (tests/test_fmu_sea.py has usv3dof's physics)."""
+    names = {"otter": ("north_m", "east_m", "heading0_rad", "surge0_mps", "sway0_mps"),
+             "usv3dof_fmi3": ("x", "y", "psi0", "u0", "v0")}[model]
+    psi, c_n, c_e = 0.9, -0.3, 0.6
+    result = _simulate(ensure_fmu(model), current_north=c_n, current_east=c_e, **{
+        names[2]: psi, names[3]: c_n * math.cos(psi) + c_e * math.sin(psi),
+        names[4]: -c_n * math.sin(psi) + c_e * math.cos(psi)})
+    np.testing.assert_allclose(result[names[0]], c_n * result["time"], atol=1e-9)
+    np.testing.assert_allclose(result[names[1]], c_e * result["time"], atol=1e-9)
+
+
+def test_the_otter_into_a_head_wind_settles_where_thrust_damping_and_wind_balance():
+    wind_speed, thrust = 10.0, 100.0
+    result = _simulate(ensure_fmu("otter"), thrust_surge_N=thrust, wind_speed=wind_speed, wind_from=0.0)
+    k = 0.5 * 1.226 * 0.7 * 0.43  # rho_a c_x A_FW, the README's defaults
+    a, b, c = k, 2 * k * wind_speed + OTTER["du"], k * wind_speed ** 2 - thrust
+    assert result["surge_mps"][-1] == pytest.approx((-b + math.sqrt(b * b - 4 * a * c)) / (2 * a), rel=1e-6)
 
 
 def test_otter_top_speed_is_full_thrust_over_linear_surge_damping():

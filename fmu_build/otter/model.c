@@ -21,6 +21,10 @@ void model_derivatives(const double w[], double der[])
     const double arm = w[VR_prop_arm_m], t_max = w[VR_prop_thrust_max_N], t_min = w[VR_prop_thrust_min_N];
     const double psi = w[VR_heading_rad];
     const double u = w[VR_surge_mps], v = w[VR_sway_mps], r = w[VR_yaw_rate_radps];
+    const int current = w[VR_current_north] != 0.0 || w[VR_current_east] != 0.0;
+    const int wind = w[VR_wind_speed] != 0.0;
+    double u_c = 0.0, v_c = 0.0;                                      /* nu_c, body frame */
+    double X = 0.0, Y = 0.0, N = 0.0;                                 /* tau_wind */
 
     /* Allocation: tau_u = T_port + T_stbd, tau_r = arm (T_port - T_stbd); each thrust clipped. */
     const double t_port = clip(0.5 * w[VR_thrust_surge_N] + 0.5 * w[VR_moment_yaw_Nm] / arm, t_min, t_max);
@@ -28,9 +32,38 @@ void model_derivatives(const double w[], double der[])
     const double tau_u = t_port + t_stbd;
     const double tau_r = arm * (t_port - t_stbd);
 
-    der[VR_surge_mps] = (m22 * v * r - du * u + tau_u) / m11;                        /* Eq. 1, surge */
-    der[VR_sway_mps] = (-m11 * u * r - dv * v - dv2 * fabs(v) * v) / m22;            /* Eq. 1, sway + |v|v */
-    der[VR_yaw_rate_radps] = ((m11 - m22) * u * v - dr * r - dr2 * fabs(r) * r + tau_r) / m33; /* yaw + |r|r */
+    /* Current and wind as in usv3dof/model.c (Fossen 2021, Ch. 10.3 and 10.1): the damping and the
+       Coriolis terms act on the velocity relative to the water. */
+    if (current) {
+        u_c = w[VR_current_north] * cos(psi) + w[VR_current_east] * sin(psi);
+        v_c = -w[VR_current_north] * sin(psi) + w[VR_current_east] * cos(psi);
+    }
+    const double u_r = u - u_c, v_r = v - v_c;
+    if (wind) {
+        const double u_rw = u + w[VR_wind_speed] * cos(w[VR_wind_from] - psi);
+        const double v_rw = v + w[VR_wind_speed] * sin(w[VR_wind_from] - psi);
+        const double gamma_rw = -atan2(v_rw, u_rw);
+        const double q = 0.5 * w[VR_air_density_kgpm3] * (u_rw * u_rw + v_rw * v_rw);
+        X = q * -w[VR_wind_cx] * cos(gamma_rw) * w[VR_wind_area_front_m2];
+        Y = q * w[VR_wind_cy] * sin(gamma_rw) * w[VR_wind_area_side_m2];
+        N = q * w[VR_wind_cn] * sin(2.0 * gamma_rw) * w[VR_wind_area_side_m2] * w[VR_length_overall_m];
+    }
+
+    double f_u = m22 * v_r * r - du * u_r + tau_u;                               /* Eq. 1, surge */
+    double f_v = -m11 * u_r * r - dv * v_r - dv2 * fabs(v_r) * v_r;              /* Eq. 1, sway + |v|v */
+    double f_r = (m11 - m22) * u_r * v_r - dr * r - dr2 * fabs(r) * r + tau_r;   /* Eq. 1, yaw + |r|r */
+    if (wind) {
+        f_u += X;
+        f_v += Y;
+        f_r += N;
+    }
+    der[VR_surge_mps] = f_u / m11;
+    der[VR_sway_mps] = f_v / m22;
+    der[VR_yaw_rate_radps] = f_r / m33;
+    if (current) {
+        der[VR_surge_mps] += r * v_c;
+        der[VR_sway_mps] -= r * u_c;
+    }
     der[VR_north_m] = u * cos(psi) - v * sin(psi);                                   /* Eq. 1, J(psi) nu */
     der[VR_east_m] = u * sin(psi) + v * cos(psi);                                    /* Eq. 1, J(psi) nu */
     der[VR_heading_rad] = r;                                                         /* Eq. 1, J(psi) nu */
