@@ -8,12 +8,16 @@ PROJECT_ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = PROJECT_ROOT / "scenarios"
 
 
-@pytest.fixture(scope="session", autouse=True)
-def compiled_controller() -> float:
-    """The controller compiled (or loaded from numba's cache) once, before any test starts a node."""
+def pytest_sessionstart(session):
+    """Compile the controller (or load it from numba's cache) once, before any test starts a node.
+
+    Here and not in a fixture: on a clean clone the compilation took 195 s on a quiet 2-core machine,
+    and pytest-timeout's 300 s cover a test's fixtures too; under load the session fixture timed out
+    and every test of the run failed with it.
+    """
     from controller import warm_up
 
-    return warm_up()
+    warm_up()
 
 
 @pytest.fixture(scope="session")
