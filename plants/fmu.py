@@ -26,6 +26,7 @@ import numpy as np
 from fmpy import extract, read_model_description
 
 from plants.base import Plant, PlantError
+from plants.environment import ENVIRONMENT_INPUTS, Environment, takes_environment
 from plants.fmi_calls import (INSTANCE_TYPES, STATUS_ERROR, STATUS_FATAL, STATUS_WARNING, InstanceLog, doubles_at,
                               status_name)
 from plants.fmu_check import variable_problems
@@ -56,13 +57,18 @@ class FmuPlant(Plant):
         The hull's bounds (|tau_u| [N], |tau_r| [N.m]), each possibly None: `step` clips tau to
         them, so the hull never receives more than its actuators give whoever sends tau
         (a teleoperator, a controller with another fleet's limits). None: tau as received.
+    environment
+        The current and wind (`plants.environment`), set on the FMU's environment inputs before
+        every step at each vehicle's position, when it has them (`takes_environment`); None: the
+        inputs are left at their start values (still water and still air for fmu_build's hulls).
     """
 
     def __init__(self, fmu_path: str | Path, vehicle_ids: Sequence[int],
                  interface: HullInterface = USV3DOF_INTERFACE,
                  parameter_values: Mapping[str, float] | Sequence[Mapping[str, float]] = (),
                  controller_model: Mapping[str, float] | None = None,
-                 tau_limits: tuple[float | None, float | None] = (None, None)):
+                 tau_limits: tuple[float | None, float | None] = (None, None),
+                 environment: Environment | None = None):
         self.vehicle_ids = tuple(int(i) for i in vehicle_ids)
         if not self.vehicle_ids:
             raise ValueError("FmuPlant needs at least one vehicle id")
@@ -100,6 +106,9 @@ class FmuPlant(Plant):
             raise PlantError(f"{self.fmu_path} does not match the hull interface: "
                              + "; ".join(p.message for p in problems))
         self._vr = {v.name: v.valueReference for v in md.modelVariables}
+        #: Whether the FMU has the environment inputs; without them `environment` is not applied.
+        self.takes_environment = takes_environment(md)
+        self._environment = environment if self.takes_environment else None
 
         self._unzip_dir = extract(str(self.fmu_path))
         self._time_origin_s = 0.0
@@ -141,6 +150,11 @@ class FmuPlant(Plant):
         self._calls = [inst.bind(self._in_vr, 2, doubles_at(self._in_buf, 2 * i),
                                  self._out_vr, 6, doubles_at(self._out_buf, 6 * i))
                        for i, inst in enumerate(self._instances)]
+        if self._environment is not None:
+            n_env = len(ENVIRONMENT_INPUTS)
+            self._env_vr = (vr_type * n_env)(*(self._vr[name] for name in ENVIRONMENT_INPUTS))
+            self._env_buf = (ctypes.c_double * (n_env * k))()
+            self._env_view = np.frombuffer(self._env_buf, dtype=np.float64).reshape(k, n_env)
 
     def _check(self, index: int, function: str, status: int):
         if status <= STATUS_WARNING:
@@ -242,6 +256,8 @@ class FmuPlant(Plant):
         t_now = self.time_s
         self._last_outputs[:] = self._out_view
         t_arg, h_arg = ctypes.c_double(t_now), ctypes.c_double(dt_s)
+        if self._environment is not None:
+            self._set_environment(t_now)
         for i, (set_inputs, do_step, get_outputs) in enumerate(self._calls):
             status = set_inputs()
             if status:
@@ -255,6 +271,18 @@ class FmuPlant(Plant):
                 self._call(i, "GetReal" if self.fmi_version == "2.0" else "GetFloat64", status)
         self._check_finite(t_now + dt_s, f"after the step from t = {t_now:.6g} s")
         self._step_count += 1
+
+    def _set_environment(self, t_s: float):
+        """The current and wind at each vehicle's position now, held over the step."""
+        self._env_view[:] = self._environment.sample(t_s, self.state()[:, :2])
+        if not np.isfinite(self._env_view).all():
+            row = int(np.flatnonzero(~np.isfinite(self._env_view).all(axis=1))[0])
+            self._fail(f"non-finite environment {dict(zip(ENVIRONMENT_INPUTS, self._env_view[row].tolist()))}",
+                       row, t_s)
+        n_env = len(ENVIRONMENT_INPUTS)
+        for i, inst in enumerate(self._instances):
+            self._call(i, "SetReal" if self.fmi_version == "2.0" else "SetFloat64",
+                       inst.set_values(self._env_vr, n_env, doubles_at(self._env_buf, n_env * i)))
 
     def _clip(self, tau: np.ndarray) -> np.ndarray:
         if self._tau_limits == (None, None):

@@ -10,6 +10,7 @@ from fmpy import read_model_description
 
 from controller import warm_up
 from plants import CompositePlant, FmuPlant, Plant
+from plants.environment import Environment
 from plants.fmu_exporters import embedded_python
 from plants.process import ProcessPlant
 from usv_swarm.loop import SwarmController
@@ -21,15 +22,16 @@ from usv_swarm.results.parquet import wants_parquet
 from usv_swarm.scenario import HullSpec, Scenario, scenario_to_dict
 
 
-def _fmu_plant(hull: HullSpec, ids: tuple[int, ...]) -> Plant:
-    """The hull's plant; in a process of its own when its FMU embeds Python (`plants.process`)."""
+def _fmu_plant(hull: HullSpec, ids: tuple[int, ...], environment: Environment | None) -> Plant:
+    """The hull's plant, in `environment` where the FMU takes it; in a process of its own when its FMU
+    embeds Python (`plants.process`: without the environment, `Scenario.environment.ignored_by` says so)."""
     path = hull.fmu_path()
     kwargs = dict(interface=hull.interface, parameter_values=hull.parameters, controller_model=hull.model,
                   tau_limits=(hull.tau_u_max_n, hull.tau_r_max_nm))
     reason = embedded_python(path, read_model_description(str(path), validate=False))
     if reason is not None:
         return ProcessPlant(path, ids, reason=f"the FMU embeds Python: {reason}", **kwargs)
-    return FmuPlant(path, ids, **kwargs)
+    return FmuPlant(path, ids, environment=environment, **kwargs)
 
 
 def _results_writer(out_dir, scenario_document: dict, usv_safe_radius_m: float, *, parquet: bool,
@@ -53,16 +55,19 @@ def make_plant(scenario: Scenario, usv_ids=None) -> Plant:
     `CompositePlant`.
     """
     ids = scenario.usv_ids if usv_ids is None else tuple(int(i) for i in usv_ids)
+    # A calm [environment] leaves the inputs alone: Eq. 1 as printed, bit for bit.
+    environment = (scenario.environment.uniform if scenario.environment is not None
+                   and not scenario.environment.uniform.is_calm else None)
     groups: dict[str, list[int]] = {}
     for vid in ids:
         groups.setdefault(scenario.hull_of(vid).name, []).append(vid)
     if len(groups) == 1:
         (name, members), = groups.items()
-        return _fmu_plant(scenario.hulls[name], tuple(members))
+        return _fmu_plant(scenario.hulls[name], tuple(members), environment)
     parts = []
     try:
         for name, members in groups.items():
-            parts.append(_fmu_plant(scenario.hulls[name], tuple(members)))
+            parts.append(_fmu_plant(scenario.hulls[name], tuple(members), environment))
     except BaseException:
         for part in parts:
             part.close()

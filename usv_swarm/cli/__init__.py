@@ -42,6 +42,11 @@ def _cmd_run(args) -> int:
     if args.mode != "inprocess":
         check_plant_nodes(scenario, args.plant_nodes)
     check_run_length(scenario, args.mode, args.long_run)
+    if scenario.environment is not None and scenario.environment.ignored_by:
+        # Once per run, here: every node loads the scenario, and each would say it again.
+        print(f"usv-swarm: warning: hull {', '.join(repr(h) for h in scenario.environment.ignored_by)} "
+              "ignores [environment]: its FMU has no current and wind inputs (docs/scenarios.md); "
+              "its USVs run in still water and still air", file=sys.stderr)
     folder = OutputFolder(Path(args.out) if args.out else Path("results") / scenario.run.name, args.overwrite)
     plotted = True
     try:

@@ -18,10 +18,12 @@ from typing import Any
 import numpy as np
 
 from controller import PRESETS, ControllerParams, ControllerParamsError, sigma_divisor
+from plants.environment import ENVIRONMENT_INPUTS, UniformEnvironment, takes_environment
 from runtime.geo import GeoOrigin
 from usv_swarm.scenario.hulls import check_fmu, hull_to_dict, hulls_from
 from usv_swarm.scenario.model import (BUILTIN_FMU_PREFIX, DEFAULT_HULL, PLANT_KINDS, HullSpec, ObstacleSpec,
-                                      OperatorSpec, RunSpec, Scenario, ScenarioError, Track, UsvSpec)
+                                      EnvironmentSpec, OperatorSpec, RunSpec, Scenario, ScenarioError, Track,
+                                      UsvSpec)
 from usv_swarm.scenario.reader import Reader
 from runtime.wire import check_key_chunk
 
@@ -29,7 +31,8 @@ __all__ = ["BUILTIN_FMU_PREFIX", "DEFAULT_HULL", "PLANT_KINDS", "HullSpec", "Obs
            "RunSpec", "Scenario", "ScenarioError", "Track", "UsvSpec", "load_scenario", "parse_scenario",
            "scenario_to_dict"]
 
-_TOP_KEYS = {"run", "geo", "hull", "hulls", "controller", "operator", "usv", "obstacle", "bridge"}
+_TOP_KEYS = {"run", "geo", "hull", "hulls", "controller", "operator", "usv", "obstacle", "bridge", "environment"}
+_ENVIRONMENT_KEYS = {"current_north_mps", "current_east_mps", "wind_speed_mps", "wind_from_rad", "require"}
 _RUN_KEYS = {"name", "swarm", "step_s", "duration_s", "seed", "snapshot_times_s"}
 _OPERATOR_KEYS = {"sigma_m2", "rms_radius_m", "target", "target_lat_lon"}
 _USV_KEYS = {"id", "x", "y", "lat_lon", "psi", "u", "v", "r", "hull", "plant"}
@@ -231,14 +234,59 @@ def parse_scenario(raw: dict, source: str, base_dir: Path) -> Scenario:
         if usv.plant == "mavlink" and "geo" not in raw:
             rd.problem(f"usv[{i}].plant", usv.plant, "mavlink plants report GPS positions: the scenario needs "
                                                      "[geo] origin = [lat_deg, lon_deg] to put them in its frame")
+    environment = _read_environment(rd, raw["environment"]) if "environment" in raw else None
     # The FMUs are opened last, after everything the file alone can tell, and only
     # for the hulls that run: a hull no USV uses costs no build and no validation.
     for name in sorted({u.hull for u in usvs} & set(hulls)):
         hulls[name] = check_fmu(rd, hulls[name], given_keys[name])
+    if environment is not None and not rd.problems:
+        environment = _environment_takers(rd, environment, [hulls[n] for n in sorted({u.hull for u in usvs})])
     if rd.problems:
         raise ScenarioError(source, rd.problems)
     return Scenario(source=source, run=run, hulls=MappingProxyType(hulls), usvs=tuple(usvs), operator=operator,
-                    obstacles=tuple(obstacles), controller=controller, bridge=bridge, geo=geo)
+                    obstacles=tuple(obstacles), controller=controller, bridge=bridge, geo=geo,
+                    environment=environment)
+
+
+def _read_environment(rd: Reader, raw: Any) -> EnvironmentSpec | None:
+    """`[environment]`: a steady current over ground (NED, m/s) and a true wind (speed, the direction
+    it comes from in rad, from north towards east), the same everywhere; `require` makes a hull
+    without the environment inputs an error."""
+    known_problems = len(rd.problems)
+    table = rd.table(raw, "environment", _ENVIRONMENT_KEYS)
+    values = [rd.number(table, key, "environment", 0.0) for key in
+              ("current_north_mps", "current_east_mps", "wind_speed_mps", "wind_from_rad")]
+    if values[2] < 0:
+        rd.problem("environment.wind_speed_mps", values[2], "must be >= 0 (the direction is wind_from_rad)")
+    require = table.get("require", False)
+    if not isinstance(require, bool):
+        rd.problem("environment.require", require, "expected true or false")
+    if len(rd.problems) > known_problems:
+        return None
+    return EnvironmentSpec(UniformEnvironment(*values), require=bool(require))
+
+
+def _environment_takers(rd: Reader, environment: EnvironmentSpec, hulls) -> EnvironmentSpec:
+    """The environment with the hulls that ignore it (their FMU lacks the inputs); a problem for each
+    such hull when the scenario requires the environment."""
+    from fmpy import read_model_description
+
+    from plants.fmu_exporters import embedded_python
+
+    ignored = []
+    for hull in hulls:
+        path = hull.fmu_path()
+        md = read_model_description(str(path))
+        if not takes_environment(md):
+            why = f"has no environment inputs ({', '.join(ENVIRONMENT_INPUTS)})"
+        elif embedded_python(path, md) is not None:
+            why = "embeds Python: its plant runs in a process of its own, which does not pass the environment"
+        else:
+            continue
+        ignored.append(hull.name)
+        if environment.require:
+            rd.problem(f"{hull.key}.fmu", hull.fmu, f"{why}, and [environment] require = true")
+    return dataclasses.replace(environment, ignored_by=tuple(ignored))
 
 
 def load_scenario(path: str | Path) -> Scenario:
@@ -295,6 +343,8 @@ def scenario_to_dict(s: Scenario) -> dict:
     if s.geo is not None:
         # Positions are written in metres, converted on load: the origin keeps them placed on the earth.
         doc["geo"] = {"origin": [s.geo.lat_deg, s.geo.lon_deg]}
+    if s.environment is not None:
+        doc["environment"] = s.environment.to_dict()
     doc.update({
         "hull": hull_to_dict(s.hulls[DEFAULT_HULL]),
         "hulls": {name: hull_to_dict(h) for name, h in s.hulls.items() if name != DEFAULT_HULL},

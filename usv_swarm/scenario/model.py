@@ -19,6 +19,7 @@ import numpy as np
 
 from controller import ControllerParams
 from plants import HullInterface
+from plants.environment import UniformEnvironment
 from runtime.geo import GeoOrigin
 
 if TYPE_CHECKING:
@@ -164,6 +165,22 @@ class HullSpec:
 
 
 @dataclass(frozen=True)
+class EnvironmentSpec:
+    """The `[environment]` table: a steady, uniform current and wind, and whether every hull must take them."""
+
+    uniform: UniformEnvironment
+    #: True: a hull FMU without the environment inputs is an error, not a hull in still water.
+    require: bool = False
+    #: The hulls some USV uses whose FMU lacks the inputs (`plants.environment.ENVIRONMENT_INPUTS`).
+    ignored_by: tuple[str, ...] = ()
+
+    def to_dict(self) -> dict:
+        f = self.uniform
+        return {"current_north_mps": f.current_north_mps, "current_east_mps": f.current_east_mps,
+                "wind_speed_mps": f.wind_speed_mps, "wind_from_rad": f.wind_from_rad, "require": self.require}
+
+
+@dataclass(frozen=True)
 class RunSpec:
     """Timing and identity of a run."""
 
@@ -196,6 +213,8 @@ class Scenario:
     bridge: BridgeConfig | None = None
     #: The WGS-84 point whose tangent plane is the scenario's NED frame (`[geo] origin`), if any.
     geo: GeoOrigin | None = None
+    #: The current and wind the hulls float in (`[environment]`); None: still water and still air.
+    environment: EnvironmentSpec | None = None
 
     @property
     def usv_ids(self) -> tuple[int, ...]:
