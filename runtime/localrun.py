@@ -77,7 +77,8 @@ class RunAuth:
 class LocalRun:
     """One run's folder: made with a fresh id and secret, removed by `close`."""
 
-    def __init__(self, swarm: str, scenario: str, out_dir: str | Path):
+    def __init__(self, swarm: str, scenario: str, out_dir: str | Path, mode: str = ""):
+        """`mode`: the run's (lockstep, realtime), recorded in run.json for whoever finds the run."""
         self.run_id = f"r{secrets.token_hex(6)}"
         self.dir = registry_dir() / self.run_id
         self.dir.mkdir(mode=0o700)
@@ -88,7 +89,7 @@ class LocalRun:
         self.auth = RunAuth.from_run_dir(self.dir)
         self.swarm = swarm
         self._info = {"run_id": self.run_id, "swarm": swarm, "scenario": str(scenario),
-                      "out": str(Path(out_dir).resolve()), "pid": os.getpid(), "endpoints": {}}
+                      "out": str(Path(out_dir).resolve()), "pid": os.getpid(), "mode": mode, "endpoints": {}}
 
     def socket(self, node: str) -> Path:
         """The Unix socket node `node` listens on."""
@@ -123,9 +124,12 @@ class RunInfo:
     pid: int
     endpoints: dict
     dir: Path
+    #: lockstep or realtime ("" for a run.json that does not say).
+    mode: str = ""
 
     def describe(self) -> str:
-        return f"run {self.run_id} of swarm '{self.swarm}' ({self.scenario} -> {self.out}, pid {self.pid})"
+        mode = f"{self.mode}, " if self.mode else ""
+        return f"run {self.run_id} of swarm '{self.swarm}' ({mode}{self.scenario} -> {self.out}, pid {self.pid})"
 
 
 def live_runs() -> list[RunInfo]:
@@ -135,7 +139,7 @@ def live_runs() -> list[RunInfo]:
         try:
             doc = json.loads(path.read_text(encoding="utf-8"))
             info = RunInfo(str(doc["run_id"]), str(doc["swarm"]), str(doc["scenario"]), str(doc["out"]),
-                           int(doc["pid"]), dict(doc["endpoints"]), path.parent)
+                           int(doc["pid"]), dict(doc["endpoints"]), path.parent, str(doc.get("mode", "")))
         except (OSError, ValueError, KeyError, TypeError):
             continue
         if _alive(info.pid):

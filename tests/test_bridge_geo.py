@@ -96,6 +96,9 @@ def test_boats_booted_apart_are_recorded_apart(tmp_path):
         recorded = [(float(r["x"]), float(r["y"])) for r in rows if r["usv"] == str(usv)]
         assert recorded and max(math.dist(p, start) for p in recorded) < 0.02
     assert metrics["min_separation_m"] == pytest.approx(10 * math.sqrt(3), abs=0.03)
+    # The bridge is a plant node of a realtime run: it takes SCHED_FIFO as the others do.
+    scheduling = metrics["nodes"]["plant/bridge"]["scheduling"]
+    assert scheduling == "SCHED_FIFO 10" or scheduling.startswith("normal (SCHED_FIFO 10 refused"), scheduling
     # Row t of trajectory.csv is at t0_wall_ns + t: step 0 was due just before the run's last minute.
     assert 0 < time.time_ns() - metrics["t0_wall_ns"] < 60e9
     # The live tlogs carry the vehicles' GLOBAL_POSITION_INT, for a ground station's map.

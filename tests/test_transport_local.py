@@ -43,7 +43,7 @@ def _state(ids, epoch: int, step: int) -> bytes:
 
 
 def test_run_folder_is_private_and_removed(tmp_path):
-    run = LocalRun("s1", "x.toml", tmp_path)
+    run = LocalRun("s1", "x.toml", tmp_path, "realtime")
     try:
         assert run.dir.stat().st_mode & 0o777 == 0o700
         assert run.dir.parent.stat().st_mode & 0o777 == 0o700
@@ -54,6 +54,8 @@ def test_run_folder_is_private_and_removed(tmp_path):
         assert run.endpoint("plant-1").startswith("unixsock-stream/") and str(run.dir) in run.endpoint("plant-1")
         run.publish({"operator": run.endpoint("operator")})
         assert find_run(run.run_id).endpoints == {"operator": run.endpoint("operator")}
+        assert json.loads((run.dir / "run.json").read_text())["mode"] == "realtime"
+        assert find_run(run.run_id).describe().startswith(f"run {run.run_id} of swarm 's1' (realtime, x.toml")
         other = LocalRun("s1", "x.toml", tmp_path)
         try:
             assert other.run_id != run.run_id
@@ -147,6 +149,7 @@ def test_teleop_steers_the_run_it_names_and_refuses_to_guess(tmp_path):
             guess = run_teleop("--swarm", scenario.run.swarm, "--center", "90", "310", "--sigma", "60")
             assert guess.returncode == 3
             assert "2 live runs match" in guess.stderr and a.run_id in guess.stderr and b.run_id in guess.stderr
+            assert find_run(a.run_id).mode == "realtime"
             named = run_teleop("--run-id", a.run_id, "--center", "90", "310", "--sigma", "60")
             assert named.returncode == 0, named.stderr
             assert f"run {a.run_id}: operator 'operator' takes X_h = [90.0, 310.0, 60.0]" in named.stdout

@@ -91,7 +91,7 @@ class Cluster:
         self.local_run: LocalRun | None = None
         if local if local is not None else zenoh_config is None:
             self.local_run = LocalRun(swarm or load_scenario(self.scenario_path).run.swarm, self.scenario_path,
-                                      out_dir or self.log_dir.parent)
+                                      out_dir or self.log_dir.parent, mode)
             self._env.update(self.local_run.environment())
             self.run_id = self.local_run.run_id
         else:
@@ -116,7 +116,7 @@ class Cluster:
     def add_bridge(self, name: str, *role_args: str, stdout: int | IO | None = subprocess.DEVNULL) -> NodeProcess:
         """Start the MAVLink bridge node on the scenario (the plant node of its mavlink USVs), as `add` does."""
         options = [a for flag, value in zip(self.options[::2], self.options[1::2])
-                   if flag in ("--start-timeout", "--input-timeout") for a in (flag, value)]
+                   if flag in ("--start-timeout", "--input-timeout", "--realtime-priority") for a in (flag, value)]
         argv = [sys.executable, "-m", "usv_swarm.cli.bridge", self.scenario_path, "--name", name, "--mode", self.mode,
                 "--exit-with-parent", str(os.getpid()), *options, *role_args]
         endpoint, links = self._links(name, None, None)

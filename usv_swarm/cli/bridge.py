@@ -26,9 +26,11 @@ from bridge.node import (EXIT_COMMAND, EXIT_CONFIG, EXIT_LINK, EXIT_NO_HEARTBEAT
 from bridge.profiles import PROFILES, UnknownProfileError
 from bridge.signing import SigningKeyError
 from bridge.stream import BridgeStartError
+from runtime.clocks import use_fifo_scheduling
 from runtime.node import START_TIMEOUT_S
 from runtime.wire import DEFAULT_RUN_ID
 from runtime.zenoh_config import make_config, run_auth_from_environment
+from usv_swarm.cli.arguments import fifo_priority, positive_seconds
 
 
 
@@ -85,10 +87,13 @@ def add_bridge_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPa
     parser.add_argument("--arm", action="store_true", help="arm every vehicle after the mode change")
     parser.add_argument("--mode", choices=("lockstep", "realtime"), default="realtime",
                         help="the run's mode, with mavlink plants; only realtime can serve them")
-    parser.add_argument("--start-timeout", type=float, default=START_TIMEOUT_S, metavar="S",
+    parser.add_argument("--start-timeout", type=positive_seconds, default=START_TIMEOUT_S, metavar="S",
                         help="with mavlink plants: how long to wait for the run to start [s]")
-    parser.add_argument("--input-timeout", type=float, default=5.0, metavar="S",
+    parser.add_argument("--input-timeout", type=positive_seconds, default=5.0, metavar="S",
                         help="with mavlink plants: how long to wait for the recorder at the end [s]")
+    parser.add_argument("--realtime-priority", type=fifo_priority, default=10, metavar="P",
+                        help="realtime: run under SCHED_FIFO at priority P, as the plant, controller and operator "
+                             "nodes do (0: the normal scheduler); where the OS refuses, normally, with a warning")
     parser.add_argument("--exit-with-parent", type=int, metavar="PID", help=argparse.SUPPRESS)
     _add_zenoh_arguments(parser)
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
@@ -132,6 +137,12 @@ def run_from_args(args: argparse.Namespace) -> int:
         from runtime.node import exit_with_parent
 
         exit_with_parent(args.exit_with_parent, EXIT_RUN)
+    if args.mode == "realtime":
+        # Before Zenoh starts its threads, which then inherit the policy: the bridge paces setpoints
+        # and, with mavlink plants, is a plant node on the run's critical path.
+        refused = use_fifo_scheduling(args.realtime_priority)
+        if refused:
+            logging.getLogger("bridge").warning("%s", refused)
     try:
         scenario = load_scenario(args.config) if has_mavlink_plants(args.config) else None
         # A file with a [geo] origin puts every boat's telemetry in its frame, HIL or not.
