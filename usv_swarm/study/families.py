@@ -32,7 +32,7 @@ from usv_swarm.study.spread import paper_rms_radius_m, sim1_course_document
 __all__ = ["FAMILIES", "SCENARIOS", "family_document", "family_scenario", "jitter_starts",
            "target_position", "with_faster_target", "with_obstacle_on_path"]
 
-SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
+SCENARIOS = Path(__file__).resolve().parents[2] / "scenarios"
 JITTER_M = 15.0
 #: The Otter scene is sim 1 scaled by L = 0.2 (scenarios/otter_sim1_static_obstacles.toml), the
 #: 4 m hull's by L = 4/13 (scenarios/hull4m_sim1_limits.toml): the jitter scales with them.

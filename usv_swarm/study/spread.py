@@ -19,7 +19,7 @@ from usv_swarm.scenario import Scenario, parse_scenario
 
 __all__ = ["SIM1_FILE", "paper_rms_radius_m", "settled_rms_radius", "sim1_course_document", "sim1_course_with_n"]
 
-SIM1_FILE = Path(__file__).resolve().parents[1] / "scenarios" / "paper_sim1_static_obstacles.toml"
+SIM1_FILE = Path(__file__).resolve().parents[2] / "scenarios" / "paper_sim1_static_obstacles.toml"
 #: Grid spacing of the start [m]: beyond R_r = 20 m, so no barrier acts at t = 0, and about the
 #: 22 m spacing of a swarm at the paper's density (sigma_d = 80 m^2 for n = 6).
 START_SPACING_M = 25.0
