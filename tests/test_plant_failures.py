@@ -90,3 +90,14 @@ def test_a_failing_fmu_ends_the_run_with_exit_3_one_message_and_an_incomplete_re
     assert metrics["steps"] == 51
     rows = (out / "trajectory.csv").read_text(encoding="utf-8").splitlines()
     assert len(rows) == 1 + 51 * 3
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("mode", ["inprocess", "lockstep"])
+def test_the_error_of_a_run_with_a_progress_bar_is_a_line_of_its_own(tmp_path, faulty_fmu, mode):
+    """The bar is closed before the error is printed: "...262.06step/s]usv-swarm: plant failed" was one line."""
+    proc = run_cli("run", str(faulty_scenario(tmp_path, faulty_fmu, "nan_ok")), "--mode", mode,
+                   "--out", str(tmp_path / "out"), "--no-plots")
+    assert proc.returncode == 3, proc.stderr
+    line = next(ln for ln in proc.stderr.split("\n") if "USV 1, t = 0.51 s" in ln)
+    assert line.startswith("usv-swarm: "), repr(line)

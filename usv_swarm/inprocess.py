@@ -107,9 +107,9 @@ def run_inprocess(scenario: Scenario, out_dir: str | Path | None, *, progress: b
                     else _results_writer(out_dir, scenario_to_dict(scenario), r_r, parquet=wants_parquet(parquet, rows),
                                          foxglove=foxglove_output(mcap, foxglove_ws, rows,
                                                                   scenario.controller.sigma_normalisation)))
-        with recorder as writer:
-            bar = tqdm(total=n_steps, unit="step", disable=not progress, desc=scenario.run.name,
-                       mininterval=0.5)
+        # The bar closes however the loop ends: an error printed after it starts a line of its own.
+        with recorder as writer, tqdm(total=n_steps, unit="step", disable=not progress, desc=scenario.run.name,
+                                      mininterval=0.5) as bar:
             for k in range(n_steps + 1):
                 t = k * dt
                 states = plant.state()

@@ -49,6 +49,5 @@ def build_faulty_fmu(work_dir: Path) -> Path:
     shutil.copyfile(PACKAGE_DIR / "usv3dof" / "model.c", model / "model.c")
     table = (PACKAGE_DIR / "usv3dof" / "variables.toml").read_text(encoding="utf-8")
     table = table.replace('identifier = "usv3dof"', f'identifier = "{MODEL}"', 1)
-    table = table.replace('[units]\n', '[units]\n"1" = {}\n', 1)
     (model / "variables.toml").write_text(table + _FAULT_VARIABLES, encoding="utf-8")
     return build_fmu(MODEL, work_dir, source_root=src)
