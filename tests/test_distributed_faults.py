@@ -80,6 +80,10 @@ class Observer:
         self.session.close()
 
 
+#: Duration of the realtime runs a teleop process steers [s].
+TELEOP_RUN_S = 20.0
+
+
 def run_teleop(*args: str) -> subprocess.CompletedProcess:
     """``usv-swarm teleop ARGS`` as a person runs it, in a process of its own."""
     return subprocess.run([sys.executable, "-m", "usv_swarm.cli.nodes", "teleop", *args], capture_output=True,
@@ -268,7 +272,9 @@ def test_lockstep_block_frames_carry_the_messages_sent_step_by_step(tmp_path):
 
 
 def test_teleop_takes_over_the_target_mid_run(tmp_path):
-    scenario = load_scenario(write_scenario(tmp_path, 3.0, obstacles=False))
+    # Long enough for teleop's own process to start and reach the operator on a loaded host (a 3 s run
+    # ended first there); the command's step comes from the operator's event, not from the clock.
+    scenario = load_scenario(write_scenario(tmp_path, TELEOP_RUN_S, obstacles=False))
     out = tmp_path / "out"
     with Cluster(scenario.source, "realtime", out / "logs") as cluster:
         recorder = start_run(cluster, scenario, out, progress=False)

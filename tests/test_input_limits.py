@@ -6,7 +6,7 @@ import json
 import pytest
 
 from test_cli import run_cli
-from test_distributed_faults import Observer, run_teleop
+from test_distributed_faults import TELEOP_RUN_S, Observer, run_teleop
 from test_distributed_lockstep import write_scenario
 from usv_swarm.distributed import Cluster, start_run, supervise
 from usv_swarm.scenario import load_scenario
@@ -41,7 +41,7 @@ def test_teleop_limits_name_every_field_out_of_range():
 @pytest.mark.slow
 @pytest.mark.timeout(300)
 def test_the_operator_refuses_an_absurd_teleop_command_and_the_run_goes_on(tmp_path):
-    scenario = load_scenario(write_scenario(tmp_path, 3.0, obstacles=False))
+    scenario = load_scenario(write_scenario(tmp_path, TELEOP_RUN_S, obstacles=False))
     out = tmp_path / "out"
     with Cluster(scenario.source, "realtime", out / "logs") as cluster:
         recorder = start_run(cluster, scenario, out, progress=False)

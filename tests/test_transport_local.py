@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from test_distributed_faults import Observer, run_teleop
+from test_distributed_faults import TELEOP_RUN_S, Observer, run_teleop
 from test_distributed_lockstep import assert_same_results, write_scenario
 from usv_swarm.distributed import Cluster, run_distributed, start_run, supervise
 from usv_swarm.inprocess import run_inprocess
@@ -139,7 +139,7 @@ def test_two_runs_of_one_scenario_at_once_never_mix(tmp_path):
 
 
 def test_teleop_steers_the_run_it_names_and_refuses_to_guess(tmp_path):
-    scenario = load_scenario(write_scenario(tmp_path, 6.0, obstacles=False))
+    scenario = load_scenario(write_scenario(tmp_path, TELEOP_RUN_S, obstacles=False))
     outs = [tmp_path / "a", tmp_path / "b"]
     with Cluster(scenario.source, "realtime", outs[0] / "logs", out_dir=outs[0]) as a, \
             Cluster(scenario.source, "realtime", outs[1] / "logs", out_dir=outs[1]) as b:
