@@ -7,10 +7,11 @@
 #
 # PREFIX defaults to ${XDG_CACHE_HOME:-~/.cache}/usv-swarm/sitl. Nothing of ArduPilot goes
 # into this project's tree. Needs git, a C++ toolchain (g++ or clang) and python3 with venv;
-# about 1.5 GB of disk and 7 to 30 min on 2 cores.
+# about 1.5 GB of disk and 30 to 35 min on 2 cores.
 #
 #   scripts/build-sitl.sh                     # clone ArduPilot at $ARDUPILOT_REF, build, install
-#   scripts/build-sitl.sh --source DIR        # build an ArduPilot tree you already have
+#   scripts/build-sitl.sh --source DIR        # build an ArduPilot tree you already have, offline:
+#                                             # its submodules as they are (waf --no-submodule-update)
 #
 # Environment: ARDUPILOT_REPO (default the ArduPilot repository on GitHub), ARDUPILOT_REF
 # (a commit, tag or branch; default the commit the project's SITL tests were run on),
@@ -18,8 +19,8 @@
 set -euo pipefail
 
 ARDUPILOT_REPO=${ARDUPILOT_REPO:-https://github.com/ArduPilot/ardupilot.git}
-# ArduPilot master of 2025-09-02 (Rover 4.7.0-dev), on which tests/test_sitl.py passes.
-ARDUPILOT_REF=${ARDUPILOT_REF:-df83545f0b17c0c66425b3f6162a5c5946fbeaff}
+# ArduPilot master of 2025-09-02 (Rover 4.7.0-dev), which builds and on which tests/test_sitl.py passes.
+ARDUPILOT_REF=${ARDUPILOT_REF:-2b1ddbbeb318f639525071a36e45319436b8a440}
 PREFIX=${PREFIX:-${XDG_CACHE_HOME:-$HOME/.cache}/usv-swarm/sitl}
 JOBS=${JOBS:-$(nproc)}
 WORK=${WORK:-$PREFIX/src}
@@ -27,8 +28,12 @@ WORK=${WORK:-$PREFIX/src}
 source_dir=""
 while [ $# -gt 0 ]; do
     case "$1" in
-        --source) source_dir=$(cd "$2" && pwd); shift 2 ;;
-        -h|--help) sed -n '2,17p' "$0"; exit 0 ;;
+        --source)
+            if [ $# -lt 2 ] || [ ! -d "$2" ]; then
+                echo "error: --source needs the folder of an ArduPilot tree (got '${2:-nothing}')" >&2; exit 2
+            fi
+            source_dir=$(cd "$2" && pwd); shift 2 ;;
+        -h|--help) sed -n '2,18p' "$0"; exit 0 ;;
         *) echo "error: unknown argument $1 (see --help)" >&2; exit 2 ;;
     esac
 done
@@ -47,16 +52,23 @@ if [ -z "$source_dir" ]; then
     git -C "$source_dir" submodule update -q --init --recursive --depth 1
 fi
 
-# waf's Python dependencies in a venv of their own: the project's environment stays as it is.
+# waf's Python dependencies in a venv of their own: the project's environment stays as it is. The
+# venv is made beside its place and moved there only once pip succeeded: a failed install leaves
+# nothing that a later run would trust.
 venv=$PREFIX/venv
 if [ ! -x "$venv/bin/python" ]; then
-    python3 -m venv "$venv"
-    "$venv/bin/python" -m pip install -q empy==3.3.4 pexpect future lxml pymavlink
+    rm -rf "$venv.partial"
+    python3 -m venv "$venv.partial"
+    "$venv.partial/bin/python" -m pip install -q empy==3.3.4 pexpect future lxml pymavlink
+    rm -rf "$venv"
+    mv "$venv.partial" "$venv"
 fi
 
 cd "$source_dir"
 # Lua scripting and networking are not needed by a boat's SITL (waf spells these options so).
-"$venv/bin/python" ./waf configure --board sitl --disable-SCRIPTING --disable-Networking
+# --no-submodule-update: the submodules are checked out above (or are the given tree's); waf would
+# otherwise update them, gtest included, over the network.
+"$venv/bin/python" ./waf configure --board sitl --disable-SCRIPTING --disable-Networking --no-submodule-update
 "$venv/bin/python" ./waf rover -j"$JOBS"
 
 mkdir -p "$PREFIX/bin" "$PREFIX/default_params"
