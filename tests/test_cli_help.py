@@ -110,3 +110,14 @@ def test_build_fmu_list_names_every_buildable_model_with_its_description(capsys)
     assert {"usv3dof", "otter", "usv3dof_enu_deg"} <= {name for name, _ in models}
     usv3dof = next(line for line in lines if line.startswith("usv3dof "))
     assert "3-DOF surge-sway-yaw hull of the paper's 13 m USV (Eq. 1), NED frame" in usv3dof
+
+
+@pytest.mark.parametrize("argv", [["--help"], ["run", "--help"], ["node", "recorder", "--help"], ["console", "--help"]])
+def test_help_imports_none_of_the_numerics(argv):
+    """`--help` builds the parser only: scipy, numba and the controller took it to 2-11 s."""
+    code = ("import sys\nfrom usv_swarm.cli import main\ntry:\n    main(sys.argv[1:])\nexcept SystemExit:\n    pass\n"
+            "heavy = sorted(m for m in ('scipy', 'numba', 'controller', 'pyarrow', 'foxglove', 'matplotlib') "
+            "if m in sys.modules)\nprint('HEAVY', heavy)")
+    proc = subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True, cwd=PROJECT_ROOT,
+                          timeout=120)
+    assert "HEAVY []" in proc.stdout, proc.stdout[-300:] + proc.stderr[-300:]

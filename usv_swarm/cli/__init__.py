@@ -196,6 +196,8 @@ def _format_warning(message, category, filename, lineno, line=None) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    # After the parse: `--help` and a usage error need none of the numerics (scipy, numba: seconds).
     from plants import PlantError
     from usv_swarm.distributed import DistributedRunError
     from usv_swarm.results.plots import ResultsFolderError
@@ -204,7 +206,6 @@ def main(argv: list[str] | None = None) -> int:
     from usv_swarm.scenario import ScenarioError
     from usv_swarm.study import StudySpecError
 
-    args = build_parser().parse_args(argv)
     warnings.formatwarning = _format_warning
     try:
         return args.func(args)

@@ -13,11 +13,13 @@ import signal
 import sys
 import threading
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from usv_swarm.console.live import LiveRun
-from usv_swarm.console.server import ConsoleServer
 from usv_swarm.cli.exit_codes import EXIT_BAD_INPUT, EXIT_RUN_FAILED
 from usv_swarm.cli.arguments import port_number
+
+if TYPE_CHECKING:
+    from usv_swarm.console.live import LiveRun
 
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8765
@@ -106,6 +108,8 @@ def _join(args) -> LiveRun | int:
     import zenoh
 
     try:
+        from usv_swarm.console.live import LiveRun  # here: it imports the controller, which --help needs not
+
         return LiveRun(conf, keys, scenario, where)
     except zenoh.ZError as exc:
         return _fail(f"cannot join {where}: {exc}", EXIT_RUN_FAILED)
@@ -113,6 +117,8 @@ def _join(args) -> LiveRun | int:
 
 def _serve(args, *, live: LiveRun | None = None, replay: dict | None = None) -> int:
     try:
+        from usv_swarm.console.server import ConsoleServer
+
         server = ConsoleServer((args.host, args.port), secrets.token_urlsafe(18), live=live, replay=replay)
     except OSError as exc:
         return _fail(f"--host {args.host} --port {args.port}: cannot listen: {exc.strerror or exc}", EXIT_BAD_INPUT)

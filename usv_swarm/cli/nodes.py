@@ -50,7 +50,7 @@ def add_timing_arguments(parser: argparse.ArgumentParser) -> None:
 
 def add_parquet_argument(parser: argparse.ArgumentParser) -> None:
     """Whether the results get Parquet files beside the CSV files (`usv_swarm.results.parquet`)."""
-    from usv_swarm.results.parquet import AUTO_MIN_TRAJECTORY_ROWS, PARQUET_CHOICES
+    from usv_swarm.results.options import AUTO_MIN_TRAJECTORY_ROWS, PARQUET_CHOICES
 
     parser.add_argument("--parquet", choices=PARQUET_CHOICES, default="auto",
                         help="also write trajectory.parquet, obstacles.parquet, task_errors.parquet: "
@@ -60,7 +60,7 @@ def add_parquet_argument(parser: argparse.ArgumentParser) -> None:
 
 def add_foxglove_arguments(parser: argparse.ArgumentParser) -> None:
     """run.mcap for Foxglove and the live Foxglove WebSocket server (`usv_swarm.results.mcap`)."""
-    from usv_swarm.results.mcap import AUTO_MAX_TRAJECTORY_ROWS, DEFAULT_WS_HOST, MCAP_CHOICES, ws_address_argument
+    from usv_swarm.results.options import AUTO_MAX_TRAJECTORY_ROWS, DEFAULT_WS_HOST, MCAP_CHOICES, ws_address_argument
 
     parser.add_argument("--mcap", choices=MCAP_CHOICES, default="auto",
                         help="also write run.mcap (poses, tau, task error, obstacles, target) to open in Foxglove: "

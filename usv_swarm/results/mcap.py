@@ -53,17 +53,13 @@ from foxglove.messages import (Color, CylinderPrimitive, FrameTransform, Pose, P
 from controller import SigmaNormalisation, sigma_divisor
 from usv_swarm.results.foxglove_encoding import Template, markers, timestamp_field
 from usv_swarm.results.block import StepBlock, repr_texts
+from usv_swarm.results.options import (AUTO_MAX_TRAJECTORY_ROWS, DEFAULT_WS_HOST, MCAP_CHOICES,  # noqa: F401
+                                       FoxgloveOptionError, parse_ws_address, wants_mcap, ws_address_argument)
 
 MCAP_NAME = "run.mcap"
 MCAP_TMP_NAME = MCAP_NAME + ".tmp"
-MCAP_CHOICES = ("auto", "on", "off")
-#: USVs x steps up to which `--mcap auto` writes run.mcap: 20 x paper simulation 1; its cost
-#: per row is in docs/performance.md.
-AUTO_MAX_TRAJECTORY_ROWS = 10**6
 FRAME = "ned"
 WORLD = "world"
-#: Live view: bound to the loopback interface unless a host is given.
-DEFAULT_WS_HOST = "127.0.0.1"
 #: world (x east, y north, z up) -> ned (x north, y east, z down): a half turn about (1, 1, 0)/sqrt 2.
 _NED_IN_WORLD = Quaternion(x=math.sqrt(0.5), y=math.sqrt(0.5), z=0.0, w=0.0)
 _SAFE_COLOR = Color(r=0.85, g=0.1, b=0.1, a=0.6)
@@ -95,37 +91,8 @@ TASK_ERROR_SCHEMA = _number_schema("usv_swarm.TaskError", {
     "target_x": "target north [m]", "target_y": "target east [m]", "sigma_m2": "commanded sigma_d [m^2]"})
 
 
-class FoxgloveOptionError(ValueError):
-    """A `--mcap` or `--foxglove-ws` value that cannot be used; the message names the option."""
-
-
 class LiveServerError(OSError):
     """The live server cannot listen at its `--foxglove-ws` address (in use, not this host's)."""
-
-
-def wants_mcap(choice: str, trajectory_rows: int) -> bool:
-    """Whether a run with `trajectory_rows` rows (USVs x steps) writes run.mcap under `choice`."""
-    if choice not in MCAP_CHOICES:
-        raise FoxgloveOptionError(f"--mcap {choice!r}: expected one of {', '.join(MCAP_CHOICES)}")
-    return choice == "on" or (choice == "auto" and trajectory_rows <= AUTO_MAX_TRAJECTORY_ROWS)
-
-
-def parse_ws_address(text: str) -> tuple[str, int]:
-    """``[HOST:]PORT`` of `--foxglove-ws` as (host, port); the host defaults to the loopback interface."""
-    host, sep, port = text.rpartition(":")
-    host = host.strip("[]") if sep else DEFAULT_WS_HOST
-    if not port.isdigit() or not 0 <= int(port) <= 65535 or (sep and not host):
-        raise FoxgloveOptionError(f"--foxglove-ws {text!r}: expected [HOST:]PORT, PORT an integer in 0-65535")
-    return host, int(port)
-
-
-def ws_address_argument(text: str) -> str:
-    """argparse type of `--foxglove-ws`: `text` if `parse_ws_address` takes it, else argparse's error."""
-    try:
-        parse_ws_address(text)
-    except FoxgloveOptionError as exc:
-        raise argparse.ArgumentTypeError(str(exc).removeprefix("--foxglove-ws ")) from None
-    return text
 
 
 @dataclass(frozen=True)

@@ -20,10 +20,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-PARQUET_CHOICES = ("auto", "on", "off")
-#: USVs x steps from which `--parquet auto` writes the Parquet files: about 200 MB of
-#: trajectory.csv, some 10 s of parsing for `usv-swarm plot` on the project's machine.
-AUTO_MIN_TRAJECTORY_ROWS = 10**6
+from usv_swarm.results.options import AUTO_MIN_TRAJECTORY_ROWS, PARQUET_CHOICES, wants_parquet  # noqa: F401
+
 #: Rows buffered per table before a row group is written (~5 MB of trajectory).
 ROW_GROUP_ROWS = 1 << 16
 _ID_COLUMNS = ("usv", "obstacle")
@@ -31,13 +29,6 @@ _ID_COLUMNS = ("usv", "obstacle")
 
 def parquet_name(csv_name: str) -> str:
     return csv_name.removesuffix(".csv") + ".parquet"
-
-
-def wants_parquet(choice: str, trajectory_rows: int) -> bool:
-    """Whether a run with `trajectory_rows` rows (USVs x steps) writes Parquet under `choice`."""
-    if choice not in PARQUET_CHOICES:
-        raise ValueError(f"--parquet {choice!r}: expected one of {', '.join(PARQUET_CHOICES)}")
-    return choice == "on" or (choice == "auto" and trajectory_rows >= AUTO_MIN_TRAJECTORY_ROWS)
 
 
 class ParquetTables:

@@ -24,7 +24,7 @@ import sys
 import time
 from pathlib import Path
 
-from usv_swarm.results import ResultsWriteError, ResultsWriter, close_abandoned
+from usv_swarm.results.writer import ResultsWriteError, ResultsWriter, close_abandoned
 from usv_swarm.results.mcap import FoxgloveOutput
 from usv_swarm.results.steps import BlockRecorder
 

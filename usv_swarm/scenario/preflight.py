@@ -20,8 +20,10 @@ import os
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from usv_swarm.scenario import Scenario
+if TYPE_CHECKING:  # the command line's --help reads this module's limits: no controller import for them
+    from usv_swarm.scenario import Scenario
 
 #: Runs longer than this need --long-run: 10^6 steps is 2.8 h of simulated time at the
 #: paper's 0.01 s step, 125 times its longest simulation.
