@@ -34,3 +34,14 @@ def faulty_fmu(tmp_path_factory) -> Path:
     from faulty_fmu.build import build_faulty_fmu
 
     return build_faulty_fmu(tmp_path_factory.mktemp("faulty_fmu"))
+
+
+@pytest.fixture(autouse=True)
+def same_scheduler_after_each_test():
+    """A test that leaves this process under SCHED_FIFO (the bridge's command line called in process did)
+    hands the policy to every node process the later tests start, and they starve the host."""
+    import os
+
+    before = os.sched_getscheduler(0)
+    yield
+    assert os.sched_getscheduler(0) == before, "the test changed the test process's scheduling policy"

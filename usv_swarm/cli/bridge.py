@@ -125,6 +125,22 @@ def _config_from_args(args: argparse.Namespace, scenario=None) -> BridgeConfig:
     return config.with_signing_key(args.signing_key) if args.signing_key else config
 
 
+def node_from_args(args: argparse.Namespace) -> int:
+    """``usv-swarm node bridge`` as its own process: under SCHED_FIFO in realtime runs, then `run_from_args`.
+
+    Only here, in the node's own process: a policy set in a process that runs the bridge in a thread
+    (a test, a user's script) would pass to every process it starts (a test suite whose nodes all ran
+    under SCHED_FIFO starved its host).
+    """
+    if args.mode == "realtime":
+        # Before Zenoh starts its threads, which then inherit the policy: the bridge paces setpoints
+        # and, with mavlink plants, is a plant node on the run's critical path.
+        refused = use_fifo_scheduling(args.realtime_priority)
+        if refused:
+            logging.getLogger("bridge").warning("%s", refused)
+    return run_from_args(args)
+
+
 def run_from_args(args: argparse.Namespace) -> int:
     """Run ``usv-swarm node bridge`` with parsed `args`; return the exit code."""
     from runtime.errors import RunEnded, StartRefused
@@ -137,12 +153,6 @@ def run_from_args(args: argparse.Namespace) -> int:
         from runtime.node import exit_with_parent
 
         exit_with_parent(args.exit_with_parent, EXIT_RUN)
-    if args.mode == "realtime":
-        # Before Zenoh starts its threads, which then inherit the policy: the bridge paces setpoints
-        # and, with mavlink plants, is a plant node on the run's critical path.
-        refused = use_fifo_scheduling(args.realtime_priority)
-        if refused:
-            logging.getLogger("bridge").warning("%s", refused)
     try:
         scenario = load_scenario(args.config) if has_mavlink_plants(args.config) else None
         # A file with a [geo] origin puts every boat's telemetry in its frame, HIL or not.
@@ -217,4 +227,4 @@ def run_export_from_args(args: argparse.Namespace) -> int:
 if __name__ == "__main__":
     from usv_swarm.cli.help import HelpfulParser
 
-    sys.exit(run_from_args(add_bridge_arguments(HelpfulParser(prog="python -m usv_swarm.cli.bridge")).parse_args()))
+    sys.exit(node_from_args(add_bridge_arguments(HelpfulParser(prog="python -m usv_swarm.cli.bridge")).parse_args()))

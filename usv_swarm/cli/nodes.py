@@ -127,13 +127,13 @@ def register_commands(subparsers):
                               **command_text("router"))
     add_zenoh_arguments(p, swarm=False)
     p.set_defaults(func=_cmd_router)
-    from usv_swarm.cli.bridge import add_bridge_arguments, run_from_args
+    from usv_swarm.cli.bridge import add_bridge_arguments, node_from_args
 
     r = roles.add_parser("bridge", help="MAVLink bridge: tau to a boat's autopilot, one link per USV",
                          description="The MAVLink bridge: each USV's tau to its boat's autopilot as setpoints, "
                                      "its telemetry back (docs/mavlink.md, docs/hil.md).")
     add_bridge_arguments(r)
-    r.set_defaults(func=run_from_args)
+    r.set_defaults(func=node_from_args)
     from usv_swarm.cli.certs import add_certs_command
 
     add_certs_command(subparsers)
