@@ -18,6 +18,7 @@ import sys
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Protocol
 
 import numpy as np
@@ -68,6 +69,29 @@ ZENOH_RUNTIME = "(rx: (handover: app), acc: (handover: app), net: (handover: app
 def node_runtime():
     """Make this process's Zenoh runtime the nodes' (`ZENOH_RUNTIME`); a user's own setting stays."""
     os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)
+
+
+def process_memory_mb() -> dict:
+    """This process's own memory [MB]: ``peak_rss_mb``, its resident set's high-water mark, and where
+    Linux tells, ``pss_mb`` now, its proportional set (each page shared by k processes counts 1/k).
+
+    The peak is /proc/self/status's VmHWM, the high-water mark of this process's own memory map:
+    getrusage's ru_maxrss outlives exec, so a node started by a 761 MB launcher reported 761 MB
+    whatever it used. The PSS of the nodes of a run add up without counting a shared page twice.
+    """
+    memory = {}
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                memory["peak_rss_mb"] = round(int(line.split()[1]) / 1024, 1)
+        for line in Path("/proc/self/smaps_rollup").read_text().splitlines():
+            if line.startswith("Pss:"):
+                memory["pss_mb"] = round(int(line.split()[1]) / 1024, 1)
+    except OSError:  # not Linux: the rusage figure, which is the process's own where exec resets it
+        pass
+    if "peak_rss_mb" not in memory:
+        memory["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
+    return memory
 
 
 def exit_with_parent(pid: int, code: int):
@@ -228,9 +252,9 @@ class Node(Inbox):
         self._event_pub.put(json.dumps(doc))
 
     def own_stats(self) -> dict:
-        """What every node reports about itself: messages dropped, peak memory, CPU time so far."""
+        """What every node reports about itself: messages dropped, memory (`process_memory_mb`), CPU time so far."""
         usage = resource.getrusage(resource.RUSAGE_SELF)
-        return {"dropped": sum(self.drops.values()), "peak_rss_mb": round(usage.ru_maxrss / 1024, 1),
+        return {"dropped": sum(self.drops.values()), **process_memory_mb(),
                 "cpu_s": round(usage.ru_utime + usage.ru_stime, 2), "scheduling": clocks.scheduling}
 
     def announce_finished(self, stats: dict):

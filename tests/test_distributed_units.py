@@ -407,3 +407,18 @@ def test_after_an_abort_the_recorder_takes_every_members_data_up_to_its_last_wor
              for kind in ("state", "tau")}
     assert steps == {"state": list(range(51)), "tau": list(range(51))}
     assert [a.source for a in aborts] == ["controller"] and "controller stops" in aborts[0].reason
+
+
+def test_a_nodes_memory_is_its_own_not_its_launchers():
+    """A launcher that held 600 MB starts a process: ru_maxrss carries the 600 MB over exec (every node
+    of a sim 1 run reported the launcher's 761.3 MB), the node's own peak does not."""
+    child = ("import json, resource\nfrom runtime.node import process_memory_mb\n"
+             "print(json.dumps({**process_memory_mb(), 'ru_maxrss_mb': resource.getrusage(resource.RUSAGE_SELF)"
+             ".ru_maxrss / 1024}))")
+    launcher = ("import subprocess, sys\nheld = bytearray(600 * 2**20)\n"
+                "print(subprocess.run([sys.executable, '-c', sys.argv[1]], capture_output=True, text=True).stdout)")
+    out = subprocess.run([sys.executable, "-c", launcher, child], capture_output=True, text=True, timeout=120,
+                         cwd=PROJECT_ROOT)
+    memory = json.loads(out.stdout)
+    assert memory["ru_maxrss_mb"] > 600  # what getrusage says: the launcher's
+    assert memory["peak_rss_mb"] < 300 and 0 < memory["pss_mb"] <= memory["peak_rss_mb"], memory

@@ -284,6 +284,9 @@ def _run(node: Node, assembler: StepAssembler, writer: ResultsWriter, progress_l
     extra = {"mode": plan.mode, "plant_nodes": len(plan.plants), "loop_wall_time_s": loop_wall,
              "nodes": nodes, "dropped_messages": sum(s.get("dropped", 0) for s in nodes.values()),
              "peak_rss_mb_total": round(sum(s.get("peak_rss_mb", 0.0) for s in nodes.values()), 1)}
+    if all("pss_mb" in s for s in nodes.values()):
+        # The nodes' memory together, each shared page once: their PSS as each finished.
+        extra["pss_mb_total"] = round(sum(s["pss_mb"] for s in nodes.values()), 1)
     if plan.mode == "realtime":
         plants = [nodes[f"plant/{n}"] for n in plan.names("plant") if f"plant/{n}" in nodes]
         # Step k of a realtime run is due at t0_wall_ns + k step_s: trajectory.csv's t on the wall
