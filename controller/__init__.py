@@ -92,7 +92,8 @@ from .safety import (
     usv_reach_terms,
 )
 from .law import control_law
-from .swarm import ControlOutput, ControlStep, FilterState, TaskCommand, control_step, initial_filter_state, warm_up
+from .swarm import (ControlOutput, ControlStep, FilterState, NonFiniteState, TaskCommand, control_step,
+                    initial_filter_state, warm_up)
 from .teleop import (
     SwarmCollapsedError,
     apply_task_jacobian_pinv,
@@ -118,6 +119,7 @@ __all__ = [
     "HullModelError",
     "InsideSafeRadius",
     "NeighbourSearch",
+    "NonFiniteState",
     "PRESETS",
     "SigmaNormalisation",
     "SafetyFilter",
@@ -185,5 +187,4 @@ __all__ = [
     "wrap_angle",
     "yaw_gains",
     "warm_up",
-    "yaw_moment",
-]
+    "yaw_moment",]

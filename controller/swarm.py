@@ -151,6 +151,16 @@ def _check_fleet(hull, params, dt) -> None:
         raise ValueError(f"dt must be a positive finite number of seconds, got {dt!r}")
 
 
+class NonFiniteState(ValueError):
+    """Some USVs' eta or nu is not finite: a fault of those USVs (`rows`, in the swarm's order), for which
+    the law gives no tau; the caller stops the run safely as for any failed plant, never sends a NaN tau."""
+
+    def __init__(self, rows: list[int], eta: np.ndarray, nu: np.ndarray):
+        self.rows = rows
+        super().__init__(f"the state of the USVs in rows {rows} is not finite (first: eta = {eta[rows[0]].tolist()}, "
+                         f"nu = {nu[rows[0]].tolist()}): no tau is computed from it")
+
+
 def _check_step(eta, nu, command, obstacle_positions, r_o, R_o, n, margin, filter_state, obstacle_velocities) -> bool:
     """Raise for inputs the law cannot take; return whether any obstacle moves."""
     # Positional parameters: a swapped argument must fail here, not deep in the law.
@@ -163,6 +173,9 @@ def _check_step(eta, nu, command, obstacle_positions, r_o, R_o, n, margin, filte
         raise ValueError(f"hull describes {n} USVs, eta has {eta.shape[0]}")
     if nu.shape != (n, 3):
         raise ValueError(f"nu must have shape ({n}, 3) like eta, got {nu.shape}")
+    if not (np.isfinite(eta).all() and np.isfinite(nu).all()):
+        rows = np.flatnonzero(~(np.isfinite(eta).all(axis=1) & np.isfinite(nu).all(axis=1))).tolist()
+        raise NonFiniteState(rows, eta, nu)
     if filter_state.psi_a.shape != (n,) or filter_state.psi_a_dot.shape != (n,):
         raise ValueError(
             f"filter_state must hold ({n},) arrays, got {filter_state.psi_a.shape} and "

@@ -9,6 +9,7 @@ from controller import (
     CentreFeedback,
     ControllerParams,
     ControlStep,
+    NonFiniteState,
     FilterState,
     HullModel,
     TaskCommand,
@@ -287,3 +288,16 @@ def test_where_numpy_math_is_libm_the_compiled_arctan2_and_log1p_round_as_numpy(
         y, x = rng.normal(0.0, scale, 200_000), rng.normal(0.0, scale, 200_000)
         np.testing.assert_array_equal(numpy_arctan2(y, x), np.arctan2(y, x))
         np.testing.assert_array_equal(numpy_log1p(np.abs(x)), np.log1p(np.abs(x)))
+
+
+@pytest.mark.parametrize("field, row, column", [("eta", 3, 0), ("eta", 0, 2), ("nu", 6, 1)])
+@pytest.mark.parametrize("value", [np.nan, np.inf])
+def test_a_non_finite_state_is_a_fault_of_its_usv_never_a_nan_tau(field, row, column, value):
+    eta, nu, command, obstacles, r_o, R_o, hull, state = make_case()
+    {"eta": eta, "nu": nu}[field][row, column] = value
+    step = ControlStep(hull, ControllerParams(), DT)
+    for call in (lambda: control_step(eta, nu, command, obstacles, r_o, R_o, hull, ControllerParams(), state, DT),
+                 lambda: step(eta, nu, command, obstacles, r_o, R_o, state)):
+        with pytest.raises(NonFiniteState, match=rf"rows \[{row}\] is not finite") as err:
+            call()
+        assert err.value.rows == [row]

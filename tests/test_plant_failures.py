@@ -101,3 +101,26 @@ def test_the_error_of_a_run_with_a_progress_bar_is_a_line_of_its_own(tmp_path, f
     assert proc.returncode == 3, proc.stderr
     line = next(ln for ln in proc.stderr.split("\n") if "USV 1, t = 0.51 s" in ln)
     assert line.startswith("usv-swarm: "), repr(line)
+
+
+def test_a_plant_that_lets_a_non_finite_state_through_ends_the_in_process_run_naming_the_usv(tmp_path):
+    """FmuPlant refuses a non-finite state itself; a plant of the user's may not: the controller refuses
+    it (`controller.NonFiniteState`) and the run ends naming the USV and the time, without a NaN tau."""
+    from plants.numpy_hull import NumpyHullPlant
+    from usv_swarm.inprocess import run_inprocess
+    from usv_swarm.scenario import load_scenario
+
+    class Leaky(NumpyHullPlant):
+        def state(self):
+            states = super().state()
+            if self.time_s >= 0.5:
+                states[2, 0] = np.nan
+            return states
+
+    scenario = load_scenario(write_scenario(tmp_path, 2.0, n_usv=3, obstacles=False))
+    plant = Leaky(scenario.usv_ids, {"m11": 120e3, "m22": 177.9e3, "m33": 636e5, "du": 215e2, "dv": 147e3,
+                                     "dr": 802e4})
+    with pytest.raises(PlantError, match=r"^USV 3, t = 0.5 s: the state of the USVs in rows \[2\] is not finite"):
+        run_inprocess(scenario, tmp_path / "out", progress=False, plant=plant)
+    metrics = json.loads((tmp_path / "out" / "metrics.json").read_text(encoding="utf-8"))
+    assert metrics["complete"] is False and metrics["steps"] == 50

@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 from fmpy import read_model_description
 
-from controller import warm_up
-from plants import CompositePlant, FmuPlant, Plant
+from controller import NonFiniteState, warm_up
+from plants import CompositePlant, FmuPlant, Plant, PlantError
 from plants.environment import Environment
 from plants.fmu_exporters import embedded_python
 from plants.process import ProcessPlant
@@ -115,7 +115,10 @@ def run_inprocess(scenario: Scenario, out_dir: str | Path | None, *, progress: b
                 states = plant.state()
                 X_h, X_h_dot = scenario.command(t)
                 obs_pos, obs_vel, obs_safe, obs_avoid = scenario.obstacle_arrays(t)
-                out = controller.step(states, X_h, X_h_dot, obs_pos, obs_vel, obs_safe, obs_avoid)
+                try:
+                    out = controller.step(states, X_h, X_h_dot, obs_pos, obs_vel, obs_safe, obs_avoid)
+                except NonFiniteState as exc:  # a plant of the user's that let one through: its fault
+                    raise PlantError(str(exc), vehicle_id=plant.vehicle_ids[exc.rows[0]], time_s=t) from None
                 tau = np.column_stack([out.tau_u, out.tau_r])
                 writer.record(t, plant.vehicle_ids, states, tau, out.psi_err, obstacle_ids, obs_pos,
                               obs_safe, obs_avoid, out.e_h, X_h[:2], out.saturated_u, out.saturated_r,
