@@ -1,5 +1,6 @@
 """Scenario files: the paper's scenarios load; every kind of bad value is named, all at once."""
 
+import dataclasses
 import subprocess
 import sys
 
@@ -198,3 +199,57 @@ def test_a_track_position_is_np_interp_to_the_bit_and_its_velocity_the_segments_
                 dt = times[k + 1] - times[k]
                 slope = [(xs[k + 1] - xs[k]) / dt, (ys[k + 1] - ys[k]) / dt]
                 np.testing.assert_array_equal(track.velocity(t), slope, err_msg=f"t = {t!r}, track {track}")
+
+
+def _written_back(scenario, folder):
+    import tomli_w
+
+    path = folder / f"{scenario.run.name}-again.toml"
+    path.write_bytes(tomli_w.dumps(scenario_to_dict(scenario)).encode())
+    return load_scenario(path)
+
+
+def _same_scenario(a, b):
+    """The same scenario whatever file it came from: its document and what it runs on, sources aside."""
+    assert scenario_to_dict(a) == scenario_to_dict(b)
+    assert a.usvs == b.usvs and a.obstacles == b.obstacles and a.environment == b.environment
+    assert a.controller == b.controller and a.geo == b.geo
+    strip = (lambda c: None if c is None else dataclasses.replace(c, source="", signing_key_file=c.signing_key_file
+                                                                   and c.signing_key_file.resolve()))
+    assert strip(a.bridge) == strip(b.bridge)
+
+
+@pytest.mark.parametrize("path", sorted((PROJECT_ROOT / "scenarios").glob("*.toml")), ids=lambda p: p.name)
+def test_every_scenario_written_back_and_read_again_is_the_same_scenario(tmp_path, path):
+    scenario = load_scenario(path)
+    _same_scenario(scenario, _written_back(scenario, tmp_path))
+
+
+@pytest.mark.parametrize("family", ["jittered_starts", "ship_crossings", "n_usvs", "other_hulls"])
+@pytest.mark.parametrize("seed", [1, 7])
+def test_every_generated_study_scenario_written_back_is_the_same_scenario(tmp_path, family, seed):
+    from usv_swarm.study.families import family_scenario
+
+    scenario = family_scenario(family, seed)
+    _same_scenario(scenario, _written_back(scenario, tmp_path))
+
+
+def test_a_scenario_with_mavlink_plants_and_a_bridge_keeps_both_when_written_back(tmp_path):
+    """`plant = "mavlink"` and `[bridge]` were dropped: the scenario read again had no boats and no links."""
+    key = tmp_path / "keys" / "signing.key"
+    key.parent.mkdir()
+    key.write_bytes(bytes(range(32)))
+    text = ('[run]\nname = "hil"\nswarm = "hil"\nstep_s = 0.05\nduration_s = 2.0\n'
+            "[geo]\norigin = [63.4, 10.4]\n[operator]\nsigma_m2 = 80.0\ntarget = [[0.0, 0.0, 0.0]]\n"
+            '[[usv]]\nid = 1\nx = 0.0\ny = 0.0\npsi = 0.0\nplant = "mavlink"\n'
+            "[[usv]]\nid = 2\nx = 20.0\ny = 0.0\npsi = 0.0\n"
+            '[bridge]\nprofile = "ardupilot-guided"\nsigning_key_file = "keys/signing.key"\n'
+            '[[bridge.links]]\nusv = 1\nurl = "udpout:127.0.0.1:14550"\ntarget_system = 1\n')
+    (tmp_path / "hil.toml").write_text(text, encoding="utf-8")
+    scenario = load_scenario(tmp_path / "hil.toml")
+    elsewhere = tmp_path / "results"
+    elsewhere.mkdir()
+    again = _written_back(scenario, elsewhere)
+    assert again.mavlink_usv_ids == (1,) and again.bridge is not None
+    assert again.bridge.signing_key_file.resolve() == key.resolve()
+    _same_scenario(scenario, again)

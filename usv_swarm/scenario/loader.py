@@ -9,6 +9,7 @@ silent default. The format is documented in docs/scenarios.md.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import tomllib
 from pathlib import Path
@@ -207,13 +208,16 @@ def parse_scenario(raw: dict, source: str, base_dir: Path) -> Scenario:
                 rd.problem(f"usv[{i}]", {"x": usv.initial_state[0], "y": usv.initial_state[1]},
                            f"starts {d:.3g} m from obstacle {ob.id}, inside its safe radius "
                            f"{ob.radius_safe_m} m")
-    bridge = None
+    bridge = bridge_table = None
     bridge_failed = False
     if "bridge" in raw:
         from bridge.config import BridgeConfigError, parse_bridge_config
 
         try:
             bridge = parse_bridge_config(raw["bridge"], source)
+            bridge_table = json.loads(json.dumps(raw["bridge"]))  # a deep copy, plain TOML types
+            if bridge.signing_key_file is not None:
+                bridge_table["signing_key_file"] = str(Path(bridge.signing_key_file).resolve())
         except BridgeConfigError as exc:
             rd.problems.extend(exc.problems)
             bridge_failed = True
@@ -245,7 +249,7 @@ def parse_scenario(raw: dict, source: str, base_dir: Path) -> Scenario:
         raise ScenarioError(source, rd.problems)
     return Scenario(source=source, run=run, hulls=MappingProxyType(hulls), usvs=tuple(usvs), operator=operator,
                     obstacles=tuple(obstacles), controller=controller, bridge=bridge, geo=geo,
-                    environment=environment)
+                    environment=environment, bridge_table=bridge_table)
 
 
 def _read_environment(rd: Reader, raw: Any) -> EnvironmentSpec | None:
@@ -345,6 +349,8 @@ def scenario_to_dict(s: Scenario) -> dict:
         doc["geo"] = {"origin": [s.geo.lat_deg, s.geo.lon_deg]}
     if s.environment is not None:
         doc["environment"] = s.environment.to_dict()
+    if s.bridge_table is not None:
+        doc["bridge"] = s.bridge_table
     doc.update({
         "hull": hull_to_dict(s.hulls[DEFAULT_HULL]),
         "hulls": {name: hull_to_dict(h) for name, h in s.hulls.items() if name != DEFAULT_HULL},
@@ -352,7 +358,7 @@ def scenario_to_dict(s: Scenario) -> dict:
         "operator": ({"sigma_m2": s.operator.sigma_m2} if s.operator.rms_radius_m is None
                      else {"rms_radius_m": s.operator.rms_radius_m}) | {"target": _track_rows(s.operator.target)},
         "usv": [dict(zip(("id", "x", "y", "psi", "u", "v", "r", "hull"), (u.id, *u.initial_state, u.hull)))
-                for u in s.usvs],
+                | ({"plant": u.plant} if u.plant != "fmu" else {}) for u in s.usvs],
         "obstacle": [{"id": o.id, "track": _track_rows(o.track), "radius_safe_m": o.radius_safe_m,
                       "radius_avoid_m": o.radius_avoid_m} for o in s.obstacles],
     })

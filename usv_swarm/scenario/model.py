@@ -215,6 +215,9 @@ class Scenario:
     geo: GeoOrigin | None = None
     #: The current and wind the hulls float in (`[environment]`); None: still water and still air.
     environment: EnvironmentSpec | None = None
+    #: The `[bridge]` table as read, its relative paths made absolute: what `scenario_to_dict` writes
+    #: back, so that the scenario read again has the same `bridge`.
+    bridge_table: Mapping | None = None
 
     @property
     def usv_ids(self) -> tuple[int, ...]:
