@@ -15,35 +15,28 @@ node in a realtime distributed run (`bridge.hil`) and ends with the run.
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import signal
-import sys
 import threading
 import time
-import tomllib
 from contextlib import ExitStack, contextmanager
-from dataclasses import replace
 from pathlib import Path
 
 import zenoh
 
 from bridge.clock import Clock, MonotonicClock, PeriodicTimer
-from bridge.config import BridgeConfig, BridgeConfigError, parse_bridge_config
-from bridge.export import ExportError, export_tlogs
+from bridge.config import BridgeConfig
+from bridge.connection import LinkError
 from bridge.hil import HilConfigError, hil_usv_ids, run_hil
 from bridge.hub import HeartbeatPump, ReceiveHub
-from bridge.connection import LinkError, LinkOpenError
 from bridge.link import MavlinkLink, StatusText
-from bridge.profiles import PROFILES, UnknownProfileError
-from bridge.signing import SigningKeyError, load_signing_key
-from bridge.stream import Bridge, BridgeStartError, start_links
+from bridge.signing import load_signing_key
+from bridge.stream import Bridge, start_links
 from bridge.tlog import TlogWriter, tlog_path
 from runtime.geo import GeoOrigin
 from runtime.node import START_TIMEOUT_S
 from runtime.wire import DEFAULT_RUN_ID, MsgType, WireError, Keys, decode, encode
-from runtime.zenoh_config import make_config, run_auth_from_environment
 
 logger = logging.getLogger(__name__)
 

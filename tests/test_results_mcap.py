@@ -30,8 +30,8 @@ from test_results_failures import small_disk  # noqa: F401 (a fixture)
 from usv_swarm.distributed import run_distributed
 from usv_swarm.inprocess import run_inprocess
 from usv_swarm.results import ResultsWriter, close_abandoned
-from usv_swarm.results.mcap import (AUTO_MAX_TRAJECTORY_ROWS, MCAP_NAME, MCAP_TMP_NAME, FoxgloveLog,
-                                    FoxgloveOptionError, FoxgloveOutput, foxglove_output, parse_ws_address, wants_mcap)
+from usv_swarm.results.mcap import MCAP_NAME, MCAP_TMP_NAME, FoxgloveLog, FoxgloveOutput, foxglove_output
+from usv_swarm.results.options import AUTO_MAX_TRAJECTORY_ROWS, FoxgloveOptionError, parse_ws_address, wants_mcap
 from usv_swarm.scenario import load_scenario
 
 pytestmark = pytest.mark.timeout(180)

@@ -12,7 +12,7 @@ from usv_swarm.results import parquet as results_parquet
 from usv_swarm.inprocess import run_inprocess
 from usv_swarm.results.plots import plot_results
 from usv_swarm.results.block import CSV_COLUMNS
-from usv_swarm.results.parquet import AUTO_MIN_TRAJECTORY_ROWS, wants_parquet
+from usv_swarm.results.options import AUTO_MIN_TRAJECTORY_ROWS, wants_parquet
 from usv_swarm.scenario import load_scenario
 
 PLOTS = {"paths.png", "task_errors.png", "yaw_error_usv1.png", "thrust_usv1.png", "yaw_moment_usv1.png"}

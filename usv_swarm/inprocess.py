@@ -18,7 +18,7 @@ from usv_swarm.results import ResultsWriter
 from usv_swarm.results.mcap import FoxgloveOutput, foxglove_output
 from usv_swarm.results.process import ResultsProcess, can_fork
 from usv_swarm.results.steps import MetricsOnly
-from usv_swarm.results.parquet import wants_parquet
+from usv_swarm.results.options import wants_parquet
 from usv_swarm.scenario import HullSpec, Scenario, scenario_to_dict
 
 

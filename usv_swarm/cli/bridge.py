@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-import tomllib
 from dataclasses import replace
 from pathlib import Path
 
@@ -27,6 +26,7 @@ from bridge.profiles import PROFILES, UnknownProfileError
 from bridge.signing import SigningKeyError
 from bridge.stream import BridgeStartError
 from runtime.clocks import use_fifo_scheduling
+from runtime.geo import GeoOrigin
 from runtime.node import START_TIMEOUT_S
 from runtime.wire import DEFAULT_RUN_ID
 from runtime.zenoh_config import make_config, run_auth_from_environment
@@ -37,15 +37,12 @@ from usv_swarm.cli.arguments import fifo_priority, positive_seconds
 
 def read_bridge_table(path: Path | str) -> dict:
     """The raw `[bridge]` table of a TOML file (a scenario); `BridgeConfigError` if there is none."""
+    from usv_swarm.scenario import ScenarioError, read_toml
+
     try:
-        with open(path, "rb") as f:
-            document = tomllib.load(f)
-    except OSError as exc:
-        raise BridgeConfigError(str(path), [f"cannot read the file: {exc.strerror}"]) from None
-    except tomllib.TOMLDecodeError as exc:
-        raise BridgeConfigError(str(path), [f"not valid TOML: {exc}"]) from None
-    except UnicodeDecodeError as exc:
-        raise BridgeConfigError(str(path), [f"not UTF-8 text (byte {exc.start}): TOML files are UTF-8"]) from None
+        document = read_toml(path)
+    except ScenarioError as exc:
+        raise BridgeConfigError(str(path), exc.problems) from None
     if "bridge" not in document:
         raise BridgeConfigError(str(path), ["bridge: section missing"])
     return document["bridge"]
@@ -53,10 +50,11 @@ def read_bridge_table(path: Path | str) -> dict:
 
 def has_mavlink_plants(path: Path | str) -> bool:
     """Whether the TOML file is a scenario with a `[[usv]]` whose ``plant = "mavlink"``."""
+    from usv_swarm.scenario import ScenarioError, read_toml
+
     try:
-        with open(path, "rb") as f:
-            document = tomllib.load(f)
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+        document = read_toml(path)
+    except ScenarioError:
         return False  # read_bridge_table says why
     usvs = document.get("usv", [])
     return isinstance(usvs, list) and any(isinstance(u, dict) and u.get("plant") == "mavlink" for u in usvs)

@@ -37,7 +37,7 @@ from runtime.handshake import await_start
 from usv_swarm.nodes.controller import expected_inputs
 from usv_swarm.results import ResultsWriteError, ResultsWriter
 from usv_swarm.results.mcap import foxglove_output
-from usv_swarm.results.parquet import wants_parquet
+from usv_swarm.results.options import wants_parquet
 from usv_swarm.scenario import scenario_to_dict
 from runtime.wire import TauFlag
 

@@ -35,7 +35,6 @@ reach a minute by 10^7 rows.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
@@ -53,8 +52,7 @@ from foxglove.messages import (Color, CylinderPrimitive, FrameTransform, Pose, P
 from controller import SigmaNormalisation, sigma_divisor
 from usv_swarm.results.foxglove_encoding import Template, markers, timestamp_field
 from usv_swarm.results.block import StepBlock, repr_texts
-from usv_swarm.results.options import (AUTO_MAX_TRAJECTORY_ROWS, DEFAULT_WS_HOST, MCAP_CHOICES,  # noqa: F401
-                                       FoxgloveOptionError, parse_ws_address, wants_mcap, ws_address_argument)
+from usv_swarm.results.options import parse_ws_address, wants_mcap
 
 MCAP_NAME = "run.mcap"
 MCAP_TMP_NAME = MCAP_NAME + ".tmp"

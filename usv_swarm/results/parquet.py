@@ -20,8 +20,6 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from usv_swarm.results.options import AUTO_MIN_TRAJECTORY_ROWS, PARQUET_CHOICES, wants_parquet  # noqa: F401
-
 #: Rows buffered per table before a row group is written (~5 MB of trajectory).
 ROW_GROUP_ROWS = 1 << 16
 _ID_COLUMNS = ("usv", "obstacle")

@@ -7,12 +7,12 @@ up, as on a nautical chart.
 
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
 
 import numpy as np
 
 from usv_swarm.results.block import CSV_COLUMNS
+from usv_swarm.scenario import ScenarioError, read_toml
 from usv_swarm.results.parquet import parquet_name, read_table
 
 
@@ -54,7 +54,10 @@ def plot_results(results_dir: str | Path) -> list[Path]:
                 if not (results_dir / name).is_file() and not (results_dir / parquet_name(name)).is_file()]
     if missing:
         raise ResultsFolderError(f"{results_dir}: not a results folder (missing {', '.join(missing)})")
-    scenario = tomllib.loads((results_dir / "scenario.toml").read_text(encoding="utf-8"))
+    try:
+        scenario = read_toml(results_dir / "scenario.toml")
+    except ScenarioError as exc:
+        raise ResultsFolderError(str(exc)) from None
     traj = read_results_table(results_dir, "trajectory.csv")
     errs = read_results_table(results_dir, "task_errors.csv")
     obs = read_results_table(results_dir, "obstacles.csv")

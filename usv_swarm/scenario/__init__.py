@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import importlib
 
-__all__ = ['BUILTIN_FMU_PREFIX', 'DEFAULT_HULL', 'HullSpec', 'ObstacleSpec', 'OperatorSpec', 'PLANT_KINDS', 'RunSpec', 'Scenario', 'ScenarioError', 'Track', 'UsvSpec', 'load_geo_origin', 'load_scenario', 'parse_scenario', 'scenario_to_dict']
+__all__ = ['BUILTIN_FMU_PREFIX', 'DEFAULT_HULL', 'HullSpec', 'ObstacleSpec', 'OperatorSpec', 'PLANT_KINDS', 'RunSpec', 'Scenario', 'ScenarioError', 'Track', 'UsvSpec', 'load_geo_origin', 'load_scenario', 'parse_scenario', 'read_toml', 'scenario_to_dict']
 
 
 def __getattr__(name: str):

@@ -296,13 +296,13 @@ def _environment_takers(rd: Reader, environment: EnvironmentSpec, hulls) -> Envi
 def load_scenario(path: str | Path) -> Scenario:
     """Read and validate a scenario file; raise `ScenarioError` naming every problem."""
     path = Path(path)
-    return parse_scenario(_read_toml(path), str(path), path.parent)
+    return parse_scenario(read_toml(path), str(path), path.parent)
 
 
 def load_geo_origin(path: str | Path) -> GeoOrigin | None:
     """The `[geo] origin` of a TOML file (a scenario, a results folder's scenario.toml, a bridge file), None
     without one; `ScenarioError` naming the problems of a malformed one."""
-    raw = _read_toml(Path(path))
+    raw = read_toml(Path(path))
     if "geo" not in raw:
         return None
     reader = Reader(str(path))
@@ -312,7 +312,10 @@ def load_geo_origin(path: str | Path) -> GeoOrigin | None:
     return origin
 
 
-def _read_toml(path: Path) -> dict:
+def read_toml(path: str | Path) -> dict:
+    """A TOML file of the project (a scenario, a results folder's scenario.toml, a bridge file) as a
+    document; `ScenarioError` naming the file and why it cannot be read. The one reader of them all."""
+    path = Path(path)
     try:
         return tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
@@ -321,7 +324,9 @@ def _read_toml(path: Path) -> dict:
         raise ScenarioError(str(path), ["is a folder, not a scenario file"]) from None
     except OSError as exc:
         raise ScenarioError(str(path), [f"cannot read the file: {exc.strerror or exc}"]) from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+    except UnicodeDecodeError as exc:
+        raise ScenarioError(str(path), [f"not UTF-8 text (byte {exc.start}): TOML files are UTF-8"]) from None
+    except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(str(path), [f"not valid TOML: {exc}"]) from None
 
 

@@ -15,7 +15,6 @@ import math
 import os
 import shutil
 import sys
-import tomllib
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from usv_swarm.results.metrics import SETTLED_AFTER_S
-from usv_swarm.scenario import ScenarioError
+from usv_swarm.scenario import ScenarioError, read_toml
 from usv_swarm.study.families import FAMILIES, family_scenario
 
 SPEC_KEYS = {"study", "controller"}
@@ -69,11 +68,9 @@ def load_spec(path: str | Path) -> StudySpec:
     """Read and check a SPEC file; raise `StudySpecError` naming the file, the field and the value."""
     path = Path(path)
     try:
-        raw = tomllib.loads(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise StudySpecError(f"{path}: cannot read the study spec: {exc.strerror or exc}") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise StudySpecError(f"{path}: not a TOML file: {exc}") from None
+        raw = read_toml(path)
+    except ScenarioError as exc:
+        raise StudySpecError(f"{path}: cannot read the study spec: {'; '.join(exc.problems)}") from None
 
     def bad(field, value, why):
         return StudySpecError(f"{path}: {field} = {value!r}: {why}")
@@ -184,7 +181,7 @@ def finished_runs(out: Path, spec: StudySpec, family: str) -> list[tuple[dict, f
         folder = run_folder(out, family, seed)
         m = finished_metrics(folder)
         if m is not None:
-            scenario = tomllib.loads((folder / "scenario.toml").read_text(encoding="utf-8"))
+            scenario = read_toml(folder / "scenario.toml")
             runs.append((m, scenario["controller"]["usv_safe_radius_m"]))
     return runs
 

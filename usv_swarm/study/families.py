@@ -20,13 +20,12 @@ from __future__ import annotations
 
 import copy
 import math
-import tomllib
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
-from usv_swarm.scenario import Scenario, parse_scenario
+from usv_swarm.scenario import Scenario, parse_scenario, read_toml
 from usv_swarm.study.spread import paper_rms_radius_m, sim1_course_document
 
 __all__ = ["FAMILIES", "SCENARIOS", "family_document", "family_scenario", "jitter_starts",
@@ -52,7 +51,7 @@ N_RANGE = (6, 48)
 
 
 def _scene(name: str) -> dict:
-    return tomllib.loads((SCENARIOS / f"{name}.toml").read_text(encoding="utf-8"))
+    return read_toml(SCENARIOS / f"{name}.toml")
 
 
 def target_position(doc: dict, t: float) -> tuple[float, float]:

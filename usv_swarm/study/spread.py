@@ -10,12 +10,11 @@ RMS radius, the sigma normalisation and the duration change. Used by
 from __future__ import annotations
 
 import math
-import tomllib
 from pathlib import Path
 
 import numpy as np
 
-from usv_swarm.scenario import Scenario, parse_scenario
+from usv_swarm.scenario import Scenario, parse_scenario, read_toml
 
 __all__ = ["SIM1_FILE", "paper_rms_radius_m", "settled_rms_radius", "sim1_course_document", "sim1_course_with_n"]
 
@@ -37,7 +36,7 @@ def sim1_course_document(n: int, rms_radius_m: float, *, sigma_normalisation: st
     The USVs start at rest on a square grid of `START_SPACING_M` centred on the target's
     start, heading along its first leg, as the paper's six do on their ring.
     """
-    raw = tomllib.loads(SIM1_FILE.read_text(encoding="utf-8"))
+    raw = read_toml(SIM1_FILE)
     (t0, x0, y0), (t1, x1, y1) = raw["operator"]["target"][:2]
     heading = math.atan2(y1 - y0, x1 - x0)
     cols = math.ceil(math.sqrt(n))
