@@ -158,7 +158,8 @@ def test_ctrl_c_leaves_no_process_behind(tmp_path):
     leftovers = [p for p in Path("/proc").iterdir() if p.name.isdigit() and _cmdline_mentions(p, str(scenario_path))]
     assert leftovers == [], "node processes left behind"
     metrics = json.loads((out / "metrics.json").read_text())
-    assert metrics["complete"] is False and "SIGTERM" in metrics["incomplete_reason"]
+    # Ctrl-C is said as such: the launcher hands its SIGINT on before any SIGTERM.
+    assert metrics["complete"] is False and "interrupted (SIGINT, Ctrl-C)" in metrics["incomplete_reason"]
 
 
 def wait_for(condition, timeout_s: float, poll_s: float = 0.05) -> bool:

@@ -191,12 +191,17 @@ class Cluster:
                 return False
         return True
 
-    def stop(self):
-        """Terminate the process group, then kill what is left; leaves no process behind, removes the run folder."""
+    def stop(self, interrupted: bool = False):
+        """Terminate the process group, then kill what is left; leaves no process behind, removes the run folder.
+
+        `interrupted` (Ctrl-C in the launcher): the nodes get SIGINT first, so that the results say the
+        run was interrupted, not stopped by SIGTERM.
+        """
         if self._pgid is None:
             self._close_local_run()
             return
-        for sig, wait_s in ((signal.SIGTERM, _TERMINATE_WAIT_S), (signal.SIGKILL, _KILL_WAIT_S)):
+        steps = ((signal.SIGINT, _TERMINATE_WAIT_S),) if interrupted else ()
+        for sig, wait_s in (*steps, (signal.SIGTERM, _TERMINATE_WAIT_S), (signal.SIGKILL, _KILL_WAIT_S)):
             if not self.running():
                 break
             try:
@@ -220,8 +225,8 @@ class Cluster:
     def __enter__(self):
         return self
 
-    def __exit__(self, *exc):
-        self.stop()
+    def __exit__(self, exc_type, *exc):
+        self.stop(interrupted=exc_type is not None and issubclass(exc_type, KeyboardInterrupt))
 
 
 def split_usvs(usv_ids: Sequence[int], plant_nodes: int) -> list[list[int]]:

@@ -152,7 +152,8 @@ def _id_list(text: str) -> list[int]:
 def _raise_terminated(signum, _frame):
     from runtime.errors import Terminated
 
-    raise Terminated(f"stopped by {signal.Signals(signum).name}")
+    name = signal.Signals(signum).name
+    raise Terminated(f"interrupted ({name}, Ctrl-C)" if signum == signal.SIGINT else f"stopped by {name}")
 
 
 def _cmd_node(args) -> int:
