@@ -422,3 +422,11 @@ def test_a_nodes_memory_is_its_own_not_its_launchers():
     memory = json.loads(out.stdout)
     assert memory["ru_maxrss_mb"] > 600  # what getrusage says: the launcher's
     assert memory["peak_rss_mb"] < 300 and 0 < memory["pss_mb"] <= memory["peak_rss_mb"], memory
+
+
+def test_a_malformed_recorder_hold_names_the_variable_and_the_part():
+    from usv_swarm.nodes.recorder import HOLD_ENV, _ProgressHolds
+
+    assert _ProgressHolds("900:2, 1200:0.5", logging.getLogger("test"))._holds == {900: 2.0, 1200: 0.5}
+    with pytest.raises(ValueError, match=rf"{HOLD_ENV}='900:2,soon': 'soon' is not STEP:SECONDS"):
+        _ProgressHolds("900:2,soon", logging.getLogger("test"))

@@ -332,7 +332,10 @@ class _ProgressHolds:
         self._holds: dict[int, float] = {}
         for part in filter(None, (p.strip() for p in text.split(","))):
             step, _, seconds = part.partition(":")
-            self._holds[int(step)] = float(seconds)
+            try:
+                self._holds[int(step)] = float(seconds)
+            except ValueError:
+                raise ValueError(f"{HOLD_ENV}={text!r}: {part!r} is not STEP:SECONDS") from None
 
     def after_progress(self, step: int):
         seconds = self._holds.pop(step, 0.0)
