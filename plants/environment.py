@@ -10,6 +10,7 @@ vehicle at a time and a position; `FmuPlant` sets them before each step.
 from __future__ import annotations
 
 import abc
+import functools
 import math
 from dataclasses import dataclass
 
@@ -51,8 +52,12 @@ class UniformEnvironment(Environment):
         return self.current_north_mps == 0.0 and self.current_east_mps == 0.0 and self.wind_speed_mps == 0.0
 
     def sample(self, t_s: float, positions_m: np.ndarray) -> np.ndarray:
-        row = (self.current_north_mps, self.current_east_mps, self.wind_speed_mps, self.wind_from_rad)
-        return np.tile(np.array(row, dtype=float), (len(positions_m), 1))
+        # A read-only view of one row, every step: nothing is allocated per vehicle.
+        return np.broadcast_to(self._row, (len(positions_m), len(ENVIRONMENT_INPUTS)))
+
+    @functools.cached_property
+    def _row(self) -> np.ndarray:
+        return np.array([self.current_north_mps, self.current_east_mps, self.wind_speed_mps, self.wind_from_rad])
 
 
 def takes_environment(model_description) -> bool:
