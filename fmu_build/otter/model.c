@@ -7,6 +7,7 @@
 #include <math.h>
 
 #include "model.h"
+#include "sea.h"
 
 static double clip(double value, double low, double high)
 {
@@ -32,22 +33,14 @@ void model_derivatives(const double w[], double der[])
     const double tau_u = t_port + t_stbd;
     const double tau_r = arm * (t_port - t_stbd);
 
-    /* Current and wind as in usv3dof/model.c (Fossen 2021, Ch. 10.3 and 10.1): the damping and the
+    /* Current and wind from fmi2/sea.h (Fossen 2021, Ch. 10.3 and 10.1): the damping and the
        Coriolis terms act on the velocity relative to the water. */
-    if (current) {
-        u_c = w[VR_current_north] * cos(psi) + w[VR_current_east] * sin(psi);
-        v_c = -w[VR_current_north] * sin(psi) + w[VR_current_east] * cos(psi);
-    }
+    if (current) current_in_body(w[VR_current_north], w[VR_current_east], psi, &u_c, &v_c);
     const double u_r = u - u_c, v_r = v - v_c;
-    if (wind) {
-        const double u_rw = u + w[VR_wind_speed] * cos(w[VR_wind_from] - psi);
-        const double v_rw = v + w[VR_wind_speed] * sin(w[VR_wind_from] - psi);
-        const double gamma_rw = -atan2(v_rw, u_rw);
-        const double q = 0.5 * w[VR_air_density_kgpm3] * (u_rw * u_rw + v_rw * v_rw);
-        X = q * -w[VR_wind_cx] * cos(gamma_rw) * w[VR_wind_area_front_m2];
-        Y = q * w[VR_wind_cy] * sin(gamma_rw) * w[VR_wind_area_side_m2];
-        N = q * w[VR_wind_cn] * sin(2.0 * gamma_rw) * w[VR_wind_area_side_m2] * w[VR_length_overall_m];
-    }
+    if (wind)
+        wind_load(w[VR_wind_speed], w[VR_wind_from], psi, u, v, w[VR_air_density_kgpm3], w[VR_wind_cx],
+                  w[VR_wind_cy], w[VR_wind_cn], w[VR_wind_area_front_m2], w[VR_wind_area_side_m2],
+                  w[VR_length_overall_m], &X, &Y, &N);
 
     double f_u = m22 * v_r * r - du * u_r + tau_u;                               /* Eq. 1, surge */
     double f_v = -m11 * u_r * r - dv * v_r - dv2 * fabs(v_r) * v_r;              /* Eq. 1, sway + |v|v */

@@ -11,6 +11,7 @@
 #include <math.h>
 
 #include "model.h"
+#include "sea.h"
 
 void model_derivatives(const double w[], double der[])
 {
@@ -23,23 +24,11 @@ void model_derivatives(const double w[], double der[])
     double u_c = 0.0, v_c = 0.0;                                      /* nu_c, body frame */
     double X = 0.0, Y = 0.0, N = 0.0;                                 /* tau_wind */
 
-    if (current) {
-        u_c = w[VR_current_north] * cos(psi) + w[VR_current_east] * sin(psi);
-        v_c = -w[VR_current_north] * sin(psi) + w[VR_current_east] * cos(psi);
-    }
+    if (current) current_in_body(w[VR_current_north], w[VR_current_east], psi, &u_c, &v_c);
     const double u_r = u - u_c, v_r = v - v_c;                        /* nu_r */
-    if (wind) {
-        /* The wind blows towards wind_from + pi, so its body-frame velocity is
-           -V_w (cos, sin)(wind_from - psi); the relative wind, its angle of attack gamma_rw and
-           dynamic pressure follow (Fossen 2021, Ch. 10.1). */
-        const double u_rw = u + w[VR_wind_speed] * cos(w[VR_wind_from] - psi);
-        const double v_rw = v + w[VR_wind_speed] * sin(w[VR_wind_from] - psi);
-        const double gamma_rw = -atan2(v_rw, u_rw);
-        const double q = 0.5 * w[VR_air_density] * (u_rw * u_rw + v_rw * v_rw);
-        X = q * -w[VR_wind_cx] * cos(gamma_rw) * w[VR_wind_area_front];
-        Y = q * w[VR_wind_cy] * sin(gamma_rw) * w[VR_wind_area_side];
-        N = q * w[VR_wind_cn] * sin(2.0 * gamma_rw) * w[VR_wind_area_side] * w[VR_length_overall];
-    }
+    if (wind)
+        wind_load(w[VR_wind_speed], w[VR_wind_from], psi, u, v, w[VR_air_density], w[VR_wind_cx], w[VR_wind_cy],
+                  w[VR_wind_cn], w[VR_wind_area_front], w[VR_wind_area_side], w[VR_length_overall], &X, &Y, &N);
 
     double f_u = m22 * v_r * r - du * u_r + w[VR_tau_u];              /* Eq. 1, surge */
     double f_v = -m11 * u_r * r - dv * v_r + w[VR_tau_v];             /* Eq. 1, sway */

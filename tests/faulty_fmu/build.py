@@ -39,7 +39,7 @@ def build_faulty_fmu(work_dir: Path) -> Path:
     src = work_dir / "src"
     shared = src / "fmi2"
     shared.mkdir(parents=True)
-    for header in ("engine.h", "model.h"):
+    for header in ("engine.h", "model.h", "sea.h"):
         shutil.copyfile(PACKAGE_DIR / "fmi2" / header, shared / header)
     # Included by fmi2_faulty.c, not compiled on its own: hence the .h name.
     shutil.copyfile(PACKAGE_DIR / "fmi2" / "fmi2_slave.c", shared / "fmi2_slave_impl.h")
